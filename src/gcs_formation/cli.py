@@ -1,0 +1,108 @@
+"""Command line: parse arguments, call one function, map errors to exit codes.
+
+Each subcommand imports its module lazily so `gcs-formation sitl` does not pay for
+matplotlib and `simulate` does not pay for pymavlink.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from gcs_formation.errors import FlightAborted, UserError
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from gcs_formation.simulate import run_simulation_cli
+
+    return run_simulation_cli(Path(args.mission), dt_s=args.dt, out_dir=Path(args.out), plot=args.plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from gcs_formation.plots import plot_run_dir
+
+    plot_run_dir(Path(args.dir))
+    return 0
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from sitl.launcher import main as sitl_main
+
+    return sitl_main(args.sitl_args)
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from gcs_formation.station import run_fly_cli
+
+    return run_fly_cli(args)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from gcs_formation.demo import run_demo_cli
+
+    return run_demo_cli(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gcs-formation", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="offline kinematic simulation of a mission")
+    s.add_argument("mission", help="mission file (TOML)")
+    s.add_argument("--dt", type=float, default=0.01, help="integration step, s (default 0.01)")
+    s.add_argument("--out", default="runs/simulate", help="output directory (default runs/simulate)")
+    s.add_argument("--plot", action="store_true", help="also write errors.png and formation3d.png")
+    s.set_defaults(func=_cmd_simulate)
+
+    s = sub.add_parser("plot", help="write errors.png and formation3d.png from a run directory")
+    s.add_argument("dir", help="directory holding formation.csv")
+    s.set_defaults(func=_cmd_plot)
+
+    s = sub.add_parser(
+        "sitl",
+        help="start emulated vehicles (all further arguments go to the emulator)",
+        add_help=False,
+    )
+    s.add_argument("sitl_args", nargs=argparse.REMAINDER)
+    s.set_defaults(func=_cmd_sitl)
+
+    s = sub.add_parser("fly", help="fly a mission with three vehicles over MAVLink")
+    s.add_argument(
+        "--vehicles",
+        required=True,
+        help="three comma-separated connection strings, e.g. "
+        "udpin:127.0.0.1:14550,udpin:127.0.0.1:14560,udpin:127.0.0.1:14570",
+    )
+    s.add_argument("--mission", required=True, help="mission file (TOML)")
+    s.add_argument("--rate", type=float, default=20.0, help="control rate, Hz (default 20)")
+    s.add_argument("--log", default=None, help="log directory (default runs/fly-<time>)")
+    s.set_defaults(func=_cmd_fly)
+
+    s = sub.add_parser("demo", help="fly the paper's mission against three bundled SITL vehicles")
+    s.add_argument("--mission", default=None, help="mission file (default configs/paper.toml)")
+    s.add_argument("--speedup", type=float, default=10.0, help="SITL speed-up (default 10)")
+    s.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot")
+    s.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    s.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        print(f"gcs-formation: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except FlightAborted as e:
+        print(f"gcs-formation: flight aborted: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("gcs-formation: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
