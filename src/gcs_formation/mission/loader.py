@@ -1,0 +1,251 @@
+"""Read a mission TOML file into a validated `Mission`; every problem is one `MissionError` line.
+
+The schema is documented in docs/notes-mission.md and demonstrated by configs/paper.toml.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from gcs_formation.mission.errors import MissionError
+from gcs_formation.mission.model import (
+    AxisSignal,
+    CentroidReference,
+    Geofence,
+    Mission,
+    Orientation,
+    Origin,
+    Phase,
+    Shape,
+    SinusoidTerm,
+)
+from gcs_formation.mission.tables import Table
+
+_ROOT_KEYS = ("mission", "gains", "limits", "initial_positions", "flight", "geofence", "origin", "phases")
+_PHASE_KEYS = ("name", "start_s", "centroid", "shape", "orientation", "centroid_feedforward")
+_TERM_KEYS = ("amplitude_m", "omega_rad_s", "phase_deg", "phase_rad", "kind")
+_ORIENTATION_KEYS = ("phi_deg", "phi_rad", "theta_deg", "theta_rad", "psi_deg", "psi_rad")
+
+# Sampling step of the preflight geofence check of the centroid reference, s.
+_FENCE_CHECK_DT_S = 0.01
+
+
+def _wrap(a: float) -> float:
+    """SPEC §0 wrap into (-pi, pi]."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def read_toml(path: Path) -> dict:
+    """Parse `path` as TOML; missing, unreadable, non-UTF-8 or malformed files raise MissionError."""
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise MissionError(path, None, "mission file not found") from None
+    except IsADirectoryError:
+        raise MissionError(path, None, "is a directory, not a mission file") from None
+    except OSError as e:
+        raise MissionError(path, None, f"cannot read mission file: {e.strerror}") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise MissionError(path, None, f"not UTF-8 text (bad byte at offset {e.start})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise MissionError(path, None, f"not valid TOML: {e}") from None
+
+
+def load_mission(path: Path | str) -> Mission:
+    """Load and validate a mission file (TOML). Raises MissionError naming file, key path and value."""
+    path = Path(path)
+    root = Table(path, "", read_toml(path), _ROOT_KEYS)
+
+    head = root.table("mission", ("name", "end_s"))
+    name = head.string("name", default=path.stem)
+    end_s = head.number("end_s", positive=True)
+
+    gains = root.table("gains", ("lambda1", "lambda2"))
+    lambda1 = gains.scalar_or_vector("lambda1", 6, positive=True)
+    lambda2 = gains.scalar_or_vector("lambda2", 3, positive=True)
+
+    limits = root.table("limits", ("max_speed_m_s",), required=False)
+    max_speed = limits.number("max_speed_m_s", None, positive=True) if limits else None
+
+    init = root.table("initial_positions", ("r1_enu_m", "r2_enu_m", "r3_enu_m"), required=False)
+    initial = np.stack([init.vector(f"r{i}_enu_m", 3) for i in (1, 2, 3)]) if init else None
+
+    flight = root.table("flight", ("takeoff_altitude_m", "min_altitude_m"), required=False)
+    flight = flight or Table(path, "flight", {}, ())
+    takeoff = flight.number("takeoff_altitude_m", 2.0, positive=True)
+    floor = flight.number("min_altitude_m", 1.0, nonnegative=True)
+    if floor > takeoff:
+        raise flight.fail(
+            "min_altitude_m", f"must not exceed flight.takeoff_altitude_m = {takeoff:g}, got {floor:g}"
+        )
+
+    geofence = _geofence(root, takeoff)
+    origin = _origin(root)
+
+    phases = _phases(root, end_s)
+    mission = Mission(
+        source=path,
+        name=name,
+        end_s=end_s,
+        phases=phases,
+        lambda1=lambda1,
+        lambda2=lambda2,
+        max_speed_m_s=max_speed,
+        initial_positions_enu=initial,
+        takeoff_altitude_m=takeoff,
+        min_altitude_m=floor,
+        geofence=geofence,
+        origin=origin,
+    )
+    if geofence is not None:
+        _check_centroid_inside_fence(mission)
+    return mission
+
+
+def _geofence(root: Table, takeoff_m: float) -> Geofence | None:
+    t = root.table("geofence", ("max_horizontal_m", "max_altitude_m"), required=False)
+    if t is None:
+        return None
+    if not t.data:
+        raise MissionError(root.file, "geofence", "empty table: give max_horizontal_m and/or max_altitude_m")
+    fence = Geofence(
+        max_horizontal_m=t.number("max_horizontal_m", None, positive=True),
+        max_altitude_m=t.number("max_altitude_m", None, positive=True),
+    )
+    if fence.max_altitude_m is not None and fence.max_altitude_m <= takeoff_m:
+        raise t.fail(
+            "max_altitude_m",
+            f"must be above flight.takeoff_altitude_m = {takeoff_m:g}, got {fence.max_altitude_m:g}",
+        )
+    return fence
+
+
+def _origin(root: Table) -> Origin | None:
+    t = root.table("origin", ("lat_deg", "lon_deg", "alt_m"), required=False)
+    if t is None:
+        return None
+    lat, lon = t.number("lat_deg"), t.number("lon_deg")
+    if not -90.0 <= lat <= 90.0:
+        raise t.bad("lat_deg", "must be in [-90, 90] deg", lat)
+    if not -180.0 <= lon <= 180.0:
+        raise t.bad("lon_deg", "must be in [-180, 180] deg", lon)
+    return Origin(lat_deg=lat, lon_deg=lon, alt_m=t.number("alt_m"))
+
+
+def _phases(root: Table, end_s: float) -> tuple[Phase, ...]:
+    phases: list[Phase] = []
+    for i, t in enumerate(root.tables("phases", _PHASE_KEYS)):
+        prev = phases[-1] if phases else None
+        start = t.number("start_s", nonnegative=True)
+        if prev is None and start != 0.0:
+            raise t.bad("start_s", "the first phase must start at 0 s", start)
+        if prev is not None and not start > prev.start_s:
+            raise t.bad("start_s", f"must be greater than phases[{i - 1}].start_s = {prev.start_s:g}", start)
+        if not start < end_s:
+            raise t.bad("start_s", f"must be before mission.end_s = {end_s:g}", start)
+        # A phase without a centroid/shape/orientation table keeps the previous phase's.
+        required = prev is None
+        c = t.table("centroid", ("x", "y", "z"), required=required)
+        s = t.table("shape", ("d1_m", "d2_m", "beta_deg", "beta_rad"), required=required)
+        o = t.table("orientation", _ORIENTATION_KEYS, required=required)
+        phases.append(
+            Phase(
+                name=t.string("name", default=f"phase {i}"),
+                start_s=start,
+                centroid=_centroid(c) if c else prev.centroid,  # type: ignore[union-attr]
+                shape=_shape(s) if s else prev.shape,  # type: ignore[union-attr]
+                orientation=_orientation(o) if o else prev.orientation,  # type: ignore[union-attr]
+                centroid_feedforward=t.boolean("centroid_feedforward", default=True),
+            )
+        )
+    return tuple(phases)
+
+
+def _centroid(t: Table) -> CentroidReference:
+    return CentroidReference(*(_axis(t, k) for k in ("x", "y", "z")))
+
+
+def _axis(t: Table, key: str) -> AxisSignal:
+    """A centroid axis: a number (constant, m) or {constant_m = .., terms = [{..}, ..]}."""
+    if key not in t.data:
+        raise t.fail(key, "missing (required): a number or a table {constant_m = ..., terms = [...]}")
+    value = t.data[key]
+    if not isinstance(value, dict):
+        if isinstance(value, list):
+            raise t.bad(key, "must be a number or a table {constant_m = ..., terms = [...]}", value)
+        return AxisSignal(constant_m=t.check_number(key, value))
+    a = Table(t.file, t.key(key), value, ("constant_m", "terms"))
+    terms_raw = a.data.get("terms", [])
+    if not isinstance(terms_raw, list):
+        raise a.bad(
+            "terms", "must be an array of tables [{amplitude_m = ..., omega_rad_s = ...}, ...]", terms_raw
+        )
+    terms = []
+    for j, raw in enumerate(terms_raw):
+        term = Table(t.file, a.key(f"terms[{j}]"), raw, _TERM_KEYS)
+        terms.append(
+            SinusoidTerm(
+                amplitude_m=term.number("amplitude_m"),
+                omega_rad_s=term.number("omega_rad_s"),
+                phase_rad=term.angle("phase", default=0.0).rad,
+                kind=term.string("kind", default="sin", choices=("sin", "cos")),  # type: ignore[arg-type]
+            )
+        )
+    return AxisSignal(constant_m=a.number("constant_m", 0.0), terms=tuple(terms))
+
+
+def _shape(t: Table) -> Shape:
+    d1 = t.number("d1_m", positive=True)
+    d2 = t.number("d2_m", positive=True)
+    beta = t.angle("beta")
+    if not 0.0 < beta.rad < math.pi:
+        unit = "deg" if beta.key.endswith("_deg") else "rad"
+        bounds = "0 and 180 deg" if unit == "deg" else "0 and pi rad"
+        raise MissionError(t.file, beta.key, f"must be strictly between {bounds}, got {beta.raw!r}")
+    return Shape(d1_m=d1, d2_m=d2, beta_rad=beta.rad)
+
+
+def _orientation(t: Table) -> Orientation:
+    phi, theta, psi = (t.angle(k) for k in ("phi", "theta", "psi"))
+    if not abs(theta.rad) < math.pi / 2:
+        unit = "90 deg" if theta.key.endswith("_deg") else "pi/2 rad"
+        # Euler gimbal lock (SPEC §3): phi and psi are undefined at |theta| = 90 deg.
+        raise MissionError(t.file, theta.key, f"|theta| must be below {unit}, got {theta.raw!r}")
+    return Orientation(phi_rad=_wrap(phi.rad), theta_rad=theta.rad, psi_rad=_wrap(psi.rad))
+
+
+def _check_centroid_inside_fence(m: Mission) -> None:
+    """Preflight: the centroid reference (floored at min_altitude_m) stays inside the geofence."""
+    fence = m.geofence
+    assert fence is not None
+    bounds = [*m.phase_start_times.tolist(), m.end_s]
+    for i, phase in enumerate(m.phases):
+        t = np.arange(bounds[i], bounds[i + 1], _FENCE_CHECK_DT_S)
+        p, _, _ = phase.centroid.evaluate(t)
+        where = f"phases[{i}].centroid"
+        if fence.max_horizontal_m is not None:
+            r = np.hypot(p[0], p[1])
+            k = int(np.argmax(r))
+            if r[k] > fence.max_horizontal_m:
+                raise MissionError(
+                    m.source,
+                    where,
+                    f"reference leaves the geofence: horizontal distance {r[k]:.3g} m at t = {t[k]:.3g} s "
+                    f"> geofence.max_horizontal_m = {fence.max_horizontal_m:g}",
+                )
+        if fence.max_altitude_m is not None:
+            z = np.maximum(p[2], m.min_altitude_m)
+            k = int(np.argmax(z))
+            if z[k] > fence.max_altitude_m:
+                raise MissionError(
+                    m.source,
+                    where,
+                    f"reference leaves the geofence: altitude {z[k]:.3g} m at t = {t[k]:.3g} s "
+                    f"> geofence.max_altitude_m = {fence.max_altitude_m:g}",
+                )
