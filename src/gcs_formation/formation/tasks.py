@@ -1,0 +1,81 @@
+"""Formation tasks as small objects (mink/pink style): a target, an error, a Jacobian, a command.
+
+A task is anything with `dim`, `jacobian(state) -> (dim, 9)` and `command(state) -> (dim,)`, where the
+command is the task-space velocity qdot_d + L * error of eq. 4/5 (L = diag(gain), 1/s).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from .geometry import wrap_angle
+from .state import FormationState
+
+
+class Task(Protocol):
+    """What the priority solver needs from a task."""
+
+    dim: int
+
+    def jacobian(self, state: FormationState) -> np.ndarray: ...
+
+    def command(self, state: FormationState) -> np.ndarray: ...
+
+
+class FormationTask:
+    """A task on a contiguous block q[rows] of the formation variables, with some entries wrapped angles.
+
+    gain: per-component gain (1/s), scalar or (dim,). Targets: set_target(q_d, qdot_d) with the block's
+    values (m, rad and m/s, rad/s); they default to "hold still at zero".
+    """
+
+    rows: slice = slice(0, 0)
+    angle_mask: tuple[bool, ...] = ()
+    name = "task"
+
+    def __init__(self, gain) -> None:
+        self.dim = self.rows.stop - self.rows.start
+        self.gain = np.broadcast_to(np.asarray(gain, dtype=float), (self.dim,)).copy()
+        if np.any(self.gain < 0) or not np.all(np.isfinite(self.gain)):
+            raise ValueError(f"{self.name} gain must be finite and >= 0 (1/s), got {self.gain.tolist()}")
+        self._angles = np.array(self.angle_mask, dtype=bool)
+        self.q_d = np.zeros(self.dim)
+        self.qdot_d = np.zeros(self.dim)
+
+    def set_target(self, q_d, qdot_d=None) -> None:
+        """Desired block value (m, rad) and its feed-forward rate (m/s, rad/s; default 0)."""
+        self.q_d = np.asarray(q_d, dtype=float).reshape(self.dim)
+        self.qdot_d = np.zeros(self.dim) if qdot_d is None else np.asarray(qdot_d, float).reshape(self.dim)
+
+    def error(self, state: FormationState) -> np.ndarray:
+        """q_d - q on this block, angle entries wrapped into (-pi, pi] (SPEC §0)."""
+        e = self.q_d - state.q[self.rows]
+        if self._angles.any():
+            e[self._angles] = wrap_angle(e[self._angles])
+        return e
+
+    def jacobian(self, state: FormationState) -> np.ndarray:
+        """The block's rows of J(x), (dim, 9)."""
+        return state.J[self.rows]
+
+    def command(self, state: FormationState) -> np.ndarray:
+        """Task-space velocity qdot_d + L * (q_d - q) (eq. 21)."""
+        return self.qdot_d + self.gain * self.error(state)
+
+
+class ShapeOrientationTask(FormationTask):
+    """Task 1: q1 = [d1, d2, beta, phi, theta, psi] = q[3:9]; phi, theta, psi wrapped (SPEC §0, §4)."""
+
+    rows = slice(3, 9)
+    angle_mask = (False, False, False, True, True, True)
+    name = "shape/orientation task"
+
+
+class CentroidTask(FormationTask):
+    """Task 2: q2 = [xf, yf, zf] = q[0:3], world ENU m (SPEC §0, §4)."""
+
+    rows = slice(0, 3)
+    angle_mask = (False, False, False)
+    name = "centroid task"
