@@ -186,12 +186,9 @@ class NullSpaceController:
             q2x, q2y = dsx - t1 * ca + d1 * da * sa, t1 * sa + d1 * da * ca
             q3x, q3y = dsx - t2 * cg + d2 * dg * sg, -t2 * sg - d2 * dg * cg
             fro2 += dsx * dsx + q2x * q2x + q2y * q2y + q3x * q3x + q3y * q3y
-        sxx = r1 * r1 + p2x * p2x + p3x * p3x
-        syy = p2y * p2y + p3y * p3y
-        sxy = p2x * p2y + p3x * p3y
-        szz = sxx + syy
-        fro2 += syy + sxx * cf * cf + szz * sf * sf
-        fro2 += syy * st * st + sxx * sf * sf * ct * ct + 2.0 * sxy * st * sf * ct + szz * cf * cf * ct * ct
+        # Rotation columns: sum_i |E_b v x p_i|^2 = v' E_b' I E_b v with I the planar inertia of the p_i,
+        # whose largest eigenvalue is sum |p_i|^2, and ||E_b||^2 = 1 + |sin theta|.
+        fro2 += (1.0 + abs(st)) * (r1 * r1 + p2x * p2x + p3x * p3x + p2y * p2y + p3y * p3y)
         if fro2 > self._fro2_max:
             return None
 

@@ -37,6 +37,13 @@ def wrap_angle(a):
     return float(r) if r.ndim == 0 else r
 
 
+def cross3(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v for two 3-vectors (np.cross costs ~15 us on 3-vectors; this ~1 us)."""
+    u0, u1, u2 = u.tolist()
+    v0, v1, v2 = v.tolist()
+    return np.array([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])
+
+
 def rot_zyx(phi: float, theta: float, psi: float) -> np.ndarray:
     """R = Rz(psi) Ry(theta) Rx(phi) (3x3), angles in rad; columns are the body axes in world (SPEC §0)."""
     cf, sf = math.cos(phi), math.sin(phi)
@@ -104,7 +111,7 @@ def measure_frame(x, held: Frame | None = None) -> Frame:
     h1, h2, h3, pf = _sides(x)
     a, b = h2 - h1, h3 - h1
     d1, d2 = math.sqrt(a @ a), math.sqrt(b @ b)
-    n = np.cross(a, b)
+    n = cross3(a, b)
     nu = math.sqrt(n @ n)
     u = h1 - pf
     s3 = math.sqrt(u @ u)
@@ -114,7 +121,7 @@ def measure_frame(x, held: Frame | None = None) -> Frame:
         return Frame(R=held.R, a_hat=a_hat, b_hat=b_hat, ok=False)
     X = u / s3
     Z = n / nu
-    Y = np.cross(Z, X)
+    Y = cross3(Z, X)
     return Frame(R=np.column_stack((X, Y, Z)), a_hat=a_hat, b_hat=b_hat, ok=True)
 
 
@@ -132,7 +139,7 @@ def direct_with_frame(x, frame: Frame) -> np.ndarray:
     """q = f(x) (9,) with the orientation taken from `frame` instead of from x (SPEC §1, §3.3)."""
     h1, h2, h3, pf = _sides(x)
     a, b = h2 - h1, h3 - h1
-    n = np.cross(a, b)
+    n = cross3(a, b)
     beta = math.atan2(math.sqrt(n @ n), a @ b)
     phi, theta, psi = euler_zyx(frame.R)
     return np.array([pf[0], pf[1], pf[2], math.sqrt(a @ a), math.sqrt(b @ b), beta, phi, theta, psi])

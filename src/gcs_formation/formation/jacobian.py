@@ -6,7 +6,11 @@ import math
 
 import numpy as np
 
-from .geometry import MIN_COS_THETA, MIN_SIDE_M, MIN_SIN_BETA, Frame, euler_zyx, measure_frame
+from .geometry import MIN_COS_THETA, MIN_SIDE_M, MIN_SIN_BETA, Frame, cross3, euler_zyx, measure_frame
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(v @ v)
 
 
 def jacobian(x, frame: Frame | None = None) -> np.ndarray:
@@ -24,8 +28,8 @@ def jacobian(x, frame: Frame | None = None) -> np.ndarray:
     a, b = h2 - h1, h3 - h1
     d1 = max(math.sqrt(a @ a), MIN_SIDE_M)
     d2 = max(math.sqrt(b @ b), MIN_SIDE_M)
-    nu = max(float(np.linalg.norm(np.cross(a, b))), MIN_SIN_BETA * d1 * d2)
-    s = max(float(np.linalg.norm(a + b)), MIN_SIDE_M)
+    nu = max(_norm(cross3(a, b)), MIN_SIN_BETA * d1 * d2)
+    s = max(_norm(a + b), MIN_SIDE_M)
     X, Y, Z = frame.R[:, 0], frame.R[:, 1], frame.R[:, 2]
     a_hat, b_hat = frame.a_hat, frame.b_hat
     zero = np.zeros(3)
@@ -34,14 +38,14 @@ def jacobian(x, frame: Frame | None = None) -> np.ndarray:
     J[0:3] = np.hstack([np.eye(3), np.eye(3), np.eye(3)]) / 3.0
     J[3] = np.concatenate([-a_hat, a_hat, zero])
     J[4] = np.concatenate([-b_hat, zero, b_hat])
-    g_a = -np.cross(Z, a_hat) / d1
-    g_b = np.cross(Z, b_hat) / d2
+    g_a = -cross3(Z, a_hat) / d1
+    g_b = cross3(Z, b_hat) / d2
     J[5] = np.concatenate([-(g_a + g_b), g_a, g_b])
 
     # Body angular velocity of the frame, omega_b = W xdot, from omega_x = -Y.Zdot, omega_y = X.Zdot,
     # omega_z = Y.Xdot (SPEC §3).
-    bY, Ya = np.cross(b, Y), np.cross(Y, a)
-    bX, Xa = np.cross(b, X), np.cross(X, a)
+    bY, Ya = cross3(b, Y), cross3(Y, a)
+    bX, Xa = cross3(b, X), cross3(X, a)
     W = np.array(
         [
             np.concatenate([bY + Ya, -bY, -Ya]) / nu,
