@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs_formation.formation import wrap_angle
 from gcs_formation.mission.errors import MissionError
 from gcs_formation.mission.model import (
     AxisSignal,
@@ -32,11 +33,6 @@ _ORIENTATION_KEYS = ("phi_deg", "phi_rad", "theta_deg", "theta_rad", "psi_deg", 
 
 # Sampling step of the preflight geofence check of the centroid reference, s.
 _FENCE_CHECK_DT_S = 0.01
-
-
-def _wrap(a: float) -> float:
-    """SPEC §0 wrap into (-pi, pi]."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 def read_toml(path: Path) -> dict:
@@ -217,7 +213,7 @@ def _orientation(t: Table) -> Orientation:
         unit = "90 deg" if theta.key.endswith("_deg") else "pi/2 rad"
         # Euler gimbal lock (SPEC §3): phi and psi are undefined at |theta| = 90 deg.
         raise MissionError(t.file, theta.key, f"|theta| must be below {unit}, got {theta.raw!r}")
-    return Orientation(phi_rad=_wrap(phi.rad), theta_rad=theta.rad, psi_rad=_wrap(psi.rad))
+    return Orientation(phi_rad=wrap_angle(phi.rad), theta_rad=theta.rad, psi_rad=wrap_angle(psi.rad))
 
 
 def _check_centroid_inside_fence(m: Mission) -> None:

@@ -80,6 +80,9 @@ class Table:
     def bad(self, key: str, expected: str, value: object) -> MissionError:
         return self.fail(key, f"{expected}, got {show_value(value)}")
 
+    def wrong_type(self, key: str, expected: str, value: object) -> MissionError:
+        return self.fail(key, f"{expected}, got {show_value(value)} ({toml_type(value)})")
+
     def has(self, key: str) -> bool:
         return key in self.data
 
@@ -104,7 +107,7 @@ class Table:
         self, key: str, value: object, *, positive: bool = False, nonnegative: bool = False
     ) -> float:
         if not is_number(value):
-            raise self.bad(key, "must be a number", f"{show_value(value)} ({toml_type(value)})")
+            raise self.wrong_type(key, "must be a number", value)
         x = float(value)  # type: ignore[arg-type]
         if not math.isfinite(x):
             raise self.bad(key, "must be a finite number", value)
@@ -117,7 +120,7 @@ class Table:
     def string(self, key: str, default: object = _MISSING, *, choices: Iterable[str] | None = None) -> str:
         value = self._get(key, default)
         if not isinstance(value, str):
-            raise self.bad(key, "must be a string", f"{show_value(value)} ({toml_type(value)})")
+            raise self.wrong_type(key, "must be a string", value)
         if choices is not None and value not in set(choices):
             raise self.bad(key, f"must be one of {', '.join(repr(c) for c in choices)}", value)
         return value
@@ -125,7 +128,7 @@ class Table:
     def boolean(self, key: str, default: object = _MISSING) -> bool:
         value = self._get(key, default)
         if not isinstance(value, bool):
-            raise self.bad(key, "must be true or false", f"{show_value(value)} ({toml_type(value)})")
+            raise self.wrong_type(key, "must be true or false", value)
         return value
 
     def angle(self, stem: str, default: object = _MISSING) -> Angle:
