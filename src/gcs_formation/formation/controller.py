@@ -51,6 +51,9 @@ class ControlOutput:
 
 
 def _wrap(a: float) -> float:
+    """geometry.wrap_angle for one float, without the type dispatch."""
+    if -_PI < a <= _PI:
+        return a
     r = _PI - (_PI - a) % TWO_PI
     return r + TWO_PI if r <= -_PI else r
 

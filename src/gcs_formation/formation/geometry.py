@@ -26,14 +26,21 @@ MIN_COS_THETA = 1e-2
 
 
 def wrap_angle(a):
-    """Wrap an angle or an array of angles (rad) into (-pi, pi]: pi - mod(pi - a, 2 pi) (SPEC §0)."""
+    """Wrap an angle or an array of angles (rad) into (-pi, pi]: pi - mod(pi - a, 2 pi) (SPEC §0).
+
+    Angles already in (-pi, pi] are returned unchanged: the formula would round them to multiples of
+    ulp(pi) ~ 4e-16 (wrap(1e-10) would be off by 8e-8 relative).
+    """
     if isinstance(a, (float, int)):
+        if -math.pi < a <= math.pi:
+            return float(a)
         r = math.pi - (math.pi - a) % TWO_PI
         # Floating-point mod can return exactly 2 pi for a tiny negative argument; keep (-pi, pi].
         return r + TWO_PI if r <= -math.pi else r
     arr = np.asarray(a, dtype=float)
     r = np.pi - np.mod(np.pi - arr, TWO_PI)
     r = np.where(r <= -np.pi, r + TWO_PI, r)
+    r = np.where((arr > -np.pi) & (arr <= np.pi), arr, r)
     return float(r) if r.ndim == 0 else r
 
 

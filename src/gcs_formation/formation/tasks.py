@@ -37,7 +37,12 @@ class FormationTask:
 
     def __init__(self, gain) -> None:
         self.dim = self.rows.stop - self.rows.start
-        self.gain = np.broadcast_to(np.asarray(gain, dtype=float), (self.dim,)).copy()
+        g = np.asarray(gain, dtype=float)
+        if g.shape not in ((), (1,), (self.dim,)):
+            raise ValueError(
+                f"{self.name} gain must be a number or {self.dim} numbers (1/s), got shape {g.shape}"
+            )
+        self.gain = np.broadcast_to(g, (self.dim,)).copy()
         if np.any(self.gain < 0) or not np.all(np.isfinite(self.gain)):
             raise ValueError(f"{self.name} gain must be finite and >= 0 (1/s), got {self.gain.tolist()}")
         self._angles = np.array(self.angle_mask, dtype=bool)
