@@ -84,7 +84,8 @@ def plot_errors(log: FormationLog, path: Path) -> Path:
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=False)
     axes[-1].set_xlabel("time t (s)")
-    axes[-1].set_xlim(log.t[0], log.t[-1])
+    if log.t[-1] > log.t[0]:
+        axes[-1].set_xlim(log.t[0], log.t[-1])
     for tc in changes:
         axes[0].annotate(
             f"{tc:.4g} s", (tc, 1.0), xycoords=("data", "axes fraction"), xytext=(0, 2),
