@@ -144,6 +144,7 @@ CASES = [
     ("fence-below-takeoff", "max_altitude_m = 10.0", "max_altitude_m = 1.5", "geofence.max_altitude_m",
      "1.5"),
     ("fence-too-small", "max_horizontal_m = 15.0", "max_horizontal_m = 3.0", "phases[0].centroid", "3"),
+    ("fence-altitude", "z = 2.0", "z = 12.0", "phases[0].centroid", "altitude 12 m"),
     ("fence-empty", "max_horizontal_m = 15.0\nmax_altitude_m = 10.0\n", "", "geofence", "empty"),
     ("latitude", "lat_deg = 47.0", "lat_deg = 91.0", "origin.lat_deg", "91.0"),
     ("origin-missing-alt", "alt_m = 500.0", "", "origin.alt_m", "missing"),

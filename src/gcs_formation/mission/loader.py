@@ -217,31 +217,25 @@ def _orientation(t: Table) -> Orientation:
 
 
 def _check_centroid_inside_fence(m: Mission) -> None:
-    """Preflight: the centroid reference (floored at min_altitude_m) stays inside the geofence."""
+    """Preflight: the centroid reference (floored at min_altitude_m) stays inside the geofence.
+
+    Only the centroid: the robots' own positions are the station's live geofence check.
+    """
     fence = m.geofence
     assert fence is not None
     bounds = [*m.phase_start_times.tolist(), m.end_s]
     for i, phase in enumerate(m.phases):
         t = np.arange(bounds[i], bounds[i + 1], _FENCE_CHECK_DT_S)
         p, _, _ = phase.centroid.evaluate(t)
-        where = f"phases[{i}].centroid"
-        if fence.max_horizontal_m is not None:
-            r = np.hypot(p[0], p[1])
-            k = int(np.argmax(r))
-            if r[k] > fence.max_horizontal_m:
+        for what, limit_key, limit, value in (
+            ("horizontal distance", "max_horizontal_m", fence.max_horizontal_m, np.hypot(p[0], p[1])),
+            ("altitude", "max_altitude_m", fence.max_altitude_m, np.maximum(p[2], m.min_altitude_m)),
+        ):
+            k = int(np.argmax(value))
+            if limit is not None and value[k] > limit:
                 raise MissionError(
                     m.source,
-                    where,
-                    f"reference leaves the geofence: horizontal distance {r[k]:.3g} m at t = {t[k]:.3g} s "
-                    f"> geofence.max_horizontal_m = {fence.max_horizontal_m:g}",
-                )
-        if fence.max_altitude_m is not None:
-            z = np.maximum(p[2], m.min_altitude_m)
-            k = int(np.argmax(z))
-            if z[k] > fence.max_altitude_m:
-                raise MissionError(
-                    m.source,
-                    where,
-                    f"reference leaves the geofence: altitude {z[k]:.3g} m at t = {t[k]:.3g} s "
-                    f"> geofence.max_altitude_m = {fence.max_altitude_m:g}",
+                    f"phases[{i}].centroid",
+                    f"reference leaves the geofence: {what} {value[k]:.3g} m at t = {t[k]:.3g} s "
+                    f"> geofence.{limit_key} = {limit:g}",
                 )
