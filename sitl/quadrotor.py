@@ -1,0 +1,391 @@
+"""The paper's quadrotor (eq. 40, SPEC §5) with ground contact and actuator limits.
+
+Frame: the paper's world frame, ENU, z up, origin at the vehicle's home (the
+ground is the plane z = 0). State, in this order (eq. 41 as corrected, E20):
+
+    s = [x, xdot, y, ydot, z, zdot, phi, phidot, theta, thetadot, psi, psidot]
+        (m, m/s, m, m/s, m, m/s, rad, rad/s, rad, rad/s, rad, rad/s)
+
+Input ``w = [u, tau_phi, tau_theta, tau_psi]``: thrust ``u`` in N and the three
+angular accelerations ``tau~`` in rad/s^2 (eq. 39/40: ``phi'' = tau~_phi``...).
+
+Model (eq. 40)::
+
+    m x'' = -u sin(theta)
+    m y'' =  u cos(theta) sin(phi)
+    m z'' =  u cos(theta) cos(phi) - m g
+
+so positive theta accelerates toward -x and positive phi toward +y; yaw does not
+enter the translation. ``phi, theta, psi`` use the PAPER's signs, which are
+opposite to a standard airframe (SPEC §5, E19); :func:`attitude_ned_frd` gives the
+attitude as a MAVLink ATTITUDE message wants it.
+
+Integrator: classical RK4 with the input held over each sub-step of at most
+``QuadrotorParams.physics_dt_s``. Because the right-hand side of eq. 40 depends
+on the angles only, RK4 reduces to a closed form (exact for the angle double
+integrators, Simpson's rule for the translational accelerations), which is the
+same arithmetic as RK4 evaluated four times, only cheaper.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+STATE_SIZE = 12
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(a_rad: float) -> float:
+    """Wrap an angle to (-pi, pi] (SPEC §0: ``wrap(a) = pi - mod(pi - a, 2 pi)``)."""
+    return math.pi - (math.pi - a_rad) % _TWO_PI
+
+
+@dataclass(frozen=True)
+class QuadrotorParams:
+    """Airframe constants and the limits a real airframe and its autopilot have.
+
+    The plant itself enforces only the actuator limits (thrust range, angular
+    accelerations). The others (tilt, body rates, speeds, accelerations) are
+    the onboard controller's limits (:mod:`sitl.tracking`). Any limit may be
+    ``math.inf`` to switch it off; :meth:`unlimited` switches all of them off,
+    for the exact formulas of the test vectors. Defaults fly the paper's
+    Section V mission (figure-eight of amplitude 4 m, up to ~3 m/s) with margin.
+    """
+
+    mass_kg: float = 1.0
+    g_m_s2: float = 9.81
+    thrust_to_weight: float = 2.0  # max thrust = thrust_to_weight * m g
+    min_thrust_n: float = 0.0  # rotors cannot pull
+    max_ang_acc_rad_s2: float = 100.0  # |tau~_phi|, |tau~_theta| (actuator)
+    max_yaw_acc_rad_s2: float = 20.0  # |tau~_psi| (actuator; yaw torque is rotor drag)
+    max_tilt_rad: float = math.radians(35.0)  # angle between thrust axis and vertical
+    max_rate_rad_s: float = math.radians(220.0)  # |phidot|, |thetadot| commanded
+    max_yaw_rate_rad_s: float = math.radians(120.0)  # |psidot| commanded
+    max_speed_xy_m_s: float = 5.0  # horizontal speed commanded
+    max_climb_m_s: float = 2.5
+    max_descent_m_s: float = 1.5
+    max_accel_xy_m_s2: float = 5.0  # horizontal acceleration commanded (<= g tan(max_tilt))
+    max_accel_up_m_s2: float = 5.0  # vertical acceleration commanded, upward
+    max_accel_down_m_s2: float = 5.0  # vertical acceleration commanded, downward (< g)
+    physics_dt_s: float = 0.01  # longest integrator sub-step
+    landed_clear_m: float = 0.05  # `landed` clears once this high after lift-off
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or math.isnan(v) or v < 0.0:
+                raise ValueError(f"QuadrotorParams.{f.name}: must be a number >= 0, got {v!r}")
+        for name in ("mass_kg", "g_m_s2", "physics_dt_s", "max_tilt_rad"):
+            v = getattr(self, name)
+            if not 0.0 < v < math.inf:
+                raise ValueError(f"QuadrotorParams.{name}: must be finite and > 0, got {v!r}")
+        if self.max_tilt_rad >= math.pi / 2:
+            raise ValueError(f"QuadrotorParams.max_tilt_rad: must be < pi/2, got {self.max_tilt_rad!r}")
+        if self.thrust_to_weight <= 1.0:
+            raise ValueError(f"QuadrotorParams.thrust_to_weight: must be > 1, got {self.thrust_to_weight!r}")
+        if self.max_accel_down_m_s2 > self.g_m_s2 and self.max_accel_down_m_s2 != math.inf:
+            raise ValueError(
+                f"QuadrotorParams.max_accel_down_m_s2: must be <= g, got {self.max_accel_down_m_s2!r}"
+            )
+
+    @property
+    def weight_n(self) -> float:
+        """m g in N."""
+        return self.mass_kg * self.g_m_s2
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Largest thrust in N (``thrust_to_weight * m g``)."""
+        return self.thrust_to_weight * self.mass_kg * self.g_m_s2
+
+    @classmethod
+    def unlimited(cls, mass_kg: float = 1.0, g_m_s2: float = 9.81) -> QuadrotorParams:
+        """Every limit off (thrust of either sign, any torque): the bare eq. 40, for test vectors."""
+        inf = math.inf
+        return cls(
+            mass_kg=mass_kg,
+            g_m_s2=g_m_s2,
+            thrust_to_weight=inf,
+            min_thrust_n=0.0,
+            max_ang_acc_rad_s2=inf,
+            max_yaw_acc_rad_s2=inf,
+            max_tilt_rad=math.radians(89.999),
+            max_rate_rad_s=inf,
+            max_yaw_rate_rad_s=inf,
+            max_speed_xy_m_s=inf,
+            max_climb_m_s=inf,
+            max_descent_m_s=inf,
+            max_accel_xy_m_s2=inf,
+            max_accel_up_m_s2=inf,
+            max_accel_down_m_s2=inf,
+        )
+
+    @property
+    def is_unlimited(self) -> bool:
+        """True for :meth:`unlimited` params: the plant then also accepts negative thrust."""
+        return self.thrust_to_weight == math.inf
+
+
+def derivative(s: Sequence[float], w: Sequence[float], params: QuadrotorParams) -> list[float]:
+    """``sdot = f(s, w)`` of eq. 40 (no limits, no ground). Units as the module docstring."""
+    _, xd, _, yd, _, zd, phi, phid, th, thd, _, psid = s
+    u, tp, tt, ts = w
+    um = u / params.mass_kg
+    ct = math.cos(th)
+    return [
+        xd,
+        -um * math.sin(th),
+        yd,
+        um * ct * math.sin(phi),
+        zd,
+        um * ct * math.cos(phi) - params.g_m_s2,
+        phid,
+        tp,
+        thd,
+        tt,
+        psid,
+        ts,
+    ]
+
+
+def _as_state(values: Sequence[float], what: str) -> list[float]:
+    s = [float(v) for v in values]
+    if len(s) != STATE_SIZE:
+        raise ValueError(f"{what}: expected {STATE_SIZE} values [x, xdot, ..., psidot], got {len(s)}")
+    for i, v in enumerate(s):
+        if not math.isfinite(v):
+            raise ValueError(f"{what}[{i}]: must be finite, got {v!r}")
+    return s
+
+
+class Quadrotor:
+    """One vehicle: eq. 40 integrated with RK4, ground contact at z = 0, actuator limits.
+
+    Ground contact: the vehicle never goes below z = 0. On the ground it rests
+    level (phi = theta = 0) with zero velocity and rates, keeping x, y and psi;
+    it lifts off on the first sub-step whose thrust exceeds its weight.
+    Touchdown (z reaching 0 from above) zeroes the velocities and rates,
+    levels the vehicle, records :attr:`last_touchdown_speed_m_s` and sets
+    :attr:`landed`. ``landed`` stays set after lift-off until the vehicle is
+    ``params.landed_clear_m`` above the ground, so it does not flicker while
+    the vehicle skims the ground; :attr:`on_ground` is the raw contact state.
+    """
+
+    __slots__ = (
+        "_cp",
+        "_ct",
+        "_landed",
+        "_on_ground",
+        "_s",
+        "_sp",
+        "_st",
+        "last_accel_enu",
+        "last_touchdown_speed_m_s",
+        "last_w",
+        "params",
+    )
+
+    def __init__(self, params: QuadrotorParams | None = None, state0: Sequence[float] | None = None) -> None:
+        """``state0``: 12 values as the module docstring (default: at rest at home, z = 0)."""
+        self.params = params if params is not None else QuadrotorParams()
+        self.last_touchdown_speed_m_s = 0.0
+        self.last_w: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self.last_accel_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.set_state([0.0] * STATE_SIZE if state0 is None else state0)
+
+    def set_state(self, state: Sequence[float]) -> None:
+        """Replace the state (12 finite values, z >= 0). z = 0 with zdot <= 0 means on the ground."""
+        s = _as_state(state, "Quadrotor state")
+        if s[4] < 0.0:
+            raise ValueError(f"Quadrotor state[4] (z, ENU up, m): must be >= 0 (ground), got {s[4]!r}")
+        s[10] = wrap_angle(s[10])
+        self._s = s
+        self._on_ground = False
+        self._landed = False
+        if s[4] == 0.0 and s[5] <= 0.0:
+            self._touch_down()
+            self.last_touchdown_speed_m_s = 0.0
+        self._cache_trig()
+
+    def _cache_trig(self) -> None:
+        s = self._s
+        self._sp, self._cp = math.sin(s[6]), math.cos(s[6])
+        self._st, self._ct = math.sin(s[8]), math.cos(s[8])
+
+    def _touch_down(self) -> None:
+        s = self._s
+        self.last_touchdown_speed_m_s = math.sqrt(s[1] * s[1] + s[3] * s[3] + s[5] * s[5])
+        self._s = [s[0], 0.0, s[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, s[10], 0.0]
+        self._sp, self._cp, self._st, self._ct = 0.0, 1.0, 0.0, 1.0
+        self._on_ground = True
+        self._landed = True
+
+    def step(self, w: Sequence[float], dt_s: float) -> None:
+        """Advance by ``dt_s`` seconds with input ``w = [u (N), tau_phi, tau_theta, tau_psi (rad/s^2)]`` held.
+
+        Thrust is clamped to ``[min_thrust_n, max_thrust_n]`` and the angular
+        accelerations to their limits (actuator saturation). Non-finite input
+        raises ValueError (the caller must never pass it; the state is kept).
+        """
+        u, tp, tt, ts = w
+        if not (math.isfinite(u) and math.isfinite(tp) and math.isfinite(tt) and math.isfinite(ts)):
+            raise ValueError(f"Quadrotor.step: input w must be finite, got {tuple(w)!r}")
+        if not dt_s > 0.0:
+            raise ValueError(f"Quadrotor.step: dt_s must be > 0, got {dt_s!r}")
+        p = self.params
+        if not p.is_unlimited:
+            u = min(max(u, p.min_thrust_n), p.max_thrust_n)
+            a = p.max_ang_acc_rad_s2
+            tp = min(max(tp, -a), a)
+            tt = min(max(tt, -a), a)
+            a = p.max_yaw_acc_rad_s2
+            ts = min(max(ts, -a), a)
+        self.last_w = (u, tp, tt, ts)
+        n = 1 if dt_s <= p.physics_dt_s else math.ceil(dt_s / p.physics_dt_s - 1e-9)
+        h = dt_s / n
+        for _ in range(n):
+            self._substep(u, tp, tt, ts, h)
+
+    def _substep(self, u: float, tp: float, tt: float, ts: float, h: float) -> None:
+        p = self.params
+        if self._on_ground:
+            if u <= p.mass_kg * p.g_m_s2:
+                self.last_accel_enu = (0.0, 0.0, 0.0)
+                return  # resting: the ground carries the rest of the weight
+            self._on_ground = False
+        x, xd, y, yd, z, zd, ph, phd, th, thd, ps, psd = self._s
+        um = u / p.mass_kg
+        g = p.g_m_s2
+        # The angles are exact double integrators under a held tau~; RK4 needs the
+        # thrust direction at t0, t0 + h/2 and t0 + h only (k2 and k3 share the midpoint).
+        hh = 0.5 * h
+        q = 0.125 * h * h
+        ph_m = ph + hh * phd + q * tp
+        th_m = th + hh * thd + q * tt
+        q = 0.5 * h * h
+        ph_1 = ph + h * phd + q * tp
+        th_1 = th + h * thd + q * tt
+        ps_1 = ps + h * psd + q * ts
+        sp0, cp0, st0, ct0 = self._sp, self._cp, self._st, self._ct
+        spm, cpm, stm, ctm = math.sin(ph_m), math.cos(ph_m), math.sin(th_m), math.cos(th_m)
+        sp1, cp1, st1, ct1 = math.sin(ph_1), math.cos(ph_1), math.sin(th_1), math.cos(th_1)
+        ax0, ay0, az0 = -um * st0, um * ct0 * sp0, um * ct0 * cp0 - g
+        axm, aym, azm = -um * stm, um * ctm * spm, um * ctm * cpm - g
+        ax1, ay1, az1 = -um * st1, um * ct1 * sp1, um * ct1 * cp1 - g
+        h6 = h / 6.0
+        hq = h * h6  # h^2 / 6
+        x += h * xd + hq * (ax0 + 2.0 * axm)
+        y += h * yd + hq * (ay0 + 2.0 * aym)
+        z += h * zd + hq * (az0 + 2.0 * azm)
+        xd += h6 * (ax0 + 4.0 * axm + ax1)
+        yd += h6 * (ay0 + 4.0 * aym + ay1)
+        zd += h6 * (az0 + 4.0 * azm + az1)
+        if ps_1 > math.pi or ps_1 <= -math.pi:
+            ps_1 = wrap_angle(ps_1)
+        self._s = [x, xd, y, yd, z, zd, ph_1, phd + h * tp, th_1, thd + h * tt, ps_1, psd + h * ts]
+        self._sp, self._cp, self._st, self._ct = sp1, cp1, st1, ct1
+        self.last_accel_enu = (ax1, ay1, az1)
+        if z <= 0.0 and (z < 0.0 or zd <= 0.0):
+            self._touch_down()
+        elif self._landed and z >= p.landed_clear_m:
+            self._landed = False
+
+    # --- read-outs ---------------------------------------------------------------------------
+    @property
+    def state(self) -> tuple[float, ...]:
+        """The 12-value state (copy), order and units as the module docstring; ENU, paper's angles."""
+        return tuple(self._s)
+
+    @property
+    def landed(self) -> bool:
+        """Set at touchdown; cleared once ``landed_clear_m`` above ground after lift-off."""
+        return self._landed
+
+    @property
+    def on_ground(self) -> bool:
+        """Raw contact: resting on the ground (z = 0, level, no velocity)."""
+        return self._on_ground
+
+    @property
+    def position_enu(self) -> tuple[float, float, float]:
+        """(x east, y north, z up) in m, relative to home."""
+        s = self._s
+        return (s[0], s[2], s[4])
+
+    @property
+    def velocity_enu(self) -> tuple[float, float, float]:
+        """(east, north, up) in m/s."""
+        s = self._s
+        return (s[1], s[3], s[5])
+
+    @property
+    def attitude(self) -> tuple[float, float, float]:
+        """(phi, theta, psi) in rad, the PAPER's sign convention (see :func:`attitude_ned_frd`)."""
+        s = self._s
+        return (s[6], s[8], s[10])
+
+    @property
+    def angle_rates(self) -> tuple[float, float, float]:
+        """(phidot, thetadot, psidot) in rad/s, paper's convention."""
+        s = self._s
+        return (s[7], s[9], s[11])
+
+
+# --- attitude in standard conventions (SPEC §5, E19) -----------------------------------------
+
+
+def attitude_enu_flu(phi_rad: float, theta_rad: float, psi_rad: float) -> tuple[float, float, float]:
+    """Standard z-up ZYX Euler angles (roll, pitch, yaw) in rad, body axes FLU, of the paper's attitude.
+
+    The paper's thrust axis is ``d = [-s(theta), c(theta) s(phi), c(theta) c(phi)]`` and
+    its heading is ``psi`` (from east, counter-clockwise). The standard airframe
+    with the same thrust axis and heading has ``Rz(yaw) Ry(pitch) Rx(roll) e3 = d`` with
+    ``yaw = psi``; with ``d' = Rz(-psi) d``: ``pitch = atan2(d'1, d'3)``,
+    ``roll = atan2(-d'2, sqrt(d'1^2 + d'3^2))`` (SPEC §5). To first order at psi = 0,
+    ``roll ~ -phi``, ``pitch ~ -theta``. Positive roll (FLU) tilts the thrust toward
+    body right (-y body), positive pitch toward body front.
+    """
+    st, ct = math.sin(theta_rad), math.cos(theta_rad)
+    dx, dy, dz = -st, ct * math.sin(phi_rad), ct * math.cos(phi_rad)
+    cs, ss = math.cos(psi_rad), math.sin(psi_rad)
+    d1 = cs * dx + ss * dy
+    d2 = -ss * dx + cs * dy
+    return (math.atan2(-d2, math.hypot(d1, dz)), math.atan2(d1, dz), wrap_angle(psi_rad))
+
+
+def attitude_ned_frd(state: Sequence[float]) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in rad for a MAVLink ATTITUDE message: NED world, FRD body, ZYX.
+
+    ``roll`` > 0: right side down, the vehicle accelerates to its right;
+    ``pitch`` > 0: nose up, it accelerates backwards; ``yaw``: heading from north,
+    clockwise, in (-pi, pi]. From :func:`attitude_enu_flu`: roll_ned = roll_enu,
+    pitch_ned = -pitch_enu, yaw_ned = wrap(pi/2 - psi).
+    """
+    roll, pitch, yaw = attitude_enu_flu(state[6], state[8], state[10])
+    return (roll, -pitch, wrap_angle(0.5 * math.pi - yaw))
+
+
+def body_rates_frd(state: Sequence[float]) -> tuple[float, float, float]:
+    """(rollspeed, pitchspeed, yawspeed) in rad/s about the FRD body axes, for MAVLink ATTITUDE.
+
+    The Euler-angle rates of :func:`attitude_ned_frd` (central difference along
+    the paper's angle rates, step 1e-6 s, accuracy ~1e-9 rad/s) mapped to body
+    rates with the ZYX kinematics ``p = rolldot - yawdot s(pitch)``,
+    ``q = pitchdot c(roll) + yawdot s(roll) c(pitch)``,
+    ``r = -pitchdot s(roll) + yawdot c(roll) c(pitch)``.
+    """
+    h = 1e-6
+    ph, phd, th, thd, ps, psd = state[6], state[7], state[8], state[9], state[10], state[11]
+    r0, p0, y0 = attitude_enu_flu(ph - h * phd, th - h * thd, ps - h * psd)
+    r1, p1, y1 = attitude_enu_flu(ph + h * phd, th + h * thd, ps + h * psd)
+    roll, pitch_enu, _ = attitude_enu_flu(ph, th, ps)
+    k = 0.5 / h
+    rolld = wrap_angle(r1 - r0) * k
+    pitchd = -wrap_angle(p1 - p0) * k  # NED pitch = -ENU pitch
+    yawd = -wrap_angle(y1 - y0) * k  # NED yaw = pi/2 - ENU yaw
+    pitch = -pitch_enu
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    return (rolld - yawd * sp, pitchd * cr + yawd * sr * cp, -pitchd * sr + yawd * cr * cp)

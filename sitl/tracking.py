@@ -1,0 +1,506 @@
+"""Onboard tracking controller: SPEC §5 steps 1-6 (paper eqs. 42-52 as corrected), with limits.
+
+Frame and units as :mod:`sitl.quadrotor` (ENU z up; m, m/s, rad, rad/s). One call
+is one sample of period ``To = TrackingGains.period_s``. Each level of the
+cascade has the form of eqs. (48)-(50)::
+
+    ref_out(n+1) = ( x_d(n+1) - k (x_d(n) - x(n)) - x(n) ) / To
+                 = ( x_d(n+1) - x_d(n) ) / To  +  (1 - k) ( x_d(n) - x(n) ) / To
+
+i.e. a feed-forward of the reference increment plus a proportional term whose
+per-sample contraction is ``k``. Position -> velocity (k_pos), velocity ->
+acceleration (k_vel), attitude -> rate (k_att, k_yaw), rate -> angular
+acceleration (k_rate, k_yawrate). Then (45)/(46) corrected give the attitude
+references and (51)/(52) ``u = m a.b / To``, ``tau~ = dr / To``.
+
+Two entry points:
+
+* :meth:`TrackingController.step_reference` is the paper's controller: the
+  caller gives ``p_d(n)``, ``p_d(n+1)``, ``psi_d(n)``, ``psi_d(n+1)``. With
+  ``limits=False`` it is exactly SPEC §5 (checked against ``vectors/quadrotor.json``).
+* :meth:`TrackingController.update` follows a :class:`Setpoint` (what an
+  autopilot receives over MAVLink) and is what the emulator flies.
+
+Limits (``limits=True``; values in :class:`sitl.quadrotor.QuadrotorParams`). The
+literal controller is dead-beat (SPEC §5 "Behaviour"), so the flying one:
+
+* builds C1 references from setpoints: a position reference moves with the
+  setpoint's velocity (and acceleration) feed-forward, and a newly accepted
+  setpoint re-bases the velocity memory ``v_d(n)`` so that a jump in the
+  commanded velocity is not fed forward as a ``dv/To`` acceleration spike;
+* shapes the position feedback with a square-root braking curve (constant
+  deceleration far from the target, the linear law of eq. 48 near it) and
+  clamps the velocity reference to the speed limits;
+* clamps the acceleration demand (vertical first, then horizontal by the
+  acceleration, tilt and thrust limits), the thrust, the angle-rate references
+  and the angular accelerations;
+* anti-windup: every memory (``v_d``, ``phi_ref``, ``theta_ref``, the rate
+  references) stores the *limited* value that was actually pursued, so the
+  ``k (x_d(n) - x(n))`` terms describe an error the vehicle can remove; no
+  level has an integrator, and velocity-only setpoints have no position
+  reference at all.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+from sitl.quadrotor import QuadrotorParams, wrap_angle
+
+Vec3 = tuple[float, float, float]
+
+SETPOINT_BOUND = 1.0e7
+"""Largest magnitude accepted in any setpoint field (m, m/s, m/s^2, rad, rad/s): beyond any
+plausible command, and small enough that no product in the controller overflows."""
+
+
+@dataclass(frozen=True)
+class TrackingGains:
+    """Per-sample contraction factors in (0, 1) and the sampling period ``To`` in s (SPEC §5).
+
+    Continuous time constants are ``~ To / (1 - k)``: position 0.33 s, velocity
+    0.1 s, attitude 0.05 s, rate 0.025 s, yaw 0.2 s, yaw rate 0.05 s.
+    ``ff_horizon_s`` bounds how long a setpoint's velocity/acceleration
+    feed-forward is extrapolated when no new setpoint arrives.
+    ``brake_fraction`` is the share of the acceleration limits used by the
+    square-root braking curve of the position loop (the rest is margin for the
+    attitude lag).
+    ``estimate_acc_ff``: when a setpoint gives a velocity but no acceleration
+    and follows a previous velocity setpoint by at most ``estimate_max_gap_s``,
+    the acceleration feed-forward is estimated as the difference of the two
+    velocities over the gap (clamped to the acceleration limits) and
+    extrapolated for at most that gap. This reconstructs a streamed smooth
+    velocity command (e.g. 20 Hz) without the ~0.1 s lag of the velocity loop.
+    """
+
+    period_s: float = 0.01
+    k_pos: float = 0.97
+    k_vel: float = 0.90
+    k_att: float = 0.80
+    k_rate: float = 0.60
+    k_yaw: float = 0.95
+    k_yawrate: float = 0.80
+    ff_horizon_s: float = 1.0
+    brake_fraction: float = 0.6
+    estimate_acc_ff: bool = True
+    estimate_max_gap_s: float = 0.25
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "estimate_acc_ff":
+                continue
+            if f.name.startswith("k_") or f.name == "brake_fraction":
+                ok = isinstance(v, (int, float)) and 0.0 < v < 1.0 if f.name.startswith("k_") else 0 < v <= 1
+            else:
+                ok = isinstance(v, (int, float)) and 0.0 < v < math.inf
+            if not ok:
+                raise ValueError(f"TrackingGains.{f.name}: out of range, got {v!r}")
+
+
+def _vec3(v: Sequence[float] | None, name: str) -> Vec3 | None:
+    if v is None:
+        return None
+    t = tuple(float(c) for c in v)
+    if len(t) != 3:
+        raise ValueError(f"Setpoint.{name}: expected 3 values (east, north, up), got {len(t)}")
+    return t  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """What the vehicle is asked to follow, in the vehicle's local ENU frame (origin at home).
+
+    * ``pos_enu`` (m): hold/track this position. With ``vel_enu`` (m/s) and
+      optionally ``acc_enu`` (m/s^2) the position reference moves on
+      ``p + v t + a t^2 / 2`` from the moment the setpoint is accepted (for at
+      most ``ff_horizon_s``), and ``v``/``a`` are fed forward.
+    * ``vel_enu`` without ``pos_enu``: track the velocity (plus ``acc_enu``
+      feed-forward, integrated into the velocity reference for at most
+      ``ff_horizon_s``); no position reference, nothing to wind up.
+    * neither: hold position at the stopping point of the current motion.
+      ``acc_enu`` alone is rejected.
+    * ``yaw_rad``: heading psi (ENU: from east, counter-clockwise; the paper's
+      psi), with ``yaw_rate_rad_s`` as feed-forward if both are given.
+      ``yaw_rate_rad_s`` alone: track that yaw rate (counter-clockwise > 0).
+      Neither: keep the current yaw reference.
+
+    Values are not checked here; :meth:`TrackingController.set_setpoint`
+    rejects a setpoint with any non-finite value (or one beyond ``SETPOINT_BOUND``).
+    """
+
+    pos_enu: Vec3 | None = None
+    vel_enu: Vec3 | None = None
+    acc_enu: Vec3 | None = None
+    yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("pos_enu", "vel_enu", "acc_enu"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+        for name in ("yaw_rad", "yaw_rate_rad_s"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, float(v))
+
+    def is_sane(self) -> bool:
+        """True when every given value is finite and at most ``SETPOINT_BOUND`` in magnitude."""
+        vals: list[float] = []
+        for v in (self.pos_enu, self.vel_enu, self.acc_enu):
+            if v is not None:
+                vals.extend(v)
+        vals.extend(v for v in (self.yaw_rad, self.yaw_rate_rad_s) if v is not None)
+        return all(abs(v) <= SETPOINT_BOUND for v in vals)  # False for NaN and inf too
+
+
+def _clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
+
+
+class TrackingController:
+    """The SPEC §5 cascade for one vehicle; see the module docstring.
+
+    ``params`` supplies mass, g and the limits; ``limits=False`` runs the exact
+    formulas (no clamping, no braking curve). Memories are initialised from the
+    measured state at the first sample after construction or :meth:`reset`.
+    """
+
+    def __init__(
+        self,
+        params: QuadrotorParams | None = None,
+        gains: TrackingGains | None = None,
+        limits: bool = True,
+    ) -> None:
+        self.params = params if params is not None else QuadrotorParams()
+        self.gains = gains if gains is not None else TrackingGains()
+        self.limits = bool(limits)
+        self._setpoint: Setpoint | None = None
+        self._fresh = False  # a setpoint was accepted since the last sample
+        self._age_s = 0.0  # time since the setpoint was accepted, at the current sample
+        self._hold: Vec3 | None = None  # latched hold position (hold mode)
+        self._acc: Vec3 | None = None  # acceleration feed-forward of the setpoint (given or estimated)
+        self._acc_est: tuple[Vec3, float] | None = None  # last estimate and its gap (s)
+        self._horizon_s = self.gains.ff_horizon_s
+        self.reset()
+
+    # --- setpoints -----------------------------------------------------------------------------
+    def set_setpoint(self, sp: Setpoint | None) -> bool:
+        """Accept a new setpoint (None = hold position). Returns False, keeping the previous
+        setpoint, if any value is non-finite (or beyond ``SETPOINT_BOUND``) or only
+        ``acc_enu`` is given."""
+        if sp is not None:
+            if not sp.is_sane():
+                return False
+            if sp.pos_enu is None and sp.vel_enu is None:
+                if sp.acc_enu is not None:
+                    return False
+                if sp.yaw_rad is None and sp.yaw_rate_rad_s is None:
+                    sp = None
+        g = self.gains
+        acc: Vec3 | None = sp.acc_enu if sp is not None else None
+        horizon = g.ff_horizon_s
+        if acc is None and sp is not None and sp.vel_enu is not None and g.estimate_acc_ff:
+            acc, horizon = self._estimate_acc(sp.vel_enu, horizon)
+        else:
+            self._acc_est = None
+        self._setpoint = sp
+        self._acc = acc
+        self._horizon_s = horizon
+        self._fresh = True
+        self._age_s = 0.0
+        self._hold = None
+        return True
+
+    def _estimate_acc(self, vel: Vec3, horizon: float) -> tuple[Vec3 | None, float]:
+        """Acceleration feed-forward from two successive velocity setpoints (m/s^2, ENU), and
+        how long to extrapolate it (s); (None, horizon) when there is no recent predecessor."""
+        prev = self._setpoint
+        gap = self._age_s
+        g = self.gains
+        if prev is None or prev.vel_enu is None or gap > g.estimate_max_gap_s:
+            self._acc_est = None
+            return None, horizon
+        if gap >= 0.5 * g.period_s:
+            p = self.params
+            pv = prev.vel_enu
+            ax, ay = (vel[0] - pv[0]) / gap, (vel[1] - pv[1]) / gap
+            az = _clamp((vel[2] - pv[2]) / gap, -p.max_accel_down_m_s2, p.max_accel_up_m_s2)
+            ah = math.hypot(ax, ay)
+            if ah > p.max_accel_xy_m_s2:
+                sc = p.max_accel_xy_m_s2 / ah
+                ax *= sc
+                ay *= sc
+            self._acc_est = ((ax, ay, az), gap)
+        elif self._acc_est is None:  # a burst within one sample: keep the last estimate
+            return None, horizon
+        acc, gap = self._acc_est
+        return acc, min(horizon, gap)
+
+    @property
+    def setpoint(self) -> Setpoint | None:
+        """The setpoint being followed (None: holding position)."""
+        return self._setpoint
+
+    def reset(self, state: Sequence[float] | None = None) -> None:
+        """Forget the memories (e.g. at arming): re-initialised from ``state`` now if given,
+        else from the measured state at the next sample. The setpoint is kept."""
+        self._init = False
+        self._vdx = self._vdy = self._vdz = 0.0
+        self._phr = self._thr = 0.0
+        self._rdp = self._rdt = self._rdy = 0.0
+        self._psi_d = 0.0
+        self._hold = None
+        self.phi_ref_rad = 0.0
+        self.theta_ref_rad = 0.0
+        if state is not None:
+            self._initialise(state)
+
+    @property
+    def vel_ref_enu(self) -> Vec3:
+        """The velocity reference v_d of the last sample (m/s, ENU)."""
+        return (self._vdx, self._vdy, self._vdz)
+
+    def _initialise(self, s: Sequence[float]) -> None:
+        self._vdx, self._vdy, self._vdz = s[1], s[3], s[5]
+        self._phr, self._thr = s[6], s[8]
+        self._rdp, self._rdt, self._rdy = s[7], s[9], s[11]
+        self._psi_d = s[10]
+        self._init = True
+
+    # --- the paper's controller -------------------------------------------------------------------
+    def step_reference(
+        self,
+        state: Sequence[float],
+        pd_now: Sequence[float],
+        pd_next: Sequence[float],
+        psid_now: float,
+        psid_next: float,
+    ) -> tuple[float, float, float, float]:
+        """One sample of SPEC §5 with caller-given references; returns ``w = (u N, tau~ rad/s^2 x3)``.
+
+        ``pd_now``/``pd_next`` = ``p_d(n)``/``p_d(n+1)`` (m, ENU), ``psid_*`` the yaw
+        references (rad). Steps 1 (eqs. 48-49) and the yaw level
+        ``(wrap(psid_next - psi) - k_yaw wrap(psid_now - psi)) / To`` are evaluated
+        here; the rest is shared with :meth:`update`.
+        """
+        if not self._init:
+            self._initialise(state)
+        g = self.gains
+        to, k = g.period_s, g.k_pos
+        x, y, z, psi = state[0], state[2], state[4], state[10]
+        vdx = (pd_next[0] - x - k * (pd_now[0] - x)) / to
+        vdy = (pd_next[1] - y - k * (pd_now[1] - y)) / to
+        vdz = (pd_next[2] - z - k * (pd_now[2] - z)) / to
+        if self.limits:
+            vdx, vdy, vdz = self._clamp_speed(vdx, vdy, vdz)
+        ryd = (wrap_angle(psid_next - psi) - g.k_yaw * wrap_angle(psid_now - psi)) / to
+        return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)
+
+    # --- the flying controller --------------------------------------------------------------------
+    def update(self, state: Sequence[float]) -> tuple[float, float, float, float]:
+        """One sample following the current setpoint; returns ``w = (u N, tau~ rad/s^2 x3)``.
+
+        ``state`` is the measured 12-value state (ENU, paper's angles). The
+        output is always finite for a finite state.
+        """
+        if not self._init:
+            self._initialise(state)
+        g = self.gains
+        to = g.period_s
+        sp = self._setpoint
+        vel = sp.vel_enu if sp is not None else None
+        pos = sp.pos_enu if sp is not None else None
+        acc = self._acc
+        if pos is None and vel is None:
+            pos, acc = self._hold_point(state), None
+        tn = self._age_s + to  # time of sample n+1 since the setpoint was accepted
+        ha = self._horizon_s  # the acceleration acts this long (<= ff_horizon_s) ...
+        hv = g.ff_horizon_s  # ... and a position reference moves this long
+        ta = tn if tn < ha else ha
+        ax = ay = az = 0.0
+        if acc is not None:
+            ax, ay, az = acc
+        if vel is not None:
+            vx, vy, vz = vel[0] + ax * ta, vel[1] + ay * ta, vel[2] + az * ta
+        else:
+            vx = vy = vz = 0.0
+        if pos is not None:
+            # p_d(n+1) on the setpoint's trajectory and p_d(n) one sample back along
+            # it, so a setpoint jump is a target, not a step fed forward (C1 reference).
+            if vel is not None:
+                tv = tn if tn < hv else hv
+                c = 0.5 * ta * ta + ta * (tv - ta)
+                px = pos[0] + vel[0] * tv + ax * c
+                py = pos[1] + vel[1] * tv + ay * c
+                pz = pos[2] + vel[2] * tv + az * c
+                if tn > hv:  # the reference has stopped
+                    vx = vy = vz = 0.0
+            else:
+                px, py, pz = pos
+            vdx, vdy, vdz = self._position_feedback(
+                px - vx * to - state[0], py - vy * to - state[2], pz - vz * to - state[4]
+            )
+            vdx += vx
+            vdy += vy
+            vdz += vz
+        else:
+            vdx, vdy, vdz = vx, vy, vz
+        if self.limits:
+            vdx, vdy, vdz = self._clamp_speed(vdx, vdy, vdz)
+        if self._fresh:
+            # Re-base v_d(n): the new setpoint's velocity is a target, not a step to feed forward.
+            if ha < to:
+                ax = ay = az = 0.0
+            self._vdx, self._vdy, self._vdz = vdx - ax * to, vdy - ay * to, vdz - az * to
+            self._fresh = False
+        ryd = self._yaw_rate_ref(state, sp)
+        self._age_s = min(tn, max(hv, g.estimate_max_gap_s) + to)
+        return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)
+
+    def _hold_point(self, s: Sequence[float]) -> Vec3:
+        """Latched hold position: the stopping point of the current motion (m, ENU)."""
+        if self._hold is None:
+            p, f = self.params, self.gains.brake_fraction
+            vx, vy, vz = s[1], s[3], s[5]
+            sxy = math.hypot(vx, vy) / (2.0 * f * p.max_accel_xy_m_s2) if self.limits else 0.0
+            az = p.max_accel_up_m_s2 if vz < 0.0 else p.max_accel_down_m_s2
+            sz = abs(vz) / (2.0 * f * az) if self.limits else 0.0
+            self._hold = (s[0] + vx * sxy, s[2] + vy * sxy, max(0.0, s[4] + vz * sz))
+        return self._hold
+
+    def _position_feedback(self, ex: float, ey: float, ez: float) -> Vec3:
+        """``(1 - k_pos) e / To`` (eq. 48), shaped by a square-root braking curve when limited."""
+        g = self.gains
+        kp = (1.0 - g.k_pos) / g.period_s
+        if not self.limits:
+            return (kp * ex, kp * ey, kp * ez)
+        p = self.params
+        f = g.brake_fraction
+        exy = math.hypot(ex, ey)
+        vxy = _sqrt_controller(exy, kp, f * p.max_accel_xy_m_s2)
+        sc = vxy / exy if exy > 0.0 else 0.0
+        a_brake = p.max_accel_down_m_s2 if ez > 0.0 else p.max_accel_up_m_s2
+        vz = math.copysign(_sqrt_controller(abs(ez), kp, f * a_brake), ez)
+        return (ex * sc, ey * sc, vz)
+
+    def _clamp_speed(self, vx: float, vy: float, vz: float) -> Vec3:
+        p = self.params
+        vh = math.hypot(vx, vy)
+        if vh > p.max_speed_xy_m_s:
+            sc = p.max_speed_xy_m_s / vh
+            vx *= sc
+            vy *= sc
+        return (vx, vy, _clamp(vz, -p.max_descent_m_s, p.max_climb_m_s))
+
+    def _yaw_rate_ref(self, s: Sequence[float], sp: Setpoint | None) -> float:
+        """Yaw level: the rate reference psidot_d(n+1) in rad/s (SPEC §5 step 4 with k_yaw)."""
+        g = self.gains
+        to = g.period_s
+        psi = s[10]
+        yaw = sp.yaw_rad if sp is not None else None
+        rate = sp.yaw_rate_rad_s if sp is not None else None
+        if yaw is None and rate is not None:
+            self._psi_d = psi  # rate mode: no yaw angle reference to wind up
+            return rate
+        if yaw is not None:
+            ff = rate if rate is not None and self._age_s + to <= g.ff_horizon_s else 0.0
+            t1 = min(self._age_s + to, g.ff_horizon_s)
+            psi1 = yaw + (rate * t1 if rate is not None else 0.0)
+            self._psi_d = wrap_angle(psi1)
+        else:
+            psi1 = self._psi_d
+            ff = 0.0
+        psi0 = psi1 - ff * to
+        return (wrap_angle(psi1 - psi) - g.k_yaw * wrap_angle(psi0 - psi)) / to
+
+    # --- shared levels: velocity (50), attitude refs (45)/(46), attitude (48)-(50), (51)/(52) ----------
+    def _cascade(
+        self,
+        s: Sequence[float],
+        vdx: float,
+        vdy: float,
+        vdz: float,
+        vpx: float,
+        vpy: float,
+        vpz: float,
+        ryd: float,
+    ) -> tuple[float, float, float, float]:
+        _, xd, _, yd, _, zd, ph, phd, th, thd, _, psd = s
+        g = self.gains
+        p = self.params
+        to = g.period_s
+        kv = g.k_vel
+        gto = p.g_m_s2 * to
+        # Step 2, eq. (50).
+        b1 = vdx - xd - kv * (vpx - xd)
+        b2 = vdy - yd - kv * (vpy - yd)
+        b3 = vdz - zd - kv * (vpz - zd) + gto
+        lim = self.limits
+        if lim:
+            b1, b2, b3 = self._clamp_accel(b1, b2, b3)
+        # Step 3, eqs. (45) and (46) corrected (E22).
+        phr = math.atan2(b2, b3)
+        thr = math.atan2(-b1, math.sqrt(b2 * b2 + b3 * b3))
+        # Step 6, eqs. (51)/(52): u = m a.b / To with a the current thrust axis.
+        sp_, cp_ = math.sin(ph), math.cos(ph)
+        st_, ct_ = math.sin(th), math.cos(th)
+        u = p.mass_kg * (-st_ * b1 + ct_ * (sp_ * b2 + cp_ * b3)) / to
+        # Step 4, eqs. (48)+(49) on phi, theta.
+        ka = g.k_att
+        rdp = (phr - ph - ka * (self._phr - ph)) / to
+        rdt = (thr - th - ka * (self._thr - th)) / to
+        if lim:
+            u = _clamp(u, p.min_thrust_n, p.max_thrust_n)
+            m = p.max_rate_rad_s
+            rdp = _clamp(rdp, -m, m)
+            rdt = _clamp(rdt, -m, m)
+            m = p.max_yaw_rate_rad_s
+            ryd = _clamp(ryd, -m, m)
+        # Step 5, eq. (50) on the rates, then tau~ = dr / To.
+        kr = g.k_rate
+        tp = (rdp - phd - kr * (self._rdp - phd)) / to
+        tt = (rdt - thd - kr * (self._rdt - thd)) / to
+        ts = (ryd - psd - g.k_yawrate * (self._rdy - psd)) / to
+        if lim:
+            m = p.max_ang_acc_rad_s2
+            tp = _clamp(tp, -m, m)
+            tt = _clamp(tt, -m, m)
+            m = p.max_yaw_acc_rad_s2
+            ts = _clamp(ts, -m, m)
+        self._vdx, self._vdy, self._vdz = vdx, vdy, vdz
+        self._phr, self._thr = phr, thr
+        self._rdp, self._rdt, self._rdy = rdp, rdt, ryd
+        self.phi_ref_rad, self.theta_ref_rad = phr, thr
+        return (u, tp, tt, ts)
+
+    def _clamp_accel(self, b1: float, b2: float, b3: float) -> Vec3:
+        """Limit the demand b = (a + g e_z) To: vertical first, then horizontal by the
+        acceleration, tilt and thrust limits (the tilt of b is the commanded tilt)."""
+        p = self.params
+        to = self.gains.period_s
+        fmax = p.max_thrust_n / p.mass_kg  # specific thrust, m/s^2
+        fz = _clamp(b3 / to, p.g_m_s2 - p.max_accel_down_m_s2, p.g_m_s2 + p.max_accel_up_m_s2)
+        if fz > fmax:
+            fz = fmax
+        ah_max = min(p.max_accel_xy_m_s2, fz * math.tan(p.max_tilt_rad))
+        rem = fmax * fmax - fz * fz
+        ah_max = min(ah_max, math.sqrt(rem)) if rem > 0.0 else 0.0
+        ah = math.hypot(b1, b2) / to
+        if ah > ah_max:
+            sc = ah_max / ah
+            b1 *= sc
+            b2 *= sc
+        return (b1, b2, fz * to)
+
+
+def _sqrt_controller(e: float, k: float, a: float) -> float:
+    """Speed toward a target at distance ``e >= 0`` (m): ``k e`` near it, ``sqrt(2 a (e - e_lin/2))``
+    beyond ``e_lin = a / k^2``, so that braking never needs more than ``a`` (m/s^2). C1 at e_lin."""
+    if a == math.inf:
+        return k * e
+    e_lin = a / (k * k)
+    if e <= e_lin:
+        return k * e
+    return math.sqrt(2.0 * a * (e - 0.5 * e_lin))
