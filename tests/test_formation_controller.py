@@ -101,10 +101,9 @@ def test_each_task_error_decays_like_exp_minus_lambda_t(q0, q_d):
         assert np.abs(e - e0 * np.exp(-lam * t)).max() < 1e-7, t
 
 
-def _bound(q_d, qdot_d, x):
+def _bound(out, qdot_d):
     """||J1#|| <= 1/eps = 10 and ||[I;I;I]|| = sqrt(3): a bound on |xdot_d| for gains LAMBDA."""
-    e = qdiff(q_d, direct(x))
-    v = qdot_d + np.concatenate([LAMBDA2, LAMBDA1]) * e
+    v = qdot_d + np.concatenate([LAMBDA2, LAMBDA1]) * out.error
     return 10 * np.linalg.norm(v[3:9]) + math.sqrt(3) * np.linalg.norm(v[0:3])
 
 
@@ -132,13 +131,32 @@ def test_singular_formations_give_finite_bounded_commands_and_the_flag(name, max
         out = NullSpaceController(LAMBDA1, LAMBDA2, max_speed_m_s=max_speed).step(x, q_d, qdot_d)
         for a in (out.xdot_d, out.q, out.error):
             assert a.shape == (9,) and np.all(np.isfinite(a))
-        assert np.linalg.norm(out.xdot_d) <= _bound(q_d, qdot_d, x) * (1 + 1e-9)
+        assert np.linalg.norm(out.xdot_d) <= _bound(out, qdot_d) * (1 + 1e-9)
         if max_speed is not None:
             assert np.linalg.norm(out.xdot_d.reshape(3, 3), axis=1).max() <= max_speed * (1 + 1e-12)
         if name == "R1 near the midpoint":
             assert out.damped  # sigma_min(J1) ~ (pi - beta)/2 = 5e-5 < eps
         else:
             assert out.degenerate
+
+
+# Coordinates on a coarse grid, so that coincident and collinear robots come up often.
+grid_x = st.lists(st.integers(-2, 2).map(float), min_size=9, max_size=9).map(np.array)
+
+
+@SETTINGS
+@given(st.one_of(grid_x, grid_x.map(lambda x: x * 1e-4)), st.integers(0, 2**32 - 1))
+def test_any_positions_give_finite_bounded_commands(x, seed):
+    rng = np.random.default_rng(seed)
+    q_d = np.concatenate([rng.normal(size=3), rng.uniform(0.5, 3, 2), rng.uniform(-4, 4, 4)])
+    qdot_d = rng.normal(size=9)
+    ctrl = NullSpaceController(LAMBDA1, LAMBDA2)
+    for _ in range(2):  # the second step may use the frame held by the first
+        out = ctrl.step(x, q_d, qdot_d)
+        assert np.all(np.isfinite(out.xdot_d)) and np.all(np.isfinite(out.q))
+        assert np.all(np.abs(out.error[6:9]) <= math.pi)
+        assert np.linalg.norm(out.xdot_d) <= _bound(out, qdot_d) * (1 + 1e-9)
+        x = x + 0.01 * out.xdot_d
 
 
 def test_degenerate_triangle_holds_the_last_valid_frame():
