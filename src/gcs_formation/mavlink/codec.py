@@ -1,0 +1,59 @@
+"""pymavlink's MAVLink 2 codec (ardupilotmega dialect), made safe for datagrams and cheap to call.
+
+``parse_buffer`` keeps a partial frame across calls, which is right for a TCP stream but wrong for
+UDP, where a datagram is whole or lost: ``decode(data, stream=False)`` drops a truncated tail and
+counts it. Bad CRC, bad prefix and truncation are counted in ``bad`` and never raise.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+MAVLinkMessage = mavlink2.MAVLink_message
+
+
+class Codec:
+    """Encode with our own (system, component) and sequence; decode with bad-input counting."""
+
+    def __init__(self, system_id: int = 255, component_id: int = mavlink2.MAV_COMP_ID_MISSIONPLANNER) -> None:
+        self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        # Robust parsing turns bad CRC / bad prefix into MAVLink_bad_data objects instead of raising.
+        self.mav.robust_parsing = True
+        self.bad = 0
+        self.unknown = 0
+
+    def encode(self, msg: MAVLinkMessage) -> bytes:
+        """Pack ``msg`` as MAVLink 2 with the next sequence number -> the bytes to send."""
+        mav = self.mav
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF  # pack() does not advance seq (send() would)
+        return buf
+
+    def decode(self, data: bytes, *, stream: bool = False) -> list[MAVLinkMessage]:
+        """Bytes -> the good messages in them, in order; bad input is counted in ``bad``.
+
+        ``stream=False`` (UDP): a frame cut short at the end of ``data`` is dropped and counted.
+        ``stream=True`` (TCP): it is kept for the next call.
+        Messages whose id the dialect does not know are counted in ``unknown`` and dropped.
+        """
+        out = self.mav.parse_buffer(data) or []
+        good = []
+        for m in out:
+            t = m._type
+            if t == "BAD_DATA":
+                self.bad += 1
+            elif t.startswith("UNKNOWN"):
+                self.unknown += 1
+            else:
+                good.append(m)
+        if not stream and self.mav.buf_len() > 0:
+            self.bad += 1
+            self.reset()
+        return good
+
+    def reset(self) -> None:
+        """Forget any partial frame (the parser's private state in pymavlink 2.4.50)."""
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2

@@ -1,0 +1,52 @@
+"""``.tlog`` writer: each record is an 8-byte big-endian UNIX time in microseconds, then one raw
+MAVLink packet. This is the format pymavlink's ``mavutil.mavlink_connection(path)`` and
+``mavlogdump.py`` read (and what MAVProxy / Mission Planner write).
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from pathlib import Path
+from types import TracebackType
+
+_STAMP = struct.Struct(">Q")
+
+
+class TlogWriter:
+    """Append packets to a .tlog; one writer may be shared by every link of a flight."""
+
+    def __init__(self, path: str | Path, *, clock=time.time) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")  # noqa: SIM115 - closed by close()/__exit__, lives for the flight
+        self._clock = clock
+        self.records = 0
+
+    def write(self, packet: bytes, t_s: float | None = None) -> None:
+        """Record one packet stamped ``t_s`` (UNIX seconds; now when None)."""
+        if self._f.closed:
+            return
+        t = self._clock() if t_s is None else t_s
+        self._f.write(_STAMP.pack(int(t * 1e6)) + packet)
+        self.records += 1
+
+    def flush(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._f.closed
+
+    def __enter__(self) -> TlogWriter:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
