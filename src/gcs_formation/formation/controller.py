@@ -87,12 +87,25 @@ class NullSpaceController:
         if max_speed_m_s is not None and not (max_speed_m_s > 0 and math.isfinite(max_speed_m_s)):
             raise ValueError(f"max_speed_m_s must be a positive number of m/s, got {max_speed_m_s!r}")
         self.max_speed_m_s = None if max_speed_m_s is None else float(max_speed_m_s)
-        self.eps = float(eps)
-        self.lambda_max = float(lambda_max)
+        self._eps = float(eps)
+        self._lambda_max = float(lambda_max)
+        # The fast path reads the gains as floats, so the arrays are frozen to keep the two in step.
+        self.task1.gain.flags.writeable = False
+        self.task2.gain.flags.writeable = False
         self._l1 = self.task1.gain.tolist()
         self._l2 = self.task2.gain.tolist()
-        self._fro2_max = 1.0 / (self.eps * self.eps) if self.eps > 0 else math.inf
+        self._fro2_max = 1.0 / (self._eps * self._eps) if self._eps > 0 else math.inf
         self._held: tuple[float, ...] | None = None  # X, Y, Z, a_hat, b_hat of the last valid frame
+
+    @property
+    def eps(self) -> float:
+        """sigma_min(J1) below which the damping starts (SPEC §3 item 2); fixed at construction."""
+        return self._eps
+
+    @property
+    def lambda_max(self) -> float:
+        """Damping at sigma_min = 0 (SPEC §3 item 2); fixed at construction."""
+        return self._lambda_max
 
     @property
     def held_frame(self) -> Frame | None:
@@ -126,7 +139,7 @@ class NullSpaceController:
             self._held = (*f.R.T.reshape(9).tolist(), *f.a_hat.tolist(), *f.b_hat.tolist())
         self.task1.set_target(qd[3:9], qdd[3:9])
         self.task2.set_target(qd[0:3], qdd[0:3])
-        xdot, damped = solve_tasks([self.task1, self.task2], state, self.eps, self.lambda_max)
+        xdot, damped = solve_tasks([self.task1, self.task2], state, self._eps, self._lambda_max)
         xdot, saturated = saturate(xdot, self.max_speed_m_s)
         error = np.concatenate([self.task2.error(state), self.task1.error(state)])
         return ControlOutput(xdot, state.q, error, state.degenerate, saturated, damped)
