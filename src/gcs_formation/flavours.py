@@ -1,0 +1,192 @@
+"""Autopilot flavours behind one interface: ArduPilot (GUIDED) and PX4 (OFFBOARD).
+
+A flavour knows its mode numbers and names, how parameters are encoded, and the command
+sequences for "accept velocity setpoints", take-off, hold and land. The sequences call the
+``Vehicle``'s acknowledged commands; see ``../shared/MAVLINK.md`` for what real autopilots and
+clients do. Chosen from ``HEARTBEAT.autopilot``: 3 ARDUPILOTMEGA, 12 PX4.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import TYPE_CHECKING, ClassVar
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from gcs_formation.mavlink.errors import CommandDenied
+
+if TYPE_CHECKING:
+    from gcs_formation.vehicle import Vehicle
+
+_CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+# ArduCopter mode numbers (ArduCopter/mode.h).
+COPTER_MODES: dict[str, int] = {
+    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
+    "CIRCLE": 7, "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16,
+    "BRAKE": 17, "THROW": 18, "AVOID_ADSB": 19, "GUIDED_NOGPS": 20, "SMART_RTL": 21,
+    "FLOWHOLD": 22, "FOLLOW": 23, "ZIGZAG": 24, "SYSTEMID": 25, "AUTOROTATE": 26, "AUTO_RTL": 27,
+}  # fmt: skip
+
+# PX4 (main, sub) modes; custom_mode = (main << 16) | (sub << 24) (px4_custom_mode.h).
+PX4_MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.READY": (4, 1),
+    "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6), "AUTO.FOLLOW_TARGET": (4, 8), "AUTO.PRECLAND": (4, 9), "ACRO": (5, 0),
+    "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
+}  # fmt: skip
+
+_INT_PARAM_TYPES = {
+    mavlink2.MAV_PARAM_TYPE_UINT8: "<B", mavlink2.MAV_PARAM_TYPE_INT8: "<b",
+    mavlink2.MAV_PARAM_TYPE_UINT16: "<H", mavlink2.MAV_PARAM_TYPE_INT16: "<h",
+    mavlink2.MAV_PARAM_TYPE_UINT32: "<I", mavlink2.MAV_PARAM_TYPE_INT32: "<i",
+}  # fmt: skip
+
+
+class Flavour:
+    """What differs between autopilots. Subclasses fill the tables and the sequences."""
+
+    name = "other"
+    autopilot = mavlink2.MAV_AUTOPILOT_GENERIC
+
+    def mode_name(self, custom_mode: int) -> str:
+        return f"MODE({custom_mode})"
+
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        """DO_SET_MODE param1-3 for ``mode``; raises ValueError for a name this flavour lacks."""
+        raise ValueError(f"{self.name}: no mode table")
+
+    # Parameters: ArduPilot sends every value as a float; PX4 packs integers bitwise into the float.
+    def decode_param(self, value: float, param_type: int) -> float:
+        return float(value)
+
+    def encode_param(self, value: float, param_type: int) -> float:
+        return float(value)
+
+    async def start_offboard(self, v: Vehicle) -> None:
+        """Put the vehicle where it follows SET_POSITION_TARGET_LOCAL_NED."""
+        raise NotImplementedError(f"{self.name}: no offboard sequence")
+
+    async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
+        """Command a climb to ``altitude_m`` above home (does not wait for it)."""
+        raise NotImplementedError(f"{self.name}: no take-off sequence")
+
+    async def after_takeoff(self, v: Vehicle) -> None:
+        """Once at altitude: back to following setpoints (if take-off left that mode)."""
+
+    async def hold(self, v: Vehicle) -> None:
+        raise NotImplementedError(f"{self.name}: no hold sequence")
+
+    async def land(self, v: Vehicle) -> None:
+        await v.command_long(mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
+
+class ArduPilotFlavour(Flavour):
+    """ArduCopter: GUIDED accepts setpoints, NAV_TAKEOFF param7 = altitude above home, BRAKE holds."""
+
+    name = "ardupilot"
+    autopilot = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    _names: ClassVar[dict[int, str]] = {n: k for k, n in COPTER_MODES.items()}
+
+    def mode_name(self, custom_mode: int) -> str:
+        return self._names.get(custom_mode, f"MODE({custom_mode})")
+
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        if mode not in COPTER_MODES:
+            raise ValueError(f"unknown ArduCopter mode {mode!r}; known: {', '.join(COPTER_MODES)}")
+        return float(_CUSTOM), float(COPTER_MODES[mode]), 0.0
+
+    async def start_offboard(self, v: Vehicle) -> None:
+        await v.set_mode("GUIDED")
+
+    async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
+        # ArduCopter takes off only in GUIDED (an idempotent mode change costs one ack).
+        await v.set_mode("GUIDED")
+        await v.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, altitude_m)
+
+    async def hold(self, v: Vehicle) -> None:
+        await v.set_mode("BRAKE")
+
+    async def land(self, v: Vehicle) -> None:
+        try:
+            await super().land(v)
+        except CommandDenied as e:
+            if e.result != "UNSUPPORTED":
+                raise
+            await v.set_mode("LAND")
+
+
+class PX4Flavour(Flavour):
+    """PX4: OFFBOARD needs setpoints already streaming; NAV_TAKEOFF param7 is AMSL; hold = AUTO.LOITER."""
+
+    name = "px4"
+    autopilot = mavlink2.MAV_AUTOPILOT_PX4
+    _names: ClassVar[dict[int, str]] = {(m << 16) | (s << 24): n for n, (m, s) in PX4_MODES.items()}
+
+    def mode_name(self, custom_mode: int) -> str:
+        name = self._names.get(custom_mode)
+        if name is None:
+            # Tolerate set bits below the main mode (some firmware leaves them non-zero).
+            name = self._names.get(custom_mode & 0xFFFF0000, f"MODE({custom_mode})")
+        return name
+
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        if mode not in PX4_MODES:
+            raise ValueError(f"unknown PX4 mode {mode!r}; known: {', '.join(PX4_MODES)}")
+        main, sub = PX4_MODES[mode]
+        return float(_CUSTOM), float(main), float(sub)
+
+    def decode_param(self, value: float, param_type: int) -> float:
+        fmt = _INT_PARAM_TYPES.get(param_type)
+        if fmt is None:
+            return float(value)
+        raw = struct.pack("<f", value)
+        return float(struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0])
+
+    def encode_param(self, value: float, param_type: int) -> float:
+        fmt = _INT_PARAM_TYPES.get(param_type)
+        if fmt is None:
+            return float(value)
+        raw = struct.pack(fmt, int(value)).ljust(4, b"\0")
+        return struct.unpack("<f", raw)[0]
+
+    async def start_offboard(self, v: Vehicle) -> None:
+        # PX4 refuses OFFBOARD unless setpoints arrived in the last ~0.5-1 s: stream first.
+        await v.prime_setpoints()
+        await v.set_mode("OFFBOARD")
+
+    async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
+        # PX4 reads NAV_TAKEOFF param7 as AMSL; lat/lon NaN = here. It switches to AUTO.TAKEOFF.
+        home = await v.wait_home()
+        await v.command_long(
+            mavlink2.MAV_CMD_NAV_TAKEOFF,
+            math.nan,
+            0,
+            0,
+            math.nan,
+            math.nan,
+            math.nan,
+            home.alt_amsl_m + altitude_m,
+        )
+
+    async def after_takeoff(self, v: Vehicle) -> None:
+        # AUTO.TAKEOFF ends in AUTO.LOITER; the formation needs OFFBOARD again.
+        await self.start_offboard(v)
+
+    async def hold(self, v: Vehicle) -> None:
+        await v.set_mode("AUTO.LOITER")
+
+
+GENERIC = Flavour()
+ARDUPILOT = ArduPilotFlavour()
+PX4 = PX4Flavour()
+
+
+def flavour_for(autopilot: int) -> Flavour:
+    """The flavour for ``HEARTBEAT.autopilot`` (MAV_AUTOPILOT); generic for anything else."""
+    if autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return ARDUPILOT
+    if autopilot == mavlink2.MAV_AUTOPILOT_PX4:
+        return PX4
+    return GENERIC

@@ -1,0 +1,693 @@
+"""One remote vehicle over a ``Link``: awaited state, acknowledged commands, cheap setpoints.
+
+    v = Vehicle(link, name="R1")                    # system id learnt from the first autopilot HEARTBEAT
+    await v.wait_heartbeat(timeout=10)               # -> Heartbeat (mode, armed, flavour)
+    v.set_frame(LocalTangentPlane(lat0, lon0, alt0)) # the formation's common ENU frame
+    await v.wait_position(timeout=10)
+    await v.start_offboard()                         # ArduPilot GUIDED / PX4 setpoints + OFFBOARD
+    await v.arm(readiness_timeout_s=60)              # retries while pre-arm checks refuse
+    await v.takeoff(2.0)                             # returns at altitude, following setpoints
+    v.send_velocity_ned(1.0, 0.0, 0.0)               # fire-and-forget, no await
+    snap = v.snapshot()                              # position ENU + vehicle time, no await
+    await v.land(); await v.wait_disarmed(timeout=60)
+
+Commands return when COMMAND_ACK says ACCEPTED, or raise ``CommandDenied`` (result name and
+the vehicle's STATUSTEXT reason) or ``CommandTimeout`` (after ``command_tries`` sends
+``command_retry_s`` apart). Every error names the vehicle, its system id and the connection.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gcs_formation.flavours import GENERIC, Flavour, flavour_for
+from gcs_formation.frames import LocalTangentPlane, enu_to_ned, ned_origin_in_enu, ned_to_enu
+from gcs_formation.mavlink.codec import MAVLinkMessage, mavlink2
+from gcs_formation.mavlink.errors import CommandDenied, CommandTimeout, NotReady, VehicleError, VehicleTimeout
+from gcs_formation.mavlink.link import Link
+from gcs_formation.vehicle_state import (
+    GlobalPosition,
+    Heartbeat,
+    Home,
+    Latest,
+    LocalPosition,
+    Snapshot,
+    StatusText,
+)
+
+__all__ = [
+    "CommandDenied",
+    "CommandTimeout",
+    "NotReady",
+    "Vehicle",
+    "VehicleError",
+    "VehicleTimeout",
+    "positions_enu",
+]
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK): set = ignore.
+_IGNORE_POS = 0b111
+_IGNORE_VEL = 0b111 << 3
+_IGNORE_ACC = 0b111 << 6
+_IGNORE_YAW = 1024
+_IGNORE_YAW_RATE = 2048
+MASK_VELOCITY = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3527
+MASK_VELOCITY_ACCEL = _IGNORE_POS | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3079
+MASK_POSITION_VELOCITY = _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3520
+
+_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+_CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+_FORCE_ARM_MAGIC = 21196
+# Refusals that pre-arm checks give and that may clear with time (GPS, EKF settling).
+_RETRYABLE_ARM = frozenset({"FAILED", "DENIED", "TEMPORARILY_REJECTED"})
+
+
+def _enum_name(enum: str, value: int, prefix: str) -> str:
+    entry = mavlink2.enums.get(enum, {}).get(value)
+    return entry.name.removeprefix(prefix) if entry is not None else f"{value}"
+
+
+def command_name(command: int) -> str:
+    """MAV_CMD number -> short name, e.g. 22 -> "NAV_TAKEOFF"."""
+    return _enum_name("MAV_CMD", command, "MAV_CMD_")
+
+
+def result_name(result: int) -> str:
+    """MAV_RESULT number -> short name, e.g. 4 -> "FAILED"."""
+    return _enum_name("MAV_RESULT", result, "MAV_RESULT_")
+
+
+def landed_state_name(state: int) -> str:
+    """MAV_LANDED_STATE number -> "UNDEFINED", "ON_GROUND", "IN_AIR", "TAKEOFF" or "LANDING"."""
+    return _enum_name("MAV_LANDED_STATE", state, "MAV_LANDED_STATE_")
+
+
+class Vehicle:
+    """Proxy of one autopilot (component ``component_id`` of system ``system_id``) on ``link``."""
+
+    def __init__(
+        self,
+        link: Link,
+        system_id: int | None = None,
+        *,
+        component_id: int = 1,
+        name: str | None = None,
+        frame: LocalTangentPlane | None = None,
+        command_tries: int = 3,
+        command_retry_s: float = 0.7,
+        command_progress_timeout_s: float = 10.0,
+        setpoint_keepalive_hz: float = 10.0,
+    ) -> None:
+        self.link = link
+        self.system_id = system_id
+        self.component_id = component_id
+        self.name = name
+        self.frame = frame
+        self.flavour: Flavour = GENERIC
+        self.command_tries = command_tries
+        self.command_retry_s = command_retry_s
+        self.command_progress_timeout_s = command_progress_timeout_s
+        self.setpoint_keepalive_hz = setpoint_keepalive_hz
+
+        self.heartbeat: Latest[Heartbeat] = Latest("HEARTBEAT")
+        self.landed_state: Latest[str] = Latest("EXTENDED_SYS_STATE")
+        self.global_position: Latest[GlobalPosition] = Latest("GLOBAL_POSITION_INT")
+        self.local_position: Latest[LocalPosition] = Latest("LOCAL_POSITION_NED")
+        self.home: Latest[Home] = Latest("HOME_POSITION")
+        self.statustext: Latest[StatusText] = Latest("STATUSTEXT")
+        self.statustexts: deque[StatusText] = deque(maxlen=64)
+        self.params: dict[str, float] = {}
+        self.time_boot_ms: int | None = None  # vehicle clock of the latest timed telemetry
+
+        self._snapshot: Snapshot | None = None
+        self._param_types: dict[str, int] = {}
+        self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
+        # Command id -> queue of its COMMAND_ACKs (a queue: IN_PROGRESS and the final ack may
+        # arrive in one loop iteration, before the waiter runs).
+        self._acks: dict[int, asyncio.Queue[MAVLinkMessage]] = {}
+        self._cmd_lock = asyncio.Lock()
+        self._t0 = time.monotonic()
+        self._last_setpoint_s = -math.inf
+        self._keepalive_task: asyncio.Task[None] | None = None
+        self._dispatch = {
+            "HEARTBEAT": self._on_heartbeat,
+            "GLOBAL_POSITION_INT": self._on_global_position,
+            "LOCAL_POSITION_NED": self._on_local_position,
+            "EXTENDED_SYS_STATE": self._on_extended_sys_state,
+            "HOME_POSITION": self._on_home,
+            "STATUSTEXT": self._on_statustext,
+            "COMMAND_ACK": self._on_command_ack,
+            "PARAM_VALUE": self._on_param_value,
+        }
+        if system_id is None:
+            self._unsubscribe = link.add_handler(self._discover)
+        else:
+            self._unsubscribe = link.add_handler(self._on_message, system_id)
+
+    def __str__(self) -> str:
+        label = f"vehicle {self.name}" if self.name else "vehicle"
+        sid = "?" if self.system_id is None else self.system_id
+        return f"{label} (system id {sid}, {self.link.endpoint.text})"
+
+    __repr__ = __str__
+
+    # ---- receiving -------------------------------------------------------------------------
+    def _discover(self, m: MAVLinkMessage) -> None:
+        h = m._header
+        if m._type != "HEARTBEAT" or h.srcComponent != self.component_id or not _is_autopilot(m):
+            return
+        self._unsubscribe()
+        self.system_id = h.srcSystem
+        self._unsubscribe = self.link.add_handler(self._on_message, self.system_id)
+        self._on_message(m)
+
+    def _on_message(self, m: MAVLinkMessage) -> None:
+        if m._header.srcComponent != self.component_id:
+            return
+        f = self._dispatch.get(m._type)
+        if f is not None:
+            f(m)
+
+    def _on_heartbeat(self, m: MAVLinkMessage) -> None:
+        if not _is_autopilot(m):
+            return
+        fl = self.flavour
+        if fl.autopilot != m.autopilot:
+            fl = self.flavour = flavour_for(m.autopilot)
+        base = m.base_mode
+        mode = fl.mode_name(m.custom_mode) if base & _CUSTOM else f"BASE({base})"
+        self.heartbeat.set(
+            Heartbeat(
+                received_s=time.monotonic(),
+                autopilot=m.autopilot,
+                flavour=fl.name,
+                vehicle_type=m.type,
+                base_mode=base,
+                custom_mode=m.custom_mode,
+                mode=mode,
+                armed=bool(base & _ARMED),
+                system_status=m.system_status,
+            )
+        )
+
+    def _on_global_position(self, m: MAVLinkMessage) -> None:
+        now = time.monotonic()
+        self.time_boot_ms = m.time_boot_ms
+        g = GlobalPosition(
+            time_boot_ms=m.time_boot_ms,
+            received_s=now,
+            lat_deg=m.lat * 1e-7,
+            lon_deg=m.lon * 1e-7,
+            alt_amsl_m=m.alt * 1e-3,
+            relative_alt_m=m.relative_alt * 1e-3,
+            velocity_ned_mps=(m.vx * 0.01, m.vy * 0.01, m.vz * 0.01),
+        )
+        self.global_position.set(g)
+        if self.frame is not None:
+            self._update_snapshot(g)
+
+    def _update_snapshot(self, g: GlobalPosition) -> None:
+        self._snapshot = Snapshot(
+            system_id=self.system_id or 0,
+            position_enu_m=self.frame.to_enu(g.lat_deg, g.lon_deg, g.alt_amsl_m),
+            velocity_enu_mps=ned_to_enu(g.velocity_ned_mps),
+            time_boot_s=g.time_boot_ms * 1e-3,
+            received_s=g.received_s,
+        )
+
+    def _on_local_position(self, m: MAVLinkMessage) -> None:
+        self.time_boot_ms = m.time_boot_ms
+        self.local_position.set(
+            LocalPosition(
+                time_boot_ms=m.time_boot_ms,
+                received_s=time.monotonic(),
+                position_ned_m=(m.x, m.y, m.z),
+                velocity_ned_mps=(m.vx, m.vy, m.vz),
+            )
+        )
+
+    def _on_extended_sys_state(self, m: MAVLinkMessage) -> None:
+        self.landed_state.set(landed_state_name(m.landed_state))
+
+    def _on_home(self, m: MAVLinkMessage) -> None:
+        self.home.set(
+            Home(
+                received_s=time.monotonic(),
+                lat_deg=m.latitude * 1e-7,
+                lon_deg=m.longitude * 1e-7,
+                alt_amsl_m=m.altitude * 1e-3,
+                position_ned_m=(m.x, m.y, m.z),
+            )
+        )
+
+    def _on_statustext(self, m: MAVLinkMessage) -> None:
+        s = StatusText(received_s=time.monotonic(), severity=m.severity, text=m.text)
+        self.statustexts.append(s)
+        self.statustext.set(s)
+
+    def _on_command_ack(self, m: MAVLinkMessage) -> None:
+        if m.target_system not in (0, self.link.mav.srcSystem):
+            return  # an ack meant for another ground station on the same vehicle
+        q = self._acks.get(m.command)
+        if q is not None:
+            q.put_nowait(m)
+
+    def _on_param_value(self, m: MAVLinkMessage) -> None:
+        name = m.param_id
+        value = self.flavour.decode_param(m.param_value, m.param_type)
+        self.params[name] = value
+        self._param_types[name] = m.param_type
+        for f in self._param_waiters.pop(name, ()):
+            if not f.done():
+                f.set_result(value)
+
+    # ---- state accessors -------------------------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        hb = self.heartbeat.value
+        return hb is not None and hb.armed
+
+    @property
+    def mode(self) -> str | None:
+        hb = self.heartbeat.value
+        return None if hb is None else hb.mode
+
+    def seconds_since_heartbeat(self) -> float:
+        """Monotonic seconds since the last autopilot HEARTBEAT (inf if none yet)."""
+        hb = self.heartbeat.value
+        return math.inf if hb is None else time.monotonic() - hb.received_s
+
+    def set_frame(self, frame: LocalTangentPlane) -> None:
+        """Use ``frame`` (shared by every vehicle of the formation) for ``snapshot()``."""
+        self.frame = frame
+        g = self.global_position.value
+        if g is not None:
+            self._update_snapshot(g)
+
+    def snapshot(self) -> Snapshot | None:
+        """Latest position/velocity in the common ENU frame and the vehicle time; None before the
+        first GLOBAL_POSITION_INT after ``set_frame``. Synchronous and allocation-free."""
+        return self._snapshot
+
+    def local_origin_enu(self) -> NDArray[np.float64]:
+        """Where this vehicle's LOCAL_NED origin sits in the common ENU frame, m (global - local).
+
+        Uses the latest GLOBAL_POSITION_INT and LOCAL_POSITION_NED, moving the local one along
+        its velocity to the global one's timestamp. Needed only to send position targets.
+        """
+        g, loc = self._snapshot, self.local_position.value
+        if g is None or loc is None:
+            raise VehicleError(f"{self}: no GLOBAL_POSITION_INT and LOCAL_POSITION_NED yet (or no frame set)")
+        dt = g.time_boot_s - loc.time_boot_ms * 1e-3
+        local_now = np.add(loc.position_ned_m, np.multiply(loc.velocity_ned_mps, dt))
+        return ned_origin_in_enu(g.position_enu_m, local_now)
+
+    # ---- waiting ---------------------------------------------------------------------------
+    async def _wait(self, cell: Latest, what: str, timeout: float | None, predicate=None):
+        try:
+            return await cell.wait_for(predicate, timeout)
+        except TimeoutError:
+            raise VehicleTimeout(f"{self}: {what} not seen within {timeout:g} s{self._hint()}") from None
+
+    def _hint(self) -> str:
+        if self.heartbeat.value is not None:
+            return ""
+        ep, local = self.link.endpoint, self.link.local_address
+        if ep.listens:
+            where = f"listening on {local[0]}:{local[1]}" if local else "not listening"
+            return f" (no HEARTBEAT at all: is the vehicle running and sending to us? {where})"
+        return f" (no HEARTBEAT at all: is the vehicle running at {ep.host}:{ep.port}?)"
+
+    async def wait_heartbeat(self, timeout: float | None = 10.0) -> Heartbeat:
+        """The first (or current) autopilot HEARTBEAT; binds the system id and the flavour."""
+        return await self._wait(self.heartbeat, "HEARTBEAT", timeout)
+
+    async def wait_position(self, timeout: float | None = 10.0) -> GlobalPosition:
+        """The first (or current) GLOBAL_POSITION_INT."""
+        return await self._wait(self.global_position, "GLOBAL_POSITION_INT", timeout)
+
+    async def wait_local_position(self, timeout: float | None = 10.0) -> LocalPosition:
+        return await self._wait(self.local_position, "LOCAL_POSITION_NED", timeout)
+
+    async def wait_home(self, timeout: float | None = 5.0, *, request: bool = True) -> Home:
+        """HOME_POSITION; asks for it once (REQUEST_MESSAGE) when none has arrived yet."""
+        if self.home.value is None and request:
+            with contextlib.suppress(CommandDenied, CommandTimeout):
+                await self.request_message(mavlink2.MAVLINK_MSG_ID_HOME_POSITION)
+        return await self._wait(self.home, "HOME_POSITION", timeout)
+
+    async def wait_armed(self, armed: bool = True, timeout: float | None = 5.0) -> Heartbeat:
+        what = "HEARTBEAT armed" if armed else "HEARTBEAT disarmed"
+        return await self._wait(self.heartbeat, what, timeout, lambda h: h.armed == armed)
+
+    async def wait_disarmed(self, timeout: float | None = 60.0) -> Heartbeat:
+        return await self.wait_armed(False, timeout)
+
+    async def wait_mode(self, mode: str, timeout: float | None = 5.0) -> Heartbeat:
+        return await self._wait(self.heartbeat, f"mode {mode}", timeout, lambda h: h.mode == mode)
+
+    async def wait_landed_state(self, state: str, timeout: float | None = 60.0) -> str:
+        """Wait for EXTENDED_SYS_STATE landed state ``state`` ("ON_GROUND", "IN_AIR", ...)."""
+        return await self._wait(self.landed_state, f"landed state {state}", timeout, lambda s: s == state)
+
+    async def wait_altitude(self, relative_alt_m: float, timeout: float | None = 30.0, *, above: bool = True):
+        """Wait until GLOBAL_POSITION_INT.relative_alt is >= (or <=, ``above=False``) ``relative_alt_m``."""
+        pred = (
+            (lambda g: g.relative_alt_m >= relative_alt_m)
+            if above
+            else (lambda g: g.relative_alt_m <= relative_alt_m)
+        )
+        rel = ">=" if above else "<="
+        return await self._wait(self.global_position, f"altitude {rel} {relative_alt_m:g} m", timeout, pred)
+
+    # ---- commands --------------------------------------------------------------------------
+    def _require_bound(self, what: str) -> int:
+        if self.system_id is None or self.heartbeat.value is None:
+            raise VehicleError(f"{self}: cannot send {what} before the vehicle's first HEARTBEAT")
+        return self.system_id
+
+    async def command_long(
+        self,
+        command: int,
+        *params: float,
+        tries: int | None = None,
+        retry_s: float | None = None,
+    ) -> MAVLinkMessage:
+        """Send COMMAND_LONG ``command`` with up to 7 params; return the ACCEPTED COMMAND_ACK.
+
+        Resends (confirmation 1, 2, ...) every ``retry_s`` until an ack, ``tries`` sends in all;
+        an IN_PROGRESS ack extends the wait by ``command_progress_timeout_s`` without resending.
+        Raises ``CommandTimeout`` or ``CommandDenied``.
+        """
+        name = command_name(command)
+        sid = self._require_bound(name)
+        if len(params) > 7:
+            raise ValueError(f"{name}: {len(params)} params, COMMAND_LONG has 7")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        tries = self.command_tries if tries is None else tries
+        retry_s = self.command_retry_s if retry_s is None else retry_s
+        async with self._cmd_lock:
+            t0 = time.monotonic()
+            acks: asyncio.Queue[MAVLinkMessage] = asyncio.Queue()
+            self._acks[command] = acks
+            try:
+                ack = None
+                for attempt in range(tries):
+                    self.link.send(
+                        self.link.mav.command_long_encode(sid, self.component_id, command, attempt, *p)
+                    )
+                    with contextlib.suppress(TimeoutError):
+                        ack = await asyncio.wait_for(acks.get(), retry_s)
+                        break
+                if ack is None:
+                    raise CommandTimeout(
+                        f"{name} to {self}: no COMMAND_ACK after {tries} tries {retry_s:g} s apart"
+                        f"{self._hint()}"
+                    )
+                while ack.result == mavlink2.MAV_RESULT_IN_PROGRESS:
+                    try:
+                        ack = await asyncio.wait_for(acks.get(), self.command_progress_timeout_s)
+                    except TimeoutError:
+                        raise CommandTimeout(
+                            f"{name} to {self}: IN_PROGRESS, then no final COMMAND_ACK within "
+                            f"{self.command_progress_timeout_s:g} s"
+                        ) from None
+            finally:
+                self._acks.pop(command, None)
+        if ack.result != mavlink2.MAV_RESULT_ACCEPTED:
+            result = result_name(ack.result)
+            reason = await self._reason_since(t0)
+            why = f": {reason}" if reason else " (no STATUSTEXT reason)"
+            raise CommandDenied(
+                f"{name} refused by {self}: {result}{why}", command=name, result=result, reason=reason
+            )
+        return ack
+
+    async def _reason_since(self, t0: float, grace_s: float = 0.3) -> str:
+        """STATUSTEXTs received since ``t0`` joined; waits ``grace_s`` for one if none came yet
+        (an autopilot may send its reason just after the ack)."""
+        texts = [s.text for s in self.statustexts if s.received_s >= t0]
+        if not texts:
+            with contextlib.suppress(TimeoutError):
+                texts = [(await asyncio.wait_for(self.statustext.next(), grace_s)).text]
+        return "; ".join(texts)
+
+    async def set_mode(self, mode: str) -> None:
+        """DO_SET_MODE to the flavour's ``mode`` name ("GUIDED", "BRAKE", "OFFBOARD", "AUTO.LOITER")."""
+        self._require_bound(f"DO_SET_MODE {mode}")
+        await self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, *self.flavour.mode_params(mode))
+
+    async def arm(
+        self, *, readiness_timeout_s: float = 60.0, retry_s: float = 1.0, force: bool = False
+    ) -> None:
+        """Arm, retrying every ``retry_s`` while pre-arm checks refuse (e.g. ArduCopter's "PreArm:
+        Need Position Estimate" for seconds after boot); ``NotReady`` with the last reason after
+        ``readiness_timeout_s``. Returns once the HEARTBEAT shows armed."""
+        deadline = time.monotonic() + readiness_timeout_s
+        tries = 0
+        while True:
+            tries += 1
+            try:
+                await self.command_long(
+                    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1, _FORCE_ARM_MAGIC if force else 0
+                )
+                break
+            except CommandDenied as e:
+                if e.result not in _RETRYABLE_ARM:
+                    raise
+                if time.monotonic() + retry_s > deadline:
+                    raise NotReady(
+                        f"{self}: not ready to arm after {readiness_timeout_s:g} s ({tries} tries): "
+                        f"{e.result}: {e.reason or 'no STATUSTEXT reason'}"
+                    ) from None
+            await asyncio.sleep(retry_s)
+        await self.wait_armed(True, timeout=max(3.0, 3 * self.command_retry_s))
+
+    async def disarm(self, *, force: bool = False) -> None:
+        await self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, _FORCE_ARM_MAGIC if force else 0)
+
+    async def start_offboard(self) -> None:
+        """Make the vehicle follow setpoints: ArduPilot GUIDED; PX4 zero setpoints streamed, then
+        OFFBOARD. Starts the setpoint keep-alive (zero velocity whenever the station is silent)."""
+        await self.flavour.start_offboard(self)
+        self.start_setpoint_keepalive()
+
+    async def takeoff(
+        self, altitude_m: float, *, timeout_s: float | None = None, fraction: float = 0.95
+    ) -> None:
+        """Climb to ``altitude_m`` above home and return once ``fraction`` of it is reached, the
+        vehicle then following setpoints again (PX4: back in OFFBOARD). Arm first."""
+        self._require_bound("NAV_TAKEOFF")
+        await self.flavour.takeoff(self, altitude_m)
+        await self.wait_altitude(
+            fraction * altitude_m, timeout_s if timeout_s is not None else 20 + 5 * altitude_m
+        )
+        await self.flavour.after_takeoff(self)
+        self.start_setpoint_keepalive()
+
+    async def hold(self) -> None:
+        """Stop and hold position: ArduPilot BRAKE, PX4 AUTO.LOITER. Stops the keep-alive."""
+        self.stop_setpoint_keepalive()
+        await self.flavour.hold(self)
+
+    async def land(self) -> None:
+        """Land here (NAV_LAND; ArduPilot falls back to mode LAND). Stops the keep-alive."""
+        self.stop_setpoint_keepalive()
+        await self.flavour.land(self)
+
+    async def set_message_interval(self, message_id: int, rate_hz: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: stream ``message_id`` at ``rate_hz`` (<= 0 stops it)."""
+        interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        await self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval_us)
+
+    async def request_message(self, message_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE: ask for one ``message_id`` (e.g. HOME_POSITION 242)."""
+        await self.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, message_id)
+
+    # ---- parameters ------------------------------------------------------------------------
+    async def _param_exchange(self, name: str, send, accept, what: str) -> float:
+        loop = asyncio.get_running_loop()
+        tries, retry_s = self.command_tries, self.command_retry_s
+        last = None
+        for _ in range(tries):
+            fut: asyncio.Future[float] = loop.create_future()
+            self._param_waiters.setdefault(name, []).append(fut)
+            send()
+            try:
+                last = await asyncio.wait_for(fut, retry_s)
+            except TimeoutError:
+                continue
+            if accept(last):
+                return last
+        if last is None:
+            raise CommandTimeout(f"{what} to {self}: no PARAM_VALUE after {tries} tries {retry_s:g} s apart")
+        raise CommandDenied(
+            f"{what} refused by {self}: it kept {name} = {last:g}",
+            command=what,
+            result="PARAM_VALUE_MISMATCH",
+            reason="",
+        )
+
+    async def get_param(self, name: str) -> float:
+        """PARAM_REQUEST_READ -> the parameter's value (integers decoded per flavour)."""
+        sid = self._require_bound(f"PARAM_REQUEST_READ {name}")
+        enc = name.encode("ascii")
+
+        def send() -> None:
+            self.link.send(self.link.mav.param_request_read_encode(sid, self.component_id, enc, -1))
+
+        return await self._param_exchange(name, send, lambda v: True, f"PARAM_REQUEST_READ {name}")
+
+    async def set_param(self, name: str, value: float, *, param_type: int | None = None) -> float:
+        """PARAM_SET ``name`` = ``value``; returns once PARAM_VALUE echoes it (float32 compare).
+
+        The MAV_PARAM_TYPE is the one the vehicle last reported for ``name`` (read first on PX4,
+        which packs integers bitwise), else REAL32.
+        """
+        sid = self._require_bound(f"PARAM_SET {name}")
+        if param_type is None:
+            param_type = self._param_types.get(name)
+        if param_type is None and self.flavour.name == "px4":
+            await self.get_param(name)
+            param_type = self._param_types.get(name)
+        if param_type is None:
+            param_type = mavlink2.MAV_PARAM_TYPE_REAL32
+        wire = self.flavour.encode_param(value, param_type)
+        enc = name.encode("ascii")
+        want = float(np.float32(value))
+
+        def send() -> None:
+            self.link.send(self.link.mav.param_set_encode(sid, self.component_id, enc, wire, param_type))
+
+        def accept(v: float) -> bool:
+            return float(np.float32(v)) == want
+
+        return await self._param_exchange(name, send, accept, f"PARAM_SET {name}={value:g}")
+
+    # ---- setpoints (fire-and-forget, no await) ---------------------------------------------
+    def send_setpoint_ned(
+        self,
+        type_mask: int,
+        position_ned_m: Sequence[float] = (0.0, 0.0, 0.0),
+        velocity_ned_mps: Sequence[float] = (0.0, 0.0, 0.0),
+        accel_ned_mps2: Sequence[float] = (0.0, 0.0, 0.0),
+        yaw_rad: float = 0.0,
+        yaw_rate_rad_s: float = 0.0,
+    ) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with an explicit ``type_mask``.
+
+        Positions are in the vehicle's own LOCAL_NED (see ``local_origin_enu``); yaw from north,
+        clockwise. Returns False if dropped (no peer yet). Raises before the first HEARTBEAT.
+        """
+        sid = self.system_id
+        if sid is None:
+            raise VehicleError(f"{self}: cannot send setpoints before the vehicle's first HEARTBEAT")
+        now = time.monotonic()
+        self._last_setpoint_s = now
+        link = self.link
+        x, y, z = position_ned_m
+        vx, vy, vz = velocity_ned_mps
+        ax, ay, az = accel_ned_mps2
+        return link.send(
+            link.mav.set_position_target_local_ned_encode(
+                int((now - self._t0) * 1000.0) & 0xFFFFFFFF,
+                sid,
+                self.component_id,
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                type_mask,
+                x, y, z, vx, vy, vz, ax, ay, az,
+                yaw_rad,
+                yaw_rate_rad_s,
+            )
+        )  # fmt: skip
+
+    def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw: float | None = None) -> bool:
+        """Velocity setpoint, m/s NED (type_mask 3527; 2503 with ``yaw``, rad from north)."""
+        mask = MASK_VELOCITY if yaw is None else MASK_VELOCITY & ~_IGNORE_YAW
+        return self.send_setpoint_ned(mask, velocity_ned_mps=(vn, ve, vd), yaw_rad=yaw or 0.0)
+
+    def send_velocity_accel_ned(
+        self, velocity_ned_mps: Sequence[float], accel_ned_mps2: Sequence[float], yaw: float | None = None
+    ) -> bool:
+        """Velocity (m/s) + acceleration feed-forward (m/s^2) setpoint, NED (type_mask 3079).
+
+        With ArduCopter the acceleration target leaves its GUIDED shaper nothing to correct,
+        which removed the ~0.6 s velocity lag (MAVLINK.md)."""
+        mask = MASK_VELOCITY_ACCEL if yaw is None else MASK_VELOCITY_ACCEL & ~_IGNORE_YAW
+        return self.send_setpoint_ned(
+            mask, velocity_ned_mps=velocity_ned_mps, accel_ned_mps2=accel_ned_mps2, yaw_rad=yaw or 0.0
+        )
+
+    def send_velocity_enu(self, velocity_enu_mps: ArrayLike, accel_enu_mps2: ArrayLike | None = None) -> bool:
+        """Common-frame ENU velocity (and optional acceleration) -> the vehicle's NED setpoint.
+
+        Velocities do not depend on the frame origin, so no per-vehicle offset is needed."""
+        v_ned = enu_to_ned(velocity_enu_mps).tolist()
+        if accel_enu_mps2 is None:
+            return self.send_setpoint_ned(MASK_VELOCITY, velocity_ned_mps=v_ned)
+        return self.send_setpoint_ned(
+            MASK_VELOCITY_ACCEL, velocity_ned_mps=v_ned, accel_ned_mps2=enu_to_ned(accel_enu_mps2).tolist()
+        )
+
+    async def prime_setpoints(self, count: int = 5) -> None:
+        """Send ``count`` zero-velocity setpoints at the keep-alive rate (PX4 wants a live
+        stream before it accepts OFFBOARD), then keep the stream alive."""
+        period = 1.0 / self.setpoint_keepalive_hz
+        for i in range(count):
+            self.send_velocity_ned(0.0, 0.0, 0.0)
+            if i < count - 1:
+                await asyncio.sleep(period)
+        self.start_setpoint_keepalive()
+
+    def start_setpoint_keepalive(self) -> None:
+        """While running, send a zero-velocity setpoint whenever no setpoint went out for one
+        keep-alive period (``setpoint_keepalive_hz``): PX4 leaves OFFBOARD and ArduCopter drops
+        its target when the stream stops, and a silent station should mean "stop", not "carry on"."""
+        if self._keepalive_task is None or self._keepalive_task.done():
+            self._keepalive_task = asyncio.get_running_loop().create_task(
+                self._keepalive(), name=f"setpoint keep-alive {self}"
+            )
+
+    def stop_setpoint_keepalive(self) -> None:
+        if self._keepalive_task is not None:
+            self._keepalive_task.cancel()
+            self._keepalive_task = None
+
+    async def _keepalive(self) -> None:
+        while True:
+            period = 1.0 / self.setpoint_keepalive_hz
+            await asyncio.sleep(period)
+            if time.monotonic() - self._last_setpoint_s >= period:
+                self.send_velocity_ned(0.0, 0.0, 0.0)
+
+    def close(self) -> None:
+        """Stop the keep-alive and stop listening (the link stays open)."""
+        self.stop_setpoint_keepalive()
+        self._unsubscribe()
+
+
+def _is_autopilot(m: MAVLinkMessage) -> bool:
+    """A HEARTBEAT from a flight controller, not from a ground station or an onboard peripheral."""
+    return m.type != mavlink2.MAV_TYPE_GCS and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+
+
+def positions_enu(vehicles: Iterable[Vehicle]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Stack every vehicle's snapshot: positions (N, 3) ENU m, vehicle times (N,) s. No awaiting.
+
+    Raises ``VehicleError`` naming the first vehicle with no position in the common frame yet.
+    """
+    snaps = []
+    for v in vehicles:
+        s = v._snapshot
+        if s is None:
+            raise VehicleError(f"{v}: no position in the common frame yet")
+        snaps.append(s)
+    return np.stack([s.position_enu_m for s in snaps]), np.array([s.time_boot_s for s in snaps])

@@ -1,0 +1,327 @@
+"""The vehicle proxy against a scripted pymavlink autopilot: state, acks, refusals, timeouts, setpoints."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import struct
+
+import numpy as np
+import pytest
+from test_link_peer import PymavlinkPeer, async_test, default_script, mav2
+
+from gcs_formation.frames import LocalTangentPlane
+from gcs_formation.mavlink import CommandDenied, CommandTimeout, Link, NotReady, VehicleTimeout
+from gcs_formation.vehicle import MASK_VELOCITY, MASK_VELOCITY_ACCEL, Vehicle, positions_enu
+
+
+@contextlib.asynccontextmanager
+async def vehicle_with_peer(system_id: int = 1, *, autopilot=mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, **peer_kw):
+    async with Link("udpin:127.0.0.1:0", heartbeat_hz=0) as link:
+        with PymavlinkPeer(
+            f"udpout:127.0.0.1:{link.local_address[1]}", system_id=system_id, autopilot=autopilot, **peer_kw
+        ) as peer:
+            v = Vehicle(link, name="R1", command_retry_s=0.2)
+            await v.wait_heartbeat(timeout=5)
+            yield v, peer
+
+
+def commands_received(peer: PymavlinkPeer, command: int) -> list:
+    return [r.msg for r in peer.of_type("COMMAND_LONG") if r.msg.command == command]
+
+
+# ---- state ---------------------------------------------------------------------------------
+@async_test
+async def test_heartbeat_gives_system_id_flavour_mode_and_armed():
+    async with vehicle_with_peer(5) as (v, peer):
+        hb = v.heartbeat.value
+        assert (v.system_id, hb.flavour, hb.mode, hb.armed) == (5, "ardupilot", "STABILIZE", False)
+        peer.state.custom_mode, peer.state.armed = 4, True
+        hb = await v.wait_armed(True, timeout=5)
+        assert hb.mode == "GUIDED" and v.armed and v.mode == "GUIDED"
+
+
+@async_test
+async def test_px4_flavour_and_mode_names_come_from_the_heartbeat():
+    async with vehicle_with_peer(2, autopilot=mav2.MAV_AUTOPILOT_PX4) as (v, peer):
+        assert v.heartbeat.value.flavour == "px4"
+        peer.state.custom_mode = (4 << 16) | (3 << 24)
+        assert (await v.wait_mode("AUTO.LOITER", timeout=5)).custom_mode == peer.state.custom_mode
+
+
+@async_test
+async def test_discovery_ignores_ground_stations_and_other_components():
+    async with Link("udpin:127.0.0.1:0", heartbeat_hz=0) as link:
+        port = link.local_address[1]
+        v = Vehicle(link)
+        gcs = PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=9, autopilot=mav2.MAV_AUTOPILOT_INVALID)
+        camera = PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=4, component_id=100)
+        seen: set[tuple[int, int]] = set()
+        both = asyncio.Event()
+
+        def on(m):
+            if m.get_type() == "HEARTBEAT":
+                seen.add((m.get_srcSystem(), m.get_srcComponent()))
+                if {(9, 1), (4, 100)} <= seen:
+                    both.set()
+
+        link.add_handler(on)
+        with gcs, camera:
+            # Both have talked, and neither is an autopilot on component 1.
+            await asyncio.wait_for(both.wait(), 5)
+            assert v.system_id is None and v.heartbeat.value is None
+            with PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=4):
+                await v.wait_heartbeat(timeout=5)
+        assert v.system_id == 4
+
+
+@async_test
+async def test_position_snapshot_is_in_the_common_enu_frame():
+    async with vehicle_with_peer(1, position_hz=50) as (v, peer):
+        st = peer.state
+        g = await v.wait_position(timeout=5)
+        assert v.snapshot() is None  # no frame yet
+        # Put the common origin 10 m south and 20 m west of the vehicle, 2 m below it.
+        ref = LocalTangentPlane(g.lat_deg, g.lon_deg, g.alt_amsl_m).to_geodetic([-20.0, -10.0, -2.0])
+        v.set_frame(LocalTangentPlane(*(float(x) for x in ref)))
+        s = v.snapshot()
+        # Exact up to the planes' relative tilt (22 m / 6.4e6 m ~ 3.5e-6 rad, i.e. < 0.1 mm here).
+        np.testing.assert_allclose(s.position_enu_m, [20.0, 10.0, 2.0], atol=1e-4)
+        # GLOBAL_POSITION_INT vx, vy, vz = 10, -20, 30 cm/s NED -> ENU (-0.2, 0.1, -0.3) m/s.
+        np.testing.assert_allclose(s.velocity_enu_mps, [-0.2, 0.1, -0.3], atol=1e-9)
+        assert s.system_id == 1 and s.time_boot_s == pytest.approx(g.time_boot_ms / 1000, abs=1.0)
+        # New telemetry moves the snapshot (1e-5 deg north ~ 1.1 m).
+        st.lat_e7 += 100
+        await v.global_position.wait_for(lambda p: p.lat_deg > g.lat_deg, timeout=5)
+        p, t = positions_enu([v])
+        assert p.shape == (1, 3) and p[0, 1] == pytest.approx(10.0 + 1.11, abs=0.01)
+        assert t[0] >= s.time_boot_s and v.time_boot_ms is not None
+
+
+@async_test
+async def test_statustext_landed_state_and_home_are_tracked():
+    async with vehicle_with_peer(1) as (v, peer):
+        peer.send(peer.conn.mav.extended_sys_state_encode(0, mav2.MAV_LANDED_STATE_ON_GROUND))
+        assert await v.wait_landed_state("ON_GROUND", timeout=5) == "ON_GROUND"
+        peer.statustext("EKF3 IMU0 is using GPS", severity=6)
+        s = await v.statustext.wait_for(timeout=5)
+        assert (s.severity, s.text) == (6, "EKF3 IMU0 is using GPS")
+        peer.send(
+            peer.conn.mav.home_position_encode(
+                -353632620, 1491652370, 584000, 1.0, 2.0, -0.5, [1, 0, 0, 0], 0, 0, 0
+            )
+        )
+        h = await v.wait_home(timeout=5, request=False)
+        assert (h.lat_deg, h.lon_deg, h.alt_amsl_m) == pytest.approx((-35.363262, 149.165237, 584.0))
+        assert h.position_ned_m == (1.0, 2.0, -0.5)
+
+
+@async_test
+async def test_waiting_for_a_silent_vehicle_says_where_we_listen():
+    async with Link("udpin:127.0.0.1:0", heartbeat_hz=0) as link:
+        v = Vehicle(link, name="R2")
+        with pytest.raises(VehicleTimeout) as e:
+            await v.wait_heartbeat(timeout=0.2)
+        msg = str(e.value)
+        assert "vehicle R2" in msg and "udpin:127.0.0.1:0" in msg
+        assert f"listening on 127.0.0.1:{link.local_address[1]}" in msg
+
+
+# ---- commands ------------------------------------------------------------------------------
+@async_test
+async def test_set_mode_is_acknowledged_and_seen_in_the_heartbeat():
+    async with vehicle_with_peer(3) as (v, peer):
+        await v.set_mode("GUIDED")
+        cmd = commands_received(peer, mav2.MAV_CMD_DO_SET_MODE)[0]
+        assert (cmd.param1, cmd.param2, cmd.target_system, cmd.target_component) == (1, 4, 3, 1)
+        await v.wait_mode("GUIDED", timeout=5)
+        with pytest.raises(ValueError, match="unknown ArduCopter mode 'OFFBOARD'"):
+            await v.set_mode("OFFBOARD")
+
+
+@async_test
+async def test_denied_command_carries_the_result_and_statustext_reason():
+    def script(peer, m):
+        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
+            return mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate"
+        return default_script(peer, m)
+
+    async with vehicle_with_peer(2, script=script) as (v, _):
+        with pytest.raises(CommandDenied) as e:
+            await v.command_long(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert (e.value.result, e.value.reason) == ("FAILED", "PreArm: Need Position Estimate")
+        msg = str(e.value)
+        assert "COMPONENT_ARM_DISARM refused by vehicle R1 (system id 2, udpin:127.0.0.1:0): FAILED" in msg
+        assert msg.endswith("PreArm: Need Position Estimate")
+
+
+@async_test
+async def test_arm_waits_for_readiness_then_arms():
+    refusals = {"left": 3}
+
+    def script(peer, m):
+        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM and refusals["left"] > 0:
+            refusals["left"] -= 1
+            return mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate"
+        return default_script(peer, m)
+
+    async with vehicle_with_peer(1, script=script) as (v, peer):
+        await v.arm(readiness_timeout_s=10, retry_s=0.05)
+        assert v.armed
+        arms = commands_received(peer, mav2.MAV_CMD_COMPONENT_ARM_DISARM)
+        assert len(arms) == 4 and all(c.param1 == 1 for c in arms)
+
+
+@async_test
+async def test_arm_gives_up_after_the_readiness_timeout_with_the_last_reason():
+    def script(peer, m):
+        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
+            return mav2.MAV_RESULT_TEMPORARILY_REJECTED, "PreArm: GPS 1: Bad fix"
+        return default_script(peer, m)
+
+    async with vehicle_with_peer(1, script=script) as (v, peer):
+        with pytest.raises(NotReady) as e:
+            await v.arm(readiness_timeout_s=0.5, retry_s=0.1)
+        msg = str(e.value)
+        assert "not ready to arm after 0.5 s" in msg and "TEMPORARILY_REJECTED: PreArm: GPS 1: Bad fix" in msg
+        assert "system id 1" in msg
+        assert len(commands_received(peer, mav2.MAV_CMD_COMPONENT_ARM_DISARM)) >= 3
+
+
+@async_test
+async def test_unanswered_command_times_out_after_its_retries():
+    async with vehicle_with_peer(6, script=lambda peer, m: None) as (v, peer):
+        with pytest.raises(CommandTimeout) as e:
+            await v.command_long(mav2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+        msg = str(e.value)
+        assert "NAV_TAKEOFF to vehicle R1 (system id 6, udpin:127.0.0.1:0)" in msg
+        assert "no COMMAND_ACK after 3 tries 0.2 s apart" in msg
+        got = await asyncio.to_thread(
+            peer.wait, lambda rs: sum(r.msg.get_type() == "COMMAND_LONG" for r in rs) >= 3
+        )
+        tries = [r.msg for r in got if r.msg.get_type() == "COMMAND_LONG"]
+        assert [c.confirmation for c in tries] == [0, 1, 2]
+
+
+@async_test
+async def test_a_lost_first_try_is_resent_and_then_acknowledged():
+    seen = {"n": 0}
+
+    def script(peer, m):
+        seen["n"] += 1
+        return None if seen["n"] == 1 else default_script(peer, m)
+
+    async with vehicle_with_peer(1, script=script) as (v, peer):
+        ack = await v.command_long(mav2.MAV_CMD_REQUEST_MESSAGE, 242)
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        assert [c.confirmation for c in commands_received(peer, mav2.MAV_CMD_REQUEST_MESSAGE)] == [0, 1]
+
+
+@async_test
+async def test_in_progress_waits_for_the_final_ack():
+    def script(peer, m):
+        peer.send(peer.conn.mav.command_ack_encode(m.command, mav2.MAV_RESULT_IN_PROGRESS, 50, 0, 255, 190))
+        return mav2.MAV_RESULT_ACCEPTED, None
+
+    async with vehicle_with_peer(1, script=script) as (v, peer):
+        ack = await v.command_long(mav2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2)
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        assert len(commands_received(peer, mav2.MAV_CMD_NAV_TAKEOFF)) == 1
+
+
+@async_test
+async def test_ardupilot_land_falls_back_to_mode_land_when_nav_land_is_unsupported():
+    def script(peer, m):
+        if m.command == mav2.MAV_CMD_NAV_LAND:
+            return mav2.MAV_RESULT_UNSUPPORTED, None
+        return default_script(peer, m)
+
+    async with vehicle_with_peer(1, script=script) as (v, _):
+        await v.land()
+        await v.wait_mode("LAND", timeout=5)
+
+
+# ---- parameters ----------------------------------------------------------------------------
+@async_test
+async def test_set_and_get_param_round_trip():
+    async with vehicle_with_peer(1) as (v, peer):
+        assert await v.set_param("PSC_JERK_XY", 20.0) == 20.0
+        assert peer.state.params["PSC_JERK_XY"] == (20.0, mav2.MAV_PARAM_TYPE_REAL32)
+        peer.state.params["WPNAV_ACCEL"] = (250.0, mav2.MAV_PARAM_TYPE_REAL32)
+        assert await v.get_param("WPNAV_ACCEL") == 250.0
+        assert v.params["WPNAV_ACCEL"] == 250.0
+
+
+@async_test
+async def test_px4_integer_params_are_packed_bitwise():
+    async with vehicle_with_peer(1, autopilot=mav2.MAV_AUTOPILOT_PX4) as (v, peer):
+        bitwise_7 = struct.unpack("<f", struct.pack("<i", 7))[0]
+        peer.state.params["COM_RCL_EXCEPT"] = (bitwise_7, mav2.MAV_PARAM_TYPE_INT32)
+        assert await v.get_param("COM_RCL_EXCEPT") == 7.0
+        assert await v.set_param("COM_RCL_EXCEPT", 4) == 4.0
+        wire, ptype = peer.state.params["COM_RCL_EXCEPT"]
+        assert ptype == mav2.MAV_PARAM_TYPE_INT32
+        assert struct.unpack("<i", struct.pack("<f", wire))[0] == 4
+
+
+@async_test
+async def test_unanswered_param_read_times_out_clearly():
+    async with vehicle_with_peer(1) as (v, _):
+        with pytest.raises(CommandTimeout, match=r"PARAM_REQUEST_READ NO_SUCH to vehicle R1 \(system id 1"):
+            await v.get_param("NO_SUCH")
+
+
+# ---- setpoints -----------------------------------------------------------------------------
+def _setpoints(peer: PymavlinkPeer, n: int) -> list:
+    got = peer.wait(lambda rs: sum(r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for r in rs) >= n)
+    return [r.msg for r in got if r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+
+@async_test
+async def test_velocity_setpoints_reach_the_vehicle_in_local_ned():
+    async with vehicle_with_peer(8) as (v, peer):
+        assert v.send_velocity_ned(1.0, -2.0, 0.5)
+        assert v.send_velocity_accel_ned((0.1, 0.2, 0.3), (1.0, 0.0, -1.0))
+        assert v.send_velocity_enu([1.0, 2.0, 3.0])  # east 1, north 2, up 3
+        assert v.send_velocity_ned(0.0, 0.0, 0.0, yaw=1.5)
+        sp = await asyncio.to_thread(_setpoints, peer, 4)
+        assert all((m.target_system, m.target_component, m.coordinate_frame) == (8, 1, 1) for m in sp)
+        assert (sp[0].type_mask, sp[0].vx, sp[0].vy, sp[0].vz) == (3527, 1.0, -2.0, 0.5)
+        assert sp[1].type_mask == 3079 == MASK_VELOCITY_ACCEL
+        assert (sp[1].afx, sp[1].afz) == pytest.approx((1.0, -1.0))
+        assert (sp[2].type_mask, sp[2].vx, sp[2].vy, sp[2].vz) == (MASK_VELOCITY, 2.0, 1.0, -3.0)
+        assert sp[3].type_mask == 2503 and sp[3].yaw == pytest.approx(1.5)
+
+
+@async_test
+async def test_keepalive_sends_zero_velocity_while_the_station_is_silent():
+    async with vehicle_with_peer(1) as (v, peer):
+        v.setpoint_keepalive_hz = 50.0
+        v.send_velocity_ned(1.0, 0.0, 0.0)
+        v.start_setpoint_keepalive()
+        sp = await asyncio.to_thread(_setpoints, peer, 4)
+        v.stop_setpoint_keepalive()
+        assert sp[0].vx == 1.0
+        assert all((m.vx, m.vy, m.vz, m.type_mask) == (0.0, 0.0, 0.0, 3527) for m in sp[1:])
+
+
+@async_test
+async def test_px4_offboard_start_streams_setpoints_before_the_mode_change():
+    async with vehicle_with_peer(1, autopilot=mav2.MAV_AUTOPILOT_PX4) as (v, peer):
+        await v.start_offboard()
+        v.stop_setpoint_keepalive()
+        await v.wait_mode("OFFBOARD", timeout=5)
+        with peer._cond:
+            kinds = [r.msg.get_type() for r in peer.received if r.msg.get_type() != "HEARTBEAT"]
+        first_mode = kinds.index("COMMAND_LONG")
+        assert kinds[:first_mode].count("SET_POSITION_TARGET_LOCAL_NED") >= 3
+        cmd = commands_received(peer, mav2.MAV_CMD_DO_SET_MODE)[0]
+        assert (cmd.param1, cmd.param2, cmd.param3) == (1, 6, 0)
+
+
+@async_test
+async def test_setpoints_before_the_first_heartbeat_are_an_error():
+    async with Link("udpin:127.0.0.1:0", heartbeat_hz=0) as link:
+        v = Vehicle(link, name="R3")
+        with pytest.raises(Exception, match="before the vehicle's first HEARTBEAT"):
+            v.send_velocity_ned(0, 0, 0)
