@@ -20,6 +20,7 @@ from gcs_formation.frames import (
     geodetic_to_ecef,
     ned_origin_in_enu,
     ned_to_enu,
+    swap_enu_ned,
     wrap_pi,
     yaw_enu_to_ned,
     yaw_ned_to_enu,
@@ -132,6 +133,18 @@ def test_axes_at_the_equator_and_90_east():
 def test_enu_geodetic_round_trip_is_sub_millimetre(e, n, u):
     lat, lon, alt = REF.to_geodetic([e, n, u])
     np.testing.assert_allclose(REF.to_enu(lat, lon, alt), [e, n, u], atol=1e-6)
+
+
+@settings(max_examples=200)
+@given(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01), st.floats(-100, 500))
+def test_the_scalar_fast_path_equals_the_array_path(dlat, dlon, alt):
+    lat, lon = REF.lat0_deg + dlat, REF.lon0_deg + dlon
+    np.testing.assert_allclose(REF.point_to_enu(lat, lon, alt), REF.to_enu(lat, lon, alt), atol=1e-8)
+
+
+def test_scalar_swap_matches_the_array_conversion():
+    assert swap_enu_ned(1.0, 2.0, 3.0) == tuple(enu_to_ned([1.0, 2.0, 3.0])) == (2.0, 1.0, -3.0)
+    assert swap_enu_ned(*swap_enu_ned(1.0, 2.0, 3.0)) == (1.0, 2.0, 3.0)
 
 
 def test_vectorised_over_many_points():

@@ -58,6 +58,7 @@ class PymavlinkPeer:
         position_hz: float = 0.0,
         script: Script | None = None,
         send_heartbeat: bool = True,
+        clock_rate: float = 1.0,
     ) -> None:
         self.conn = mavutil.mavlink_connection(
             device, source_system=system_id, source_component=component_id, dialect="ardupilotmega"
@@ -68,6 +69,7 @@ class PymavlinkPeer:
         self.position_hz = position_hz
         self.script = script
         self.send_heartbeat = send_heartbeat
+        self.clock_rate = clock_rate  # vehicle seconds per real second (an emulator's speed-up)
         self.state = PeerState()
         self.received: list[Received] = []
         self._cond = threading.Condition()
@@ -99,7 +101,7 @@ class PymavlinkPeer:
         self.send(self.conn.mav.statustext_encode(severity, text.encode()))
 
     def time_boot_ms(self) -> int:
-        return int((time.monotonic() - self.boot_s) * 1000)
+        return int((time.monotonic() - self.boot_s) * 1000 * self.clock_rate)
 
     def _heartbeat(self) -> None:
         st = self.state

@@ -99,6 +99,17 @@ async def test_position_snapshot_is_in_the_common_enu_frame():
 
 
 @async_test
+async def test_vehicle_clock_rate_is_measured_for_a_sped_up_vehicle():
+    async with vehicle_with_peer(1, position_hz=50, clock_rate=5.0) as (v, _):
+        assert v.sim_rate == 1.0
+        await v.global_position.wait_for(lambda g: v.sim_rate != 1.0, timeout=5)
+        assert v.sim_rate == pytest.approx(5.0, rel=0.05)
+        assert v._keepalive_period_s() == pytest.approx(1 / (10 * v.sim_rate))
+        t_vehicle = v.vehicle_time_s()
+        assert t_vehicle >= v.global_position.value.time_boot_ms / 1000
+
+
+@async_test
 async def test_statustext_landed_state_and_home_are_tracked():
     async with vehicle_with_peer(1) as (v, peer):
         peer.send(peer.conn.mav.extended_sys_state_encode(0, mav2.MAV_LANDED_STATE_ON_GROUND))

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gcs_formation.flavours import GENERIC, Flavour, flavour_for
-from gcs_formation.frames import LocalTangentPlane, enu_to_ned, ned_origin_in_enu, ned_to_enu
+from gcs_formation.frames import LocalTangentPlane, ned_origin_in_enu, swap_enu_ned
 from gcs_formation.mavlink.codec import MAVLinkMessage, mavlink2
 from gcs_formation.mavlink.errors import CommandDenied, CommandTimeout, NotReady, VehicleError, VehicleTimeout
 from gcs_formation.mavlink.link import Link
@@ -126,6 +126,10 @@ class Vehicle:
         self.statustexts: deque[StatusText] = deque(maxlen=64)
         self.params: dict[str, float] = {}
         self.time_boot_ms: int | None = None  # vehicle clock of the latest timed telemetry
+        # Vehicle seconds per monotonic second (an emulator's speed-up), measured from
+        # GLOBAL_POSITION_INT over windows of >= 1 s; 1.0 until measured.
+        self.sim_rate = 1.0
+        self._rate_anchor: tuple[int, float] | None = None
 
         self._snapshot: Snapshot | None = None
         self._param_types: dict[str, int] = {}
@@ -211,14 +215,20 @@ class Vehicle:
             velocity_ned_mps=(m.vx * 0.01, m.vy * 0.01, m.vz * 0.01),
         )
         self.global_position.set(g)
+        a = self._rate_anchor
+        if a is None or g.time_boot_ms < a[0]:  # first sample, or the vehicle rebooted
+            self._rate_anchor = (g.time_boot_ms, now)
+        elif now - a[1] >= 1.0:
+            self.sim_rate = (g.time_boot_ms - a[0]) * 1e-3 / (now - a[1])
+            self._rate_anchor = (g.time_boot_ms, now)
         if self.frame is not None:
             self._update_snapshot(g)
 
     def _update_snapshot(self, g: GlobalPosition) -> None:
         self._snapshot = Snapshot(
             system_id=self.system_id or 0,
-            position_enu_m=self.frame.to_enu(g.lat_deg, g.lon_deg, g.alt_amsl_m),
-            velocity_enu_mps=ned_to_enu(g.velocity_ned_mps),
+            position_enu_m=self.frame.point_to_enu(g.lat_deg, g.lon_deg, g.alt_amsl_m),
+            velocity_enu_mps=swap_enu_ned(*g.velocity_ned_mps),
             time_boot_s=g.time_boot_ms * 1e-3,
             received_s=g.received_s,
         )
@@ -284,6 +294,15 @@ class Vehicle:
         """Monotonic seconds since the last autopilot HEARTBEAT (inf if none yet)."""
         hb = self.heartbeat.value
         return math.inf if hb is None else time.monotonic() - hb.received_s
+
+    def vehicle_time_s(self, now_s: float | None = None) -> float | None:
+        """The vehicle's clock now, s: the latest position's time_boot plus the time since, scaled
+        by ``sim_rate`` (so it follows simulated time when the vehicle runs sped up)."""
+        s = self.global_position.value
+        if s is None:
+            return None
+        now = time.monotonic() if now_s is None else now_s
+        return s.time_boot_ms * 1e-3 + (now - s.received_s) * self.sim_rate
 
     def set_frame(self, frame: LocalTangentPlane) -> None:
         """Use ``frame`` (shared by every vehicle of the formation) for ``snapshot()``."""
@@ -630,17 +649,20 @@ class Vehicle:
         """Common-frame ENU velocity (and optional acceleration) -> the vehicle's NED setpoint.
 
         Velocities do not depend on the frame origin, so no per-vehicle offset is needed."""
-        v_ned = enu_to_ned(velocity_enu_mps).tolist()
+        v_ned = swap_enu_ned(*(float(x) for x in velocity_enu_mps))
         if accel_enu_mps2 is None:
             return self.send_setpoint_ned(MASK_VELOCITY, velocity_ned_mps=v_ned)
-        return self.send_setpoint_ned(
-            MASK_VELOCITY_ACCEL, velocity_ned_mps=v_ned, accel_ned_mps2=enu_to_ned(accel_enu_mps2).tolist()
-        )
+        a_ned = swap_enu_ned(*(float(x) for x in accel_enu_mps2))
+        return self.send_setpoint_ned(MASK_VELOCITY_ACCEL, velocity_ned_mps=v_ned, accel_ned_mps2=a_ned)
+
+    def _keepalive_period_s(self) -> float:
+        # The autopilot's timeouts run on its own clock: at speed-up S send S times as often.
+        return 1.0 / (self.setpoint_keepalive_hz * max(self.sim_rate, 1.0))
 
     async def prime_setpoints(self, count: int = 5) -> None:
         """Send ``count`` zero-velocity setpoints at the keep-alive rate (PX4 wants a live
         stream before it accepts OFFBOARD), then keep the stream alive."""
-        period = 1.0 / self.setpoint_keepalive_hz
+        period = self._keepalive_period_s()
         for i in range(count):
             self.send_velocity_ned(0.0, 0.0, 0.0)
             if i < count - 1:
@@ -649,8 +671,9 @@ class Vehicle:
 
     def start_setpoint_keepalive(self) -> None:
         """While running, send a zero-velocity setpoint whenever no setpoint went out for one
-        keep-alive period (``setpoint_keepalive_hz``): PX4 leaves OFFBOARD and ArduCopter drops
-        its target when the stream stops, and a silent station should mean "stop", not "carry on"."""
+        keep-alive period (``setpoint_keepalive_hz`` in vehicle time, i.e. x ``sim_rate``): PX4
+        leaves OFFBOARD and ArduCopter drops its target when the stream stops, and a silent
+        station should mean "stop", not "carry on"."""
         if self._keepalive_task is None or self._keepalive_task.done():
             self._keepalive_task = asyncio.get_running_loop().create_task(
                 self._keepalive(), name=f"setpoint keep-alive {self}"
@@ -663,7 +686,7 @@ class Vehicle:
 
     async def _keepalive(self) -> None:
         while True:
-            period = 1.0 / self.setpoint_keepalive_hz
+            period = self._keepalive_period_s()
             await asyncio.sleep(period)
             if time.monotonic() - self._last_setpoint_s >= period:
                 self.send_velocity_ned(0.0, 0.0, 0.0)
@@ -690,4 +713,4 @@ def positions_enu(vehicles: Iterable[Vehicle]) -> tuple[NDArray[np.float64], NDA
         if s is None:
             raise VehicleError(f"{v}: no position in the common frame yet")
         snaps.append(s)
-    return np.stack([s.position_enu_m for s in snaps]), np.array([s.time_boot_s for s in snaps])
+    return np.array([s.position_enu_m for s in snaps]), np.array([s.time_boot_s for s in snaps])

@@ -12,9 +12,6 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-import numpy as np
-from numpy.typing import NDArray
-
 T = TypeVar("T")
 
 Vec3 = tuple[float, float, float]
@@ -87,8 +84,8 @@ class Snapshot:
     """
 
     system_id: int
-    position_enu_m: NDArray[np.float64]  # (3,) east, north, up in the common tangent plane
-    velocity_enu_mps: NDArray[np.float64]  # (3,)
+    position_enu_m: Vec3  # east, north, up in the common tangent plane
+    velocity_enu_mps: Vec3
     time_boot_s: float
     received_s: float
 
