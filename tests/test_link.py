@@ -272,3 +272,33 @@ async def test_tcp_link_talks_to_a_pymavlink_tcpin_vehicle():
             await inbox.wait(_count("HEARTBEAT", 3))
             await asyncio.to_thread(peer.wait, lambda rs: any(r.msg.get_srcSystem() == 255 for r in rs))
             assert link.counters.bad == 0
+
+
+@async_test
+async def test_vehicles_sharing_one_listening_port_each_get_their_own_messages():
+    async with Link("udpin:127.0.0.1:0", heartbeat_hz=20) as link:
+        inbox = Inbox()
+        link.add_handler(inbox)
+        port = link.local_address[1]
+        with (
+            PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=1) as one,
+            PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=2) as two,
+        ):
+            await inbox.wait(lambda ms: _count("HEARTBEAT", 1, 1)(ms) and _count("HEARTBEAT", 1, 2)(ms))
+            for sid in (1, 2):
+                msg = link.mav.command_long_encode(
+                    sid, 1, mav2.MAV_CMD_REQUEST_MESSAGE, 0, sid, 0, 0, 0, 0, 0, 0
+                )
+                assert link.send(msg, sid)
+
+            def got_cmd(rs):
+                return any(r.msg.get_type() == "COMMAND_LONG" for r in rs)
+
+            def got_heartbeats(rs):
+                return sum(r.msg.get_type() == "HEARTBEAT" for r in rs) >= 2
+
+            for peer in (one, two):
+                await asyncio.to_thread(peer.wait, got_cmd)
+                await asyncio.to_thread(peer.wait, got_heartbeats)  # the heartbeat goes to both
+            assert [r.msg.target_system for r in one.of_type("COMMAND_LONG")] == [1]
+            assert [r.msg.target_system for r in two.of_type("COMMAND_LONG")] == [2]

@@ -421,7 +421,7 @@ class Vehicle:
                 ack = None
                 for attempt in range(tries):
                     self.link.send(
-                        self.link.mav.command_long_encode(sid, self.component_id, command, attempt, *p)
+                        self.link.mav.command_long_encode(sid, self.component_id, command, attempt, *p), sid
                     )
                     with contextlib.suppress(TimeoutError):
                         ack = await asyncio.wait_for(acks.get(), retry_s)
@@ -561,7 +561,7 @@ class Vehicle:
         enc = name.encode("ascii")
 
         def send() -> None:
-            self.link.send(self.link.mav.param_request_read_encode(sid, self.component_id, enc, -1))
+            self.link.send(self.link.mav.param_request_read_encode(sid, self.component_id, enc, -1), sid)
 
         return await self._param_exchange(name, send, lambda v: True, f"PARAM_REQUEST_READ {name}")
 
@@ -584,7 +584,7 @@ class Vehicle:
         want = float(np.float32(value))
 
         def send() -> None:
-            self.link.send(self.link.mav.param_set_encode(sid, self.component_id, enc, wire, param_type))
+            self.link.send(self.link.mav.param_set_encode(sid, self.component_id, enc, wire, param_type), sid)
 
         def accept(v: float) -> bool:
             return float(np.float32(v)) == want
@@ -625,7 +625,8 @@ class Vehicle:
                 x, y, z, vx, vy, vz, ax, ay, az,
                 yaw_rad,
                 yaw_rate_rad_s,
-            )
+            ),
+            sid,
         )  # fmt: skip
 
     def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw: float | None = None) -> bool:

@@ -7,6 +7,11 @@
 The link sends the station's own HEARTBEAT (type GCS, autopilot INVALID) at ``heartbeat_hz``
 from (``system_id``, ``component_id``), default (255, 190). Malformed input is counted in
 ``counters.bad`` and dropped; a handler that raises is logged and does not stop the link.
+
+On a listening (udpin) link several vehicles may share the port (e.g. an emulator's ``--gcs``
+or a router): the link remembers each system's address, ``send(msg, system_id)`` goes to that
+system's address, and the heartbeat goes to every known address. Otherwise replies go to the
+last sender, as in pymavlink.
 """
 
 from __future__ import annotations
@@ -70,6 +75,7 @@ class Link:
         self._heartbeat_task: asyncio.Task[None] | None = None
         self._heartbeat_wake = asyncio.Event()
         self._open = False
+        self._addr_by_system: dict[int, Address] = {}
         self.last_rx_monotonic_s: float | None = None
 
     # ---- lifecycle -------------------------------------------------------------------------
@@ -121,12 +127,19 @@ class Link:
         return f"Link({self.endpoint.text!r})"
 
     # ---- sending ---------------------------------------------------------------------------
-    def send(self, msg: MAVLinkMessage) -> bool:
-        """Pack and send one message now (no await); False if dropped for want of a peer."""
+    def send(self, msg: MAVLinkMessage, system_id: int | None = None) -> bool:
+        """Pack and send one message now (no await); False if dropped for want of a peer.
+
+        ``system_id``: the vehicle it is for; on a udpin link it picks that vehicle's address.
+        """
+        addr = self._addr_by_system.get(system_id) if system_id is not None else None
+        return self._send_to(msg, addr)
+
+    def _send_to(self, msg: MAVLinkMessage, addr: Address | None) -> bool:
         buf = self.codec.encode(msg)
         c = self.counters
         t = self._transport
-        if not t.write(buf):
+        if not t.write(buf, addr):
             c.tx_no_peer += 1
             return False
         c.tx_errors = t.tx_errors
@@ -137,14 +150,16 @@ class Link:
         return True
 
     def send_heartbeat(self) -> bool:
-        """The station's HEARTBEAT: type GCS, autopilot INVALID, state ACTIVE."""
-        ok = self.send(
-            self.mav.heartbeat_encode(
+        """The station's HEARTBEAT (type GCS, autopilot INVALID, state ACTIVE), to every peer."""
+        addrs = set(self._addr_by_system.values())
+        ok = False
+        for addr in addrs if len(addrs) > 1 else (None,):  # None: the transport's own peer
+            msg = self.mav.heartbeat_encode(
                 mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE
             )
-        )
-        if ok:
-            self.counters.heartbeats_sent += 1
+            if self._send_to(msg, addr):
+                ok = True
+                self.counters.heartbeats_sent += 1
         return ok
 
     def set_heartbeat_rate(self, hz: float) -> None:
@@ -188,7 +203,7 @@ class Link:
 
         return remove
 
-    def _on_bytes(self, data: bytes, stream: bool) -> None:
+    def _on_bytes(self, data: bytes, stream: bool, addr: Address | None = None) -> None:
         c = self.counters
         c.rx_bytes += len(data)
         codec = self.codec
@@ -199,8 +214,11 @@ class Link:
         self.last_rx_monotonic_s = time.monotonic()
         tlog = self.tlog
         now = time.time() if tlog is not None else 0.0
+        by_system = self._addr_by_system if addr is not None and self.endpoint.listens else None
         for m in msgs:
             c.rx += 1
+            if by_system is not None:
+                by_system[m._header.srcSystem] = addr
             if tlog is not None:
                 tlog.write(m.get_msgbuf(), now)
             for h in self._by_system.get(m._header.srcSystem, ()):

@@ -1,9 +1,10 @@
 """asyncio byte transports for one connection string: UDP (listen or talk first) and a TCP client.
 
-A transport moves bytes only; it calls ``on_bytes(data, stream)`` for what arrives
-(``stream`` False for a whole datagram, True for a piece of a TCP stream) and ``write(buf)``
-sends one packet, returning False when there is nobody to send to yet (udpin before the
-peer's first datagram) or the connection is down.
+A transport moves bytes only; it calls ``on_bytes(data, stream, addr)`` for what arrives
+(``stream`` False for a whole datagram, True for a piece of a TCP stream; ``addr`` the sender
+of a datagram) and ``write(buf, addr=None)`` sends one packet (to ``addr`` if given, on UDP),
+returning False when there is nobody to send to yet (udpin before the peer's first datagram)
+or the connection is down.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from gcs_formation.mavlink.errors import LinkError
 
 log = logging.getLogger(__name__)
 
-OnBytes = Callable[[bytes, bool], None]
 Address = tuple[str, int]
+OnBytes = Callable[[bytes, bool, "Address | None"], None]
 
 
 class Transport:
@@ -32,7 +33,7 @@ class Transport:
     async def open(self) -> None:
         raise NotImplementedError
 
-    def write(self, buf: bytes) -> bool:
+    def write(self, buf: bytes, addr: Address | None = None) -> bool:
         raise NotImplementedError
 
     async def close(self) -> None:
@@ -90,10 +91,11 @@ class UdpTransport(Transport):
     def _received(self, data: bytes, addr: Address) -> None:
         if self.endpoint.listens:
             self._peer = addr  # replies go to the last sender, as pymavlink's udpin does
-        self._on_bytes(data, False)
+        self._on_bytes(data, False, addr)
 
-    def write(self, buf: bytes) -> bool:
-        t, peer = self._transport, self._peer
+    def write(self, buf: bytes, addr: Address | None = None) -> bool:
+        t = self._transport
+        peer = addr if addr is not None else self._peer
         if t is None or peer is None or t.is_closing():
             return False
         t.sendto(buf, peer)
@@ -154,7 +156,7 @@ class TcpTransport(Transport):
             except OSError:
                 data = b""
             if data:
-                self._on_bytes(data, True)
+                self._on_bytes(data, True, None)
                 continue
             self._drop_writer()
             while not self._closing:
@@ -171,7 +173,7 @@ class TcpTransport(Transport):
             self._writer.close()
             self._writer = None
 
-    def write(self, buf: bytes) -> bool:
+    def write(self, buf: bytes, addr: Address | None = None) -> bool:
         w = self._writer
         if w is None or w.is_closing():
             return False
