@@ -1,0 +1,1072 @@
+"""The emulated autopilot: modes, arming, commands, setpoints, failsafes and parameters.
+
+One ``Autopilot`` per vehicle. It owns the airframe (sitl.vehicle_model), steps it once per
+control period on simulated time, and answers decoded MAVLink messages. It never touches a
+socket: ``handle(msg, link)`` returns the replies for the sender, ``outbox`` collects messages
+for every link (STATUSTEXT), and sitl.endpoint moves bytes.
+
+Frames: ENU inside, origin at the vehicle's own home; every NED or geodetic quantity from the
+wire goes through sitl.frames. Time: ``t_s`` is simulated seconds since boot, and every timer
+here (readiness, auto-disarm, setpoint timeouts) runs on it.
+
+Untrusted input: every field that reaches the flight logic is checked (finite, in range);
+a bad setpoint is counted in ``counters`` and dropped whole, never integrated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl import frames
+from sitl.flavours import (
+    GUIDED,
+    HOLD,
+    LAND,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+    MAV_RESULT_UNSUPPORTED,
+    OFFBOARD,
+    RTL,
+    TAKEOFF,
+    Flavour,
+)
+from sitl.frames import Geodetic, TangentPlane
+from sitl.params import ParamSpec, ParamTable
+from sitl.shaper import ReferenceShaper
+from sitl.vehicle_model import CONTROL_PERIOD_S, GAIN_PARAMS, Setpoint, VehicleModel
+
+FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: skip the checks
+
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_NOTICE = 5
+MAV_SEVERITY_INFO = 6
+
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+MAV_LANDED_STATE_TAKEOFF = 3
+MAV_LANDED_STATE_LANDING = 4
+
+# SET_POSITION_TARGET type_mask bits (POSITION_TARGET_TYPEMASK)
+_MASK_POS = 0x7
+_MASK_VEL = 0x38
+_MASK_ACC = 0x1C0
+_MASK_YAW = 0x400
+_MASK_YAW_RATE = 0x800
+
+_FRAME_LOCAL_NED = 1
+_FRAME_LOCAL_OFFSET_NED = 7
+_FRAME_BODY_NED = 8
+_FRAME_BODY_OFFSET_NED = 9
+_FRAME_GLOBAL = 0
+_FRAME_GLOBAL_RELATIVE_ALT = 3
+_FRAME_GLOBAL_INT = 5
+_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+
+# Sanity bounds on targets: beyond these a value is a bug or an attack, not a command.
+MAX_TARGET_DISTANCE_M = 10_000.0
+MAX_TARGET_ALT_M = 1_000.0
+MAX_TARGET_SPEED_M_S = 100.0
+MAX_TARGET_ACCEL_M_S2 = 50.0
+MAX_TARGET_YAW_RATE_RAD_S = 20.0
+
+# Navigation sub-states (what the flight logic is doing right now, whatever the mode's name).
+NAV_GROUND = "ground"  # on the ground: motors off (disarmed) or idling (armed)
+NAV_TAKEOFF = "takeoff"
+NAV_HOLD = "hold"  # brake to a stop, then hold that point
+NAV_TARGET = "target"  # follow the client's SET_POSITION_TARGET_*
+NAV_LAND = "land"
+NAV_RTL_CLIMB = "rtl-climb"
+NAV_RTL_RETURN = "rtl-return"
+
+
+@dataclass
+class Counters:
+    """What the vehicle dropped or refused, for tests, SYS_STATUS and the launcher's exit line."""
+
+    rx_datagrams: int = 0
+    rx_messages: int = 0
+    rx_bad: int = 0  # bad CRC, bad prefix, bad length, undecodable
+    rx_truncated: int = 0  # a datagram ending inside a message
+    rx_unknown: int = 0  # CRC can't be checked: message id not in the dialect
+    rx_not_for_us: int = 0
+    rx_unhandled: int = 0  # well-formed, for us, but a message type the vehicle ignores
+    commands: int = 0
+    setpoints_accepted: int = 0
+    setpoints_rejected: int = 0  # NaN/inf, out of bounds, unsupported frame or mask
+    setpoints_ignored: int = 0  # valid but not applicable now (mode, on the ground)
+    params_rejected: int = 0
+    tx_datagrams: int = 0
+    tx_messages: int = 0
+    tx_errors: int = 0  # ICMP port unreachable and friends (nobody listening)
+
+    @property
+    def rx_dropped(self) -> int:
+        """Datagrams or messages dropped as malformed or unknown."""
+        return self.rx_bad + self.rx_truncated + self.rx_unknown
+
+
+@dataclass
+class Target:
+    """A client's position target, ENU, converted and checked; None fields were masked out."""
+
+    pos: tuple[float, float, float] | None
+    vel: tuple[float, float, float] | None
+    acc: tuple[float, float, float] | None
+    yaw: float | None  # ENU, rad
+    yaw_rate: float | None  # ENU, rad/s
+    t_s: float
+
+
+class LinkContext:
+    """What the autopilot needs from the link a message came on (sitl.endpoint provides it)."""
+
+    def set_message_interval(self, msg_id: int, interval_s: float | None) -> bool:
+        """Set a stream's interval (None = its default, inf = off); False if not streamable."""
+        raise NotImplementedError
+
+    def message_interval(self, msg_id: int) -> float | None:
+        """Current interval of a stream, s (inf = off), None if not streamable."""
+        raise NotImplementedError
+
+    def request_data_stream(self, stream_id: int, rate_hz: float, start: bool) -> None:
+        """Legacy REQUEST_DATA_STREAM (MAVProxy sends it to ArduPilot)."""
+        raise NotImplementedError
+
+
+def airframe_param_specs(model: VehicleModel) -> list[tuple[ParamSpec, str, float]]:
+    """(spec, field, wire-unit scale) for the airframe's constants, limits and tracking gains.
+
+    The field is a QuadrotorParams or TrackingGains name; wire value = SI value x scale.
+    """
+    p = model.params
+    deg = math.degrees
+    rows = [
+        ("SIM_MASS", "mass_kg", 1.0, 0.05, 50.0, "vehicle mass, kg"),
+        ("SIM_TWR", "thrust_to_weight", 1.0, 1.1, 10.0, "max thrust / weight"),
+        (
+            "SIM_ANG_ACC_MAX",
+            "max_ang_acc_rad_s2",
+            1.0,
+            1.0,
+            1000.0,
+            "roll/pitch angular accel limit, rad/s^2",
+        ),
+        ("SIM_YAW_ACC_MAX", "max_yaw_acc_rad_s2", 1.0, 0.5, 1000.0, "yaw angular accel limit, rad/s^2"),
+        ("SIM_TILT_MAX", "max_tilt_rad", deg(1.0), 5.0, 80.0, "tilt limit, deg"),
+        ("SIM_RATE_MAX", "max_rate_rad_s", deg(1.0), 10.0, 2000.0, "roll/pitch rate limit, deg/s"),
+        ("SIM_YAWRATE_MAX", "max_yaw_rate_rad_s", deg(1.0), 5.0, 1000.0, "yaw rate limit, deg/s"),
+        ("SIM_SPEED_XY", "max_speed_xy_m_s", 1.0, 0.5, 50.0, "horizontal speed limit, m/s"),
+        ("SIM_CLIMB_MAX", "max_climb_m_s", 1.0, 0.2, 20.0, "climb speed limit, m/s"),
+        ("SIM_DESCENT_MAX", "max_descent_m_s", 1.0, 0.2, 20.0, "descent speed limit, m/s"),
+        ("SIM_ACC_XY", "max_accel_xy_m_s2", 1.0, 0.5, 50.0, "horizontal acceleration limit, m/s^2"),
+        ("SIM_ACC_UP", "max_accel_up_m_s2", 1.0, 0.5, 50.0, "upward acceleration limit, m/s^2"),
+        ("SIM_ACC_DOWN", "max_accel_down_m_s2", 1.0, 0.5, 9.8, "downward acceleration limit, m/s^2"),
+    ]
+    for name, attr in GAIN_PARAMS.items():
+        rows.append((name, attr, 1.0, 0.01, 0.999, f"tracking controller {attr} (SPEC §5), per sample"))
+    out = []
+    for name, attr, scale, lo, hi, doc in rows:
+        src = model.gains if name in GAIN_PARAMS else p
+        v = getattr(src, attr) * scale
+        if not math.isfinite(v):
+            continue
+        out.append((ParamSpec(name, min(max(v, lo), hi), lo, hi, doc=doc), attr, scale))
+    return out
+
+
+class Autopilot:
+    """One emulated vehicle: flight logic on simulated time plus the MAVLink message handlers."""
+
+    def __init__(
+        self,
+        sysid: int,
+        flavour: Flavour,
+        home: Geodetic,
+        ready_delay_s: float = 2.0,
+        model: VehicleModel | None = None,
+        boot_unix_s: float = 0.0,
+    ) -> None:
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"system id {sysid} not in 1..255")
+        if not (math.isfinite(ready_delay_s) and ready_delay_s >= 0.0):
+            raise ValueError(f"ready delay {ready_delay_s!r} s must be >= 0")
+        self.sysid = sysid
+        self.compid = 1
+        self.flavour = flavour
+        self.home = home
+        self.plane = TangentPlane(home)
+        self.ready_delay_s = ready_delay_s
+        self.boot_unix_s = boot_unix_s
+        self.model = model if model is not None else VehicleModel()
+        self.dt_s = CONTROL_PERIOD_S
+        self.t_s = 0.0
+        self._steps = 0
+        self.counters = Counters()
+        self.outbox: list = []  # messages for every link (STATUSTEXT), drained by the endpoint
+        self._codec = mavlink.MAVLink(None, sysid, 1)  # only for its *_encode helpers
+
+        self._airframe_params = airframe_param_specs(self.model)
+        specs = flavour.param_specs(sysid) + [s for s, _, _ in self._airframe_params]
+        self.params = ParamTable(specs, bytewise=flavour.bytewise_params)
+        self.params.on_change = self._on_param_change
+
+        self.mode = flavour.initial_mode
+        self.armed = False
+        self.nav = NAV_GROUND
+        self._braking = False
+        self._hold_pos = (0.0, 0.0, 0.0)
+        self._takeoff_alt = 0.0
+        self._landed_after_flight = False
+        self._ground_since = 0.0
+        self._airborne = False
+        self.target: Target | None = None
+        self._last_setpoint_t = -math.inf  # any SET_POSITION_TARGET_* (PX4 offboard signal)
+        self._speed_override: float | None = None
+        self._gps_announced = False
+        self._ready_announced = False
+        self.shaper = ReferenceShaper(self._limits())
+        y0 = self.model.yaw_enu_rad
+        self.shaper.reset(self.model.position_enu, (0.0, 0.0, 0.0), y0)
+        self._yaw_target: float | None = y0
+        self.setpoint: Setpoint | None = None
+
+    # ------------------------------------------------------------------ state read-outs
+    @property
+    def gps_fixed(self) -> bool:
+        """GPS 3D fix: half-way through the readiness delay (ArduCopter: fix first, then EKF)."""
+        return self.t_s >= 0.5 * self.ready_delay_s
+
+    @property
+    def ready(self) -> bool:
+        """Position estimate good: arming allowed (the readiness delay has passed)."""
+        return self.t_s >= self.ready_delay_s
+
+    @property
+    def mode_info(self):
+        return self.flavour.mode_info(self.mode)
+
+    @property
+    def behaviour(self) -> str:
+        info = self.mode_info
+        return info.behaviour if info is not None else HOLD
+
+    @property
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE for EXTENDED_SYS_STATE."""
+        if not self.armed:
+            return MAV_LANDED_STATE_ON_GROUND if self.model.landed else MAV_LANDED_STATE_IN_AIR
+        if self.nav == NAV_TAKEOFF:
+            return MAV_LANDED_STATE_TAKEOFF
+        if self.nav == NAV_GROUND or (self.model.landed and not self._airborne):
+            return MAV_LANDED_STATE_ON_GROUND
+        if self.nav == NAV_LAND:
+            return MAV_LANDED_STATE_LANDING
+        return MAV_LANDED_STATE_IN_AIR
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(self.t_s * 1000.0) & 0xFFFFFFFF
+
+    @property
+    def time_usec(self) -> int:
+        return int(self.t_s * 1e6)
+
+    def geodetic(self) -> tuple[float, float, float]:
+        """(lat deg, lon deg, alt m AMSL) of the vehicle now."""
+        return self.plane.to_geodetic(self.model.position_enu)
+
+    # ------------------------------------------------------------------ parameters
+    def _limits(self):
+        p = self.model.params
+        lim = self.flavour.shaper_limits(self.params, p.max_speed_xy_m_s, p.max_accel_xy_m_s2)
+        lim.speed_up_m_s = min(lim.speed_up_m_s, p.max_climb_m_s)
+        lim.speed_down_m_s = min(lim.speed_down_m_s, p.max_descent_m_s)
+        lim.accel_z_m_s2 = min(lim.accel_z_m_s2, p.max_accel_up_m_s2, p.max_accel_down_m_s2)
+        lim.yaw_rate_rad_s = min(lim.yaw_rate_rad_s, p.max_yaw_rate_rad_s)
+        if self._speed_override is not None:
+            lim.speed_xy_m_s = min(lim.speed_xy_m_s, self._speed_override)
+        return lim
+
+    def _on_param_change(self, name: str, value: float) -> None:
+        """Apply a changed parameter; ValueError (an inconsistent airframe) keeps the old value."""
+        for spec, attr, scale in self._airframe_params:
+            if spec.name == name:
+                self.model.set_param(attr, value / scale)
+        old = self.params.values[name]
+        self.params.values[name] = value
+        try:
+            self.shaper.limits = self._limits()
+        finally:
+            self.params.values[name] = old
+
+    # ------------------------------------------------------------------ messages out
+    def statustext(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
+        """Queue a STATUSTEXT for every link (50 characters at most on the wire)."""
+        self.outbox.append(self._codec.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+
+    def _ack(self, msg, command: int, result: int):
+        return self._codec.command_ack_encode(
+            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+
+    # ------------------------------------------------------------------ flight logic
+    def step(self) -> None:
+        """Advance the vehicle by one control period (To, simulated)."""
+        dt = self.dt_s
+        self._announce()
+        sp = self._flight_logic(dt) if self.armed else None
+        self.setpoint = sp
+        self.model.step(sp, dt)
+        self._steps += 1
+        self.t_s = self._steps * dt  # no accumulated round-off in the stream schedule
+        landed = self.model.landed
+        if not landed:
+            self._airborne = True
+        elif self._airborne:
+            self._airborne = False
+            self._touched_down()
+
+    def _announce(self) -> None:
+        if not self._gps_announced and self.gps_fixed:
+            self._gps_announced = True
+            self.statustext("GPS 1: detected as u-blox at 230400 baud")
+        if not self._ready_announced and self.ready:
+            self._ready_announced = True
+            if self.flavour.name == "ardupilot":
+                self.statustext("EKF3 IMU0 is using GPS")
+            else:
+                self.statustext("Ready for takeoff!")
+
+    def _touched_down(self) -> None:
+        """The airframe reached the ground from the air (or a take-off never lifted)."""
+        if self.armed and self.nav != NAV_TAKEOFF:
+            self._go_ground(after_flight=True)
+
+    def _go_ground(self, after_flight: bool) -> None:
+        self.nav = NAV_GROUND
+        self._landed_after_flight = after_flight
+        self._ground_since = self.t_s
+        self.target = None
+
+    def _flight_logic(self, dt: float) -> Setpoint | None:
+        m = self.model
+        # Auto-disarm: idling on the ground too long (not taken off, or landed).
+        if self.nav == NAV_GROUND:
+            delay = self.flavour.disarm_delay_s(
+                self.params, self._landed_after_flight, self.behaviour == LAND
+            )
+            if self.t_s - self._ground_since >= delay:
+                self._disarm("auto")
+                return None
+        self._failsafes()
+        if self.nav == NAV_GROUND:
+            if self.behaviour == OFFBOARD and self._offboard_wants_up():
+                self._start_flying(NAV_TARGET)
+            else:
+                self.shaper.reset(m.position_enu, (0.0, 0.0, 0.0), m.yaw_enu_rad)
+                self._yaw_target = m.yaw_enu_rad
+                return None
+        sh = self.shaper
+        zero2, zero = (0.0, 0.0), 0.0
+        if self.nav == NAV_TAKEOFF:
+            vz = self.flavour.takeoff_speed_m_s(self.params)
+            err = self._takeoff_alt - sh.p[2]
+            sh.step(
+                dt,
+                (self._hold_pos[0], self._hold_pos[1]),
+                zero2,
+                zero2,
+                None,
+                min(vz, max(err, 0.0) * 2.0 + 0.05),
+                0.0,
+            )
+            if sh.p[2] >= self._takeoff_alt - 0.02 or err <= 0.0:
+                self._takeoff_done()
+        elif self.nav == NAV_HOLD:
+            if self._braking:
+                sh.step(dt, None, zero2, zero2, None, zero, zero)
+                if sh.speed() < 0.05 and math.hypot(sh.a[0], sh.a[1]) < 0.2:
+                    self._braking = False
+                    self._hold_pos = (sh.p[0], sh.p[1], sh.p[2])
+            else:
+                hp = self._hold_pos
+                sh.step(dt, (hp[0], hp[1]), zero2, zero2, hp[2], zero, zero)
+        elif self.nav == NAV_TARGET:
+            return self._follow_target(dt)
+        elif self.nav == NAV_LAND:
+            hp = self._hold_pos
+            if self._braking:
+                sh.step(dt, None, zero2, zero2, None, zero, zero)
+                if sh.speed() < 0.05:
+                    self._braking = False
+                    self._hold_pos = (sh.p[0], sh.p[1], sh.p[2])
+            else:
+                vz = -self.flavour.land_speed_m_s(self.params)
+                # Faster while high, as both autopilots do; never wind the reference below ground.
+                if m.position_enu[2] > 10.0:
+                    vz = -sh.limits.speed_down_m_s
+                if sh.p[2] < -0.3:
+                    vz = 0.0
+                sh.step(dt, (hp[0], hp[1]), zero2, zero2, None, vz, zero)
+        elif self.nav == NAV_RTL_CLIMB:
+            alt = self._takeoff_alt
+            sh.step(dt, (self._hold_pos[0], self._hold_pos[1]), zero2, zero2, alt, zero, zero)
+            if abs(sh.p[2] - alt) < 0.1 and sh.speed() < 0.2:
+                self.nav = NAV_RTL_RETURN
+        elif self.nav == NAV_RTL_RETURN:
+            alt = self._takeoff_alt
+            sh.step(dt, (0.0, 0.0), zero2, zero2, alt, zero, zero)
+            if math.hypot(sh.p[0], sh.p[1]) < 0.05 and sh.speed() < 0.05:
+                self._hold_pos = (0.0, 0.0, alt)
+                self.nav = NAV_LAND
+                self._braking = False
+        sh.step_yaw(dt, self._yaw_target, 0.0)
+        return Setpoint(
+            (sh.p[0], sh.p[1], sh.p[2]),
+            (sh.v[0], sh.v[1], sh.v[2]),
+            (sh.a[0], sh.a[1], sh.a[2]),
+            sh.yaw,
+            sh.yaw_rate,
+        )
+
+    def _follow_target(self, dt: float) -> Setpoint:
+        sh = self.shaper
+        tg = self.target
+        if tg is None:  # no target yet: hold where we are
+            self._start_hold()
+            return self._flight_logic(dt)
+        vel = tg.vel if tg.vel is not None else (0.0, 0.0, 0.0)
+        acc = tg.acc if tg.acc is not None else (0.0, 0.0, 0.0)
+        timeout = self.flavour.velocity_timeout_s
+        if timeout is not None and (tg.vel is not None or tg.acc is not None) and self.t_s - tg.t_s > timeout:
+            # ArduCopter (GUIDED_POSVEL_TIMEOUT_MS): the velocity and acceleration parts of a
+            # target expire; a velocity-only target becomes a stop.
+            if tg.pos is None:
+                self.statustext("Guided: velocity target timed out, stopping", MAV_SEVERITY_NOTICE)
+                self._start_hold()
+                return self._flight_logic(dt)
+            self.target = Target(tg.pos, None, None, tg.yaw, tg.yaw_rate, tg.t_s)
+            vel, acc = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        if tg.pos is not None:
+            sh.step(dt, (tg.pos[0], tg.pos[1]), (vel[0], vel[1]), (acc[0], acc[1]), tg.pos[2], vel[2], acc[2])
+        else:
+            sh.step(dt, None, (vel[0], vel[1]), (acc[0], acc[1]), None, vel[2], acc[2])
+        if tg.yaw is not None:
+            self._yaw_target = tg.yaw
+            sh.step_yaw(dt, tg.yaw, 0.0)
+        elif tg.yaw_rate is not None:
+            self._yaw_target = None
+            sh.step_yaw(dt, None, tg.yaw_rate)
+        else:
+            if self._yaw_target is None:
+                self._yaw_target = sh.yaw
+            sh.step_yaw(dt, self._yaw_target, 0.0)
+        ref_v = (sh.v[0], sh.v[1], sh.v[2])
+        ref_a = (sh.a[0], sh.a[1], sh.a[2])
+        if tg.pos is None:
+            # Velocity-only: no position reference, so nothing to wind up (issue 3, part 2).
+            return Setpoint(None, ref_v, ref_a, sh.yaw, sh.yaw_rate)
+        return Setpoint((sh.p[0], sh.p[1], sh.p[2]), ref_v, ref_a, sh.yaw, sh.yaw_rate)
+
+    def _offboard_wants_up(self) -> bool:
+        tg = self.target
+        if tg is None or self.t_s - self._last_setpoint_t > (
+            self.flavour.offboard_loss_s(self.params) or 1.0
+        ):
+            return False
+        if tg.vel is not None and tg.vel[2] > 0.1:
+            return True
+        return tg.pos is not None and tg.pos[2] > self.model.position_enu[2] + 0.1
+
+    def _failsafes(self) -> None:
+        loss = self.flavour.offboard_loss_s(self.params)
+        if self.behaviour == OFFBOARD and loss is not None and self.t_s - self._last_setpoint_t > loss:
+            self.statustext("Failsafe: no offboard signal, switching to Hold", MAV_SEVERITY_WARNING)
+            self._set_mode(self.flavour.hold_mode)
+
+    def _start_flying(self, nav: str) -> None:
+        m = self.model
+        self.shaper.reset(m.position_enu, m.velocity_enu, m.yaw_enu_rad)
+        self._yaw_target = m.yaw_enu_rad
+        self.nav = nav
+
+    def _start_hold(self) -> None:
+        """Brake to a stop, then hold (BRAKE/LOITER/hold behaviour, also after a timeout)."""
+        if self.nav == NAV_GROUND:
+            return
+        self.nav = NAV_HOLD
+        self._braking = True
+        self.target = None
+        # The position reference restarts at the vehicle so a velocity-only phase (which had
+        # no position reference) leaves no step behind; velocity and acceleration stay C1.
+        self.shaper.reset_position(self.model.position_enu)
+        if self._yaw_target is None:
+            self._yaw_target = self.shaper.yaw
+
+    def _takeoff_done(self) -> None:
+        self._hold_pos = (self._hold_pos[0], self._hold_pos[1], self._takeoff_alt)
+        self.nav = NAV_HOLD
+        self._braking = False
+        if self.flavour.after_takeoff_mode is not None and self.behaviour == TAKEOFF:
+            self.mode = self.flavour.after_takeoff_mode
+
+    # ------------------------------------------------------------------ mode / arm changes
+    def _set_mode(self, custom_mode: int) -> None:
+        """Enter a mode (already validated) and start its behaviour from the current state."""
+        old = self.mode
+        self.mode = custom_mode
+        beh = self.behaviour
+        airborne = self.nav != NAV_GROUND
+        if beh == HOLD:
+            if airborne:
+                self._start_hold()
+        elif beh == GUIDED:
+            if airborne and not (old == custom_mode and self.nav == NAV_TARGET):
+                self._start_hold()
+        elif beh == OFFBOARD:
+            if airborne:
+                self.shaper.reset_position(self.model.position_enu)
+                self.nav = NAV_TARGET
+        elif beh == TAKEOFF:
+            if airborne:
+                self._start_hold()
+            elif self.armed:
+                alt = self.flavour.takeoff_alt_rel_m(math.nan, self.home.alt_m, self.params)
+                self._begin_takeoff(alt if alt is not None else 2.5)
+        elif beh == LAND:
+            if airborne:
+                self._start_hold()
+                self.nav = NAV_LAND
+        elif beh == RTL and airborne:
+            sh = self.shaper
+            self.nav = NAV_RTL_CLIMB
+            self.target = None
+            self._hold_pos = (sh.p[0], sh.p[1], sh.p[2])
+            self._takeoff_alt = max(sh.p[2], self.flavour.rtl_alt_m(self.params))
+
+    def _begin_takeoff(self, alt_rel_m: float) -> None:
+        m = self.model
+        self._start_flying(NAV_TAKEOFF)
+        self._hold_pos = m.position_enu
+        self._takeoff_alt = alt_rel_m
+        self.target = None
+
+    def _arm(self) -> None:
+        self.armed = True
+        self._go_ground(after_flight=False)
+        self.statustext("Arming motors" if self.flavour.name == "ardupilot" else "Armed by external command")
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.nav = NAV_GROUND
+        self.target = None
+        self.setpoint = None
+        if why == "auto":
+            self.statustext(
+                "Disarming motors" if self.flavour.name == "ardupilot" else "Disarmed by auto disarm"
+            )
+        else:
+            self.statustext(
+                "Disarming motors" if self.flavour.name == "ardupilot" else "Disarmed by external command"
+            )
+
+    # ------------------------------------------------------------------ message dispatch
+    def handle(self, msg, link: LinkContext) -> list:
+        """Act on one decoded message from a client; return the replies for its sender."""
+        name = msg.get_type()
+        handler = _HANDLERS.get(name)
+        if handler is None:
+            self.counters.rx_unhandled += 1
+            return []
+        return handler(self, msg, link)
+
+    def _for_me(self, msg, component_field: bool = True) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0) if component_field else 0
+        if ts not in (0, self.sysid) or tc not in (0, self.compid):
+            self.counters.rx_not_for_us += 1
+            return False
+        return True
+
+    def _on_heartbeat(self, msg, link) -> list:
+        return []
+
+    def _on_command_long(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        return self._command(msg, link, msg.command, p, None)
+
+    def _on_command_int(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        return self._command(msg, link, msg.command, p, msg.frame)
+
+    def _command(self, msg, link, cmd: int, p: list[float], frame: int | None) -> list:
+        self.counters.commands += 1
+        replies: list = []
+        handler = _COMMANDS.get(cmd)
+        result = MAV_RESULT_UNSUPPORTED if handler is None else handler(self, p, frame, replies, link)
+        return [self._ack(msg, cmd, result), *replies]
+
+    # --- individual commands: return MAV_RESULT, may append messages to send after the ack
+    def _cmd_arm_disarm(self, p, frame, out, link) -> int:
+        force = p[1] == FORCE_MAGIC
+        if p[0] == 1.0:
+            if self.armed:
+                return MAV_RESULT_ACCEPTED
+            if not force:
+                if not self.ready:
+                    self.statustext(self.flavour.text_not_ready, MAV_SEVERITY_CRITICAL)
+                    return self.flavour.refused
+                info = self.mode_info
+                if info is None or not info.armable:
+                    self.statustext(self.flavour.text_mode_not_armable, MAV_SEVERITY_CRITICAL)
+                    return self.flavour.refused
+                if not self.model.landed:
+                    self.statustext(self.flavour.text_mode_not_armable, MAV_SEVERITY_CRITICAL)
+                    return self.flavour.refused
+            self._arm()
+            return MAV_RESULT_ACCEPTED
+        if p[0] == 0.0:
+            if not self.armed:
+                return MAV_RESULT_ACCEPTED
+            if not force and self.nav != NAV_GROUND and not self.model.landed:
+                self.statustext(self.flavour.text_disarm_in_air, MAV_SEVERITY_CRITICAL)
+                return self.flavour.refused
+            self._disarm("command")
+            return MAV_RESULT_ACCEPTED
+        return MAV_RESULT_DENIED
+
+    def _cmd_takeoff(self, p, frame, out, link) -> int:
+        alt_field = p[6]
+        if frame in (_FRAME_GLOBAL_RELATIVE_ALT, _FRAME_GLOBAL_RELATIVE_ALT_INT) and math.isfinite(alt_field):
+            alt_field = alt_field + (self.home.alt_m if self.flavour.name == "px4" else 0.0)
+        alt = self.flavour.takeoff_alt_rel_m(alt_field, self.home.alt_m, self.params)
+        if alt is None:
+            self.statustext(f"Takeoff: bad altitude {p[6]!r}", MAV_SEVERITY_WARNING)
+            return MAV_RESULT_DENIED
+        if not self.armed:
+            self.statustext(self.flavour.text_takeoff_disarmed, MAV_SEVERITY_WARNING)
+            return self.flavour.refused
+        if self.nav != NAV_GROUND:
+            self.statustext("Takeoff: already flying", MAV_SEVERITY_WARNING)
+            return self.flavour.refused
+        if self.flavour.takeoff_mode is not None:
+            self.mode = self.flavour.takeoff_mode
+        else:
+            info = self.mode_info
+            if info is None or not info.can_takeoff:
+                self.statustext(
+                    f"Takeoff: not possible in {self.flavour.mode_name(self.mode)}", MAV_SEVERITY_WARNING
+                )
+                return self.flavour.refused
+        self._begin_takeoff(alt)
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_land(self, p, frame, out, link) -> int:
+        if self.mode == self.flavour.land_mode and self.nav in (NAV_LAND, NAV_GROUND):
+            return MAV_RESULT_ACCEPTED  # a resend: already landing
+        self._set_mode(self.flavour.land_mode)
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_rtl(self, p, frame, out, link) -> int:
+        self._set_mode(self.flavour.rtl_mode)
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_set_mode(self, p, frame, out, link) -> int:
+        # param1 carries MAV_MODE_FLAG bits; clients set the armed bit too (129): ignore it.
+        if not math.isfinite(p[0]) or not (int(p[0]) & 1):
+            return MAV_RESULT_DENIED
+        mode = self.flavour.custom_mode_from_command(p[1], p[2])
+        if mode is None:
+            return MAV_RESULT_DENIED
+        return self._request_mode(mode)
+
+    def _request_mode(self, mode: int) -> int:
+        info = self.flavour.mode_info(mode)
+        if info is None:
+            self.statustext(
+                f"Mode change failed: {self.flavour.mode_name(mode)} not available", MAV_SEVERITY_WARNING
+            )
+            return MAV_RESULT_FAILED if self.flavour.name == "ardupilot" else MAV_RESULT_DENIED
+        canonical = next(k for k, v in self.flavour.modes.items() if v is info)
+        if info.behaviour == OFFBOARD:
+            loss = self.flavour.offboard_loss_s(self.params) or 1.0
+            if self.t_s - self._last_setpoint_t > min(loss, 1.0):
+                self.statustext("Switching to Offboard is currently not available", MAV_SEVERITY_WARNING)
+                return self.flavour.refused
+        if canonical != self.mode:
+            self._set_mode(canonical)
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_set_message_interval(self, p, frame, out, link) -> int:
+        mid, interval_us = p[0], p[1]
+        if not (math.isfinite(mid) and math.isfinite(interval_us)) or mid != int(mid) or not 0 <= mid < 2**24:
+            return MAV_RESULT_DENIED
+        if interval_us == -1:
+            interval = math.inf
+        elif interval_us == 0:
+            interval = None
+        elif interval_us > 0:
+            interval = max(interval_us * 1e-6, 0.001)
+        else:
+            return MAV_RESULT_DENIED
+        return (
+            MAV_RESULT_ACCEPTED if link.set_message_interval(int(mid), interval) else MAV_RESULT_UNSUPPORTED
+        )
+
+    def _cmd_get_message_interval(self, p, frame, out, link) -> int:
+        mid = p[0]
+        if not math.isfinite(mid) or mid != int(mid) or not 0 <= mid < 2**24:
+            return MAV_RESULT_DENIED
+        iv = link.message_interval(int(mid))
+        us = 0 if iv is None else (-1 if math.isinf(iv) else round(iv * 1e6))
+        out.append(self._codec.message_interval_encode(int(mid), us))
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_request_message(self, p, frame, out, link) -> int:
+        from sitl.telemetry import build_message  # telemetry imports this module
+
+        mid = p[0]
+        if not math.isfinite(mid) or mid != int(mid) or not 0 <= mid < 2**24:
+            return MAV_RESULT_DENIED
+        m = build_message(int(mid), self, requested=True)
+        if m is None:
+            return MAV_RESULT_UNSUPPORTED
+        out.append(m)
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_request_capabilities(self, p, frame, out, link) -> int:
+        from sitl.telemetry import build_message
+
+        out.append(build_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, self, requested=True))
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_get_home(self, p, frame, out, link) -> int:
+        from sitl.telemetry import build_message
+
+        m = build_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION, self, requested=True)
+        if m is None:
+            return self.flavour.refused
+        out.append(m)
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_change_speed(self, p, frame, out, link) -> int:
+        speed = p[1]
+        if not math.isfinite(speed) or speed > MAX_TARGET_SPEED_M_S:
+            return MAV_RESULT_DENIED
+        self._speed_override = speed if speed > 0 else None
+        self.shaper.limits = self._limits()
+        return MAV_RESULT_ACCEPTED
+
+    def _cmd_condition_yaw(self, p, frame, out, link) -> int:
+        angle, direction, relative = p[0], p[2], p[3]
+        if not (math.isfinite(angle) and math.isfinite(direction) and math.isfinite(relative)):
+            return MAV_RESULT_DENIED
+        if self.behaviour not in (GUIDED, OFFBOARD) or self.nav == NAV_GROUND:
+            return self.flavour.refused
+        yaw_ned = math.radians(angle)
+        if relative:
+            cur = frames.yaw_enu_to_ned(self.shaper.yaw)
+            yaw_ned = cur + (-yaw_ned if direction < 0 else yaw_ned)
+        self._yaw_target = frames.yaw_ned_to_enu(yaw_ned)
+        if self.target is not None:
+            tg = self.target
+            self.target = Target(tg.pos, tg.vel, tg.acc, self._yaw_target, None, tg.t_s)
+        return MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------------ setpoints
+    def _on_set_position_target_local_ned(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        tg = self._decode_local_target(msg)
+        if tg is not None:
+            self._apply_target(tg)
+        return []
+
+    def _reject(self) -> None:
+        self.counters.setpoints_rejected += 1
+
+    def _decode_local_target(self, msg) -> Target | None:
+        frame, mask = msg.coordinate_frame, msg.type_mask
+        if frame not in (_FRAME_LOCAL_NED, _FRAME_LOCAL_OFFSET_NED, _FRAME_BODY_NED, _FRAME_BODY_OFFSET_NED):
+            self._reject()
+            return None
+        use_pos, use_vel, use_acc = not (mask & _MASK_POS), not (mask & _MASK_VEL), not (mask & _MASK_ACC)
+        use_yaw, use_yaw_rate = not (mask & _MASK_YAW), not (mask & _MASK_YAW_RATE)
+        vals = []
+        if use_pos:
+            vals += [msg.x, msg.y, msg.z]
+        if use_vel:
+            vals += [msg.vx, msg.vy, msg.vz]
+        if use_acc:
+            vals += [msg.afx, msg.afy, msg.afz]
+        if use_yaw:
+            vals.append(msg.yaw)
+        if use_yaw_rate:
+            vals.append(msg.yaw_rate)
+        if not all(math.isfinite(v) for v in vals):
+            self._reject()
+            return None
+        body = frame in (_FRAME_BODY_NED, _FRAME_BODY_OFFSET_NED)
+        yaw_now_ned = frames.yaw_enu_to_ned(self.model.yaw_enu_rad)
+        pos = vel = acc = None
+        if use_pos:
+            n, e = frames.body_xy_to_ned(msg.x, msg.y, yaw_now_ned) if body else (msg.x, msg.y)
+            pos = frames.ned_to_enu((n, e, msg.z))
+            if frame != _FRAME_LOCAL_NED:
+                here = self.model.position_enu
+                pos = (pos[0] + here[0], pos[1] + here[1], pos[2] + here[2])
+        if use_vel:
+            n, e = frames.body_xy_to_ned(msg.vx, msg.vy, yaw_now_ned) if body else (msg.vx, msg.vy)
+            vel = frames.ned_to_enu((n, e, msg.vz))
+        if use_acc:
+            n, e = frames.body_xy_to_ned(msg.afx, msg.afy, yaw_now_ned) if body else (msg.afx, msg.afy)
+            acc = frames.ned_to_enu((n, e, msg.afz))
+        yaw = yaw_rate = None
+        if use_yaw:
+            yaw_ned = msg.yaw + (yaw_now_ned if frame == _FRAME_BODY_OFFSET_NED else 0.0)
+            yaw = frames.yaw_ned_to_enu(yaw_ned)
+        if use_yaw_rate:
+            yaw_rate = frames.yaw_rate_ned_to_enu(msg.yaw_rate)
+        return self._checked_target(pos, vel, acc, yaw, yaw_rate)
+
+    def _checked_target(self, pos, vel, acc, yaw, yaw_rate) -> Target | None:
+        if pos is None and vel is None and acc is None and yaw is None and yaw_rate is None:
+            self._reject()
+            return None
+        if pos is not None:
+            if math.hypot(pos[0], pos[1]) > MAX_TARGET_DISTANCE_M or abs(pos[2]) > MAX_TARGET_ALT_M:
+                self._reject()
+                return None
+            pos = (pos[0], pos[1], max(pos[2], 0.0))  # never aim below the ground
+        if vel is not None and math.sqrt(vel[0] ** 2 + vel[1] ** 2 + vel[2] ** 2) > MAX_TARGET_SPEED_M_S:
+            self._reject()
+            return None
+        if acc is not None:
+            if math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2) > MAX_TARGET_ACCEL_M_S2:
+                self._reject()
+                return None
+            if pos is None and vel is None:
+                self._reject()  # acceleration-only targets are not supported here
+                return None
+        if yaw_rate is not None and abs(yaw_rate) > MAX_TARGET_YAW_RATE_RAD_S:
+            yaw_rate = math.copysign(MAX_TARGET_YAW_RATE_RAD_S, yaw_rate)
+        return Target(pos, vel, acc, yaw, yaw_rate, self.t_s)
+
+    def _apply_target(self, tg: Target) -> None:
+        """Use a checked target if the mode follows targets and the vehicle may fly it."""
+        self._last_setpoint_t = self.t_s
+        beh = self.behaviour
+        if beh == OFFBOARD:
+            pass
+        elif beh != GUIDED:
+            self.counters.setpoints_ignored += 1
+            if self.flavour.name == "px4":
+                self._store_target(tg)  # PX4 keeps the latest setpoint for entering OFFBOARD
+            return
+        elif self.nav == NAV_GROUND:
+            # ArduCopter ignores targets on the ground (armed or not): a take-off comes first.
+            self.counters.setpoints_ignored += 1
+            return
+        self._store_target(tg)
+        self.counters.setpoints_accepted += 1
+        if self.nav not in (NAV_GROUND, NAV_TARGET):
+            # A target interrupts take-off, hold or braking (ArduCopter's and dronekit's rule).
+            self.nav = NAV_TARGET
+            self.shaper.reset_position(self.model.position_enu)
+
+    def _store_target(self, tg: Target) -> None:
+        old = self.target
+        if tg.pos is None and tg.vel is None and tg.acc is None and old is not None:
+            # Yaw-only target: keep the translational part.
+            tg = Target(old.pos, old.vel, old.acc, tg.yaw, tg.yaw_rate, old.t_s)
+        if old is not None and old.pos is None and tg.pos is not None and self.nav == NAV_TARGET:
+            self.shaper.reset_position(self.model.position_enu)
+        self.target = tg
+
+    def _on_set_position_target_global_int(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        frame, mask = msg.coordinate_frame, msg.type_mask
+        if frame not in (
+            _FRAME_GLOBAL_INT,
+            _FRAME_GLOBAL_RELATIVE_ALT_INT,
+            _FRAME_GLOBAL,
+            _FRAME_GLOBAL_RELATIVE_ALT,
+        ):
+            self._reject()
+            return []
+        use_pos, use_vel, use_acc = not (mask & _MASK_POS), not (mask & _MASK_VEL), not (mask & _MASK_ACC)
+        vals = [msg.alt, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw, msg.yaw_rate]
+        if not all(math.isfinite(v) for v in vals):
+            self._reject()
+            return []
+        pos = vel = acc = None
+        if use_pos:
+            lat, lon = msg.lat_int * 1e-7, msg.lon_int * 1e-7
+            if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0):
+                self._reject()
+                return []
+            alt = msg.alt + (
+                self.home.alt_m
+                if frame in (_FRAME_GLOBAL_RELATIVE_ALT_INT, _FRAME_GLOBAL_RELATIVE_ALT)
+                else 0.0
+            )
+            pos = self.plane.to_enu(lat, lon, alt)
+        if use_vel:
+            vel = frames.ned_to_enu((msg.vx, msg.vy, msg.vz))
+        if use_acc:
+            acc = frames.ned_to_enu((msg.afx, msg.afy, msg.afz))
+        yaw = None if mask & _MASK_YAW else frames.yaw_ned_to_enu(msg.yaw)
+        yaw_rate = None if mask & _MASK_YAW_RATE else frames.yaw_rate_ned_to_enu(msg.yaw_rate)
+        tg = self._checked_target(pos, vel, acc, yaw, yaw_rate)
+        if tg is not None:
+            self._apply_target(tg)
+        return []
+
+    def _on_set_mode(self, msg, link) -> list:
+        # The SET_MODE message (no ack in the protocol); DO_SET_MODE is the command form.
+        if msg.target_system != self.sysid:
+            self.counters.rx_not_for_us += 1
+            return []
+        if msg.base_mode & 1:
+            mode = msg.custom_mode
+            if self.flavour.mode_info(mode) is not None:
+                self._request_mode(mode)
+        return []
+
+    # ------------------------------------------------------------------ parameters
+    def _param_value(self, name: str):
+        i = self.params.index[name]
+        spec = self.params.specs[i]
+        return self._codec.param_value_encode(
+            name.encode("ascii"), self.params.encode(name), spec.ptype, len(self.params), i
+        )
+
+    def _on_param_request_list(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        return [self._param_value(s.name) for s in self.params.specs]
+
+    @staticmethod
+    def _param_name(raw) -> str:
+        if isinstance(raw, bytes):
+            raw = raw.decode("ascii", "replace")
+        return str(raw).split("\x00", 1)[0]
+
+    def _on_param_request_read(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        idx = msg.param_index
+        if idx >= 0:
+            if idx >= len(self.params):
+                self.counters.params_rejected += 1
+                return []
+            return [self._param_value(self.params.specs[idx].name)]
+        name = self._param_name(msg.param_id)
+        if self.params.spec(name) is None:
+            self.counters.params_rejected += 1
+            return []
+        return [self._param_value(name)]
+
+    def _on_param_set(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        name = self._param_name(msg.param_id)
+        if self.params.spec(name) is None:
+            self.counters.params_rejected += 1
+            return []
+        try:
+            self.params.set(name, self.params.decode(name, msg.param_value, msg.param_type))
+        except ValueError:
+            self.counters.params_rejected += 1
+        return [self._param_value(name)]
+
+    # ------------------------------------------------------------------ small protocols
+    def _on_file_transfer_protocol(self, msg, link) -> list:
+        """MAVFTP: no file system here. NAK every request so clients fall back (MAVProxy)."""
+        if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, self.compid):
+            self.counters.rx_not_for_us += 1
+            return []
+        req = bytes(msg.payload)
+        if len(req) < 12:
+            return []
+        seq = req[0] | (req[1] << 8)
+        session, opcode = req[2], req[3]
+        if opcode in (1, 2):  # TerminateSession, ResetSessions: nothing to end, say yes
+            reply_op, size, data = 128, 0, b""
+        else:
+            # FileNotFound for opening or listing, UnknownCommand otherwise.
+            err = 10 if opcode in (3, 4, 5, 6, 11, 12) else 7
+            reply_op, size, data = 129, 1, bytes([err])
+        rseq = (seq + 1) & 0xFFFF
+        payload = bytes([rseq & 0xFF, rseq >> 8, session, reply_op, size, opcode, 0, 0, 0, 0, 0, 0]) + data
+        payload = payload + bytes(251 - len(payload))
+        return [
+            self._codec.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(), payload)
+        ]
+
+    def _on_mission_request_list(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        mtype = getattr(msg, "mission_type", 0)
+        return [self._codec.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, mtype)]
+
+    def _on_mission_count(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        mtype = getattr(msg, "mission_type", 0)
+        # MAV_MISSION_UNSUPPORTED: no mission storage on this vehicle.
+        return [self._codec.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), 3, mtype)]
+
+    def _on_timesync(self, msg, link) -> list:
+        if msg.tc1 != 0:
+            return []
+        return [self._codec.timesync_encode(int(self.t_s * 1e9), msg.ts1)]
+
+    def _on_request_data_stream(self, msg, link) -> list:
+        if not self._for_me(msg):
+            return []
+        link.request_data_stream(msg.req_stream_id, float(msg.req_message_rate), bool(msg.start_stop))
+        return []
+
+
+_HANDLERS = {
+    "HEARTBEAT": Autopilot._on_heartbeat,
+    "COMMAND_LONG": Autopilot._on_command_long,
+    "COMMAND_INT": Autopilot._on_command_int,
+    "SET_POSITION_TARGET_LOCAL_NED": Autopilot._on_set_position_target_local_ned,
+    "SET_POSITION_TARGET_GLOBAL_INT": Autopilot._on_set_position_target_global_int,
+    "SET_MODE": Autopilot._on_set_mode,
+    "PARAM_REQUEST_LIST": Autopilot._on_param_request_list,
+    "PARAM_REQUEST_READ": Autopilot._on_param_request_read,
+    "PARAM_SET": Autopilot._on_param_set,
+    "FILE_TRANSFER_PROTOCOL": Autopilot._on_file_transfer_protocol,
+    "MISSION_REQUEST_LIST": Autopilot._on_mission_request_list,
+    "MISSION_COUNT": Autopilot._on_mission_count,
+    "TIMESYNC": Autopilot._on_timesync,
+    "REQUEST_DATA_STREAM": Autopilot._on_request_data_stream,
+}
+
+_COMMANDS = {
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM: Autopilot._cmd_arm_disarm,
+    mavlink.MAV_CMD_NAV_TAKEOFF: Autopilot._cmd_takeoff,
+    mavlink.MAV_CMD_NAV_LAND: Autopilot._cmd_land,
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: Autopilot._cmd_rtl,
+    mavlink.MAV_CMD_DO_SET_MODE: Autopilot._cmd_set_mode,
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: Autopilot._cmd_set_message_interval,
+    mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: Autopilot._cmd_get_message_interval,
+    mavlink.MAV_CMD_REQUEST_MESSAGE: Autopilot._cmd_request_message,
+    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: Autopilot._cmd_request_capabilities,
+    mavlink.MAV_CMD_GET_HOME_POSITION: Autopilot._cmd_get_home,
+    mavlink.MAV_CMD_DO_CHANGE_SPEED: Autopilot._cmd_change_speed,
+    mavlink.MAV_CMD_CONDITION_YAW: Autopilot._cmd_condition_yaw,
+}

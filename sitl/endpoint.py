@@ -1,0 +1,317 @@
+"""One vehicle's UDP endpoint: sockets, links, per-link telemetry schedule, codec at the edge.
+
+Two sockets per vehicle, as ArduPilot's SITL offers and ground stations expect:
+
+* the **out** socket (ephemeral local port) sends to a fixed address, ``127.0.0.1:Q+10i`` or
+  ``--gcs``: a ground station listening there (``udpin:``) gets telemetry without talking
+  first, and its replies (sent to the telemetry's source address) land on this socket;
+* the **listen** socket (``127.0.0.1:P+i``) for clients that talk first (MAVSDK
+  ``udpout://``, MAVProxy ``udpout:``): it answers whoever talked to it last.
+
+Each destination is a *link* with its own sequence number and its own stream intervals
+(SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM act on the link they arrive on, as on a real
+autopilot), so a MAVProxy attached to one port does not slow the ground station's streams.
+Messages due in the same control period go out in one datagram (as ArduPilot's UDP driver
+does), which every MAVLink parser handles.
+
+Inbound: pymavlink's ``parse_buffer`` on each datagram with a fresh parser state, robust
+parsing on. Malformed, truncated, bad-CRC and unknown-id data is counted and dropped; an
+exception anywhere in handling is counted, never raised into the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import sys
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl.autopilot import Autopilot, LinkContext
+from sitl.telemetry import DATA_STREAMS, build_message, default_intervals_s, streamable
+
+Address = tuple[str, int]
+
+MAX_DATAGRAM_BYTES = 1200  # coalesce messages up to this size
+MAX_SEND_BUFFER_BYTES = 256 * 1024  # drop telemetry rather than queue without bound
+
+
+class _Sink:
+    """File-like target for pymavlink's ``send``: collects the packed bytes."""
+
+    __slots__ = ("chunks",)
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+
+    def write(self, b: bytes) -> None:
+        self.chunks.append(b)
+
+
+class TelemetrySchedule:
+    """Which streams are due when: msg id -> interval (simulated s, inf = off) and next due time."""
+
+    def __init__(self, defaults: dict[int, float], allowed: set[int]) -> None:
+        self.defaults = dict(defaults)
+        self.allowed = allowed
+        self.intervals = dict(defaults)
+        self.next_due = {mid: 0.0 for mid, iv in defaults.items() if math.isfinite(iv)}
+        self._earliest = 0.0
+
+    def set_interval(self, msg_id: int, interval_s: float | None, now_s: float) -> bool:
+        """None = back to the default; inf = off. False if the message cannot be streamed."""
+        if msg_id not in self.allowed:
+            return False
+        iv = self.defaults.get(msg_id, math.inf) if interval_s is None else interval_s
+        self.intervals[msg_id] = iv
+        if math.isfinite(iv):
+            self.next_due[msg_id] = now_s  # first one now, then every interval
+        else:
+            self.next_due.pop(msg_id, None)
+        self._earliest = min(self.next_due.values(), default=math.inf)
+        return True
+
+    def due(self, now_s: float) -> list[int]:
+        """Streams due at ``now_s``; each then moves on by its interval (no catch-up bursts)."""
+        eps = 1e-7
+        if now_s + eps < self._earliest:
+            return []
+        out = []
+        for mid, t in self.next_due.items():
+            if t <= now_s + eps:
+                out.append(mid)
+                nt = t + self.intervals[mid]
+                self.next_due[mid] = nt if nt > now_s + eps else now_s + self.intervals[mid]
+        self._earliest = min(self.next_due.values(), default=math.inf)
+        return out
+
+
+class Link(LinkContext):
+    """One destination: socket + address + its own codec sequence and stream schedule."""
+
+    def __init__(self, name: str, endpoint: VehicleEndpoint, addr: Address | None) -> None:
+        self.name = name
+        self.endpoint = endpoint
+        self.addr = addr
+        self.transport: asyncio.DatagramTransport | None = None
+        ap = endpoint.autopilot
+        self._sink = _Sink()
+        self.mav = mavlink.MAVLink(self._sink, ap.sysid, ap.compid)
+        self.schedule = TelemetrySchedule(default_intervals_s(ap), streamable(ap))
+        self._pending: list[bytes] = []
+        self._pending_len = 0
+
+    # LinkContext ---------------------------------------------------------------------------
+    def set_message_interval(self, msg_id: int, interval_s: float | None) -> bool:
+        return self.schedule.set_interval(msg_id, interval_s, self.endpoint.autopilot.t_s)
+
+    def message_interval(self, msg_id: int) -> float | None:
+        if msg_id not in self.schedule.allowed:
+            return None
+        return self.schedule.intervals.get(msg_id, math.inf)
+
+    def request_data_stream(self, stream_id: int, rate_hz: float, start: bool) -> None:
+        ids = DATA_STREAMS.get(stream_id, ())
+        for mid in ids:
+            if mid not in self.schedule.allowed:
+                continue
+            iv = 1.0 / rate_hz if start and rate_hz > 0 and math.isfinite(rate_hz) else math.inf
+            self.set_message_interval(mid, iv)
+
+    # sending -------------------------------------------------------------------------------
+    @property
+    def active(self) -> bool:
+        return self.addr is not None and self.transport is not None
+
+    def queue(self, msg) -> None:
+        """Pack ``msg`` with this link's sequence number and add it to the pending datagram."""
+        self.mav.send(msg)
+        b = self._sink.chunks.pop()
+        if self._pending_len + len(b) > MAX_DATAGRAM_BYTES:
+            self.flush()
+        self._pending.append(b)
+        self._pending_len += len(b)
+
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        data = b"".join(self._pending)
+        n = len(self._pending)
+        self._pending.clear()
+        self._pending_len = 0
+        c = self.endpoint.autopilot.counters
+        t = self.transport
+        if t is None or self.addr is None:
+            return
+        if t.get_write_buffer_size() > MAX_SEND_BUFFER_BYTES:
+            c.tx_errors += 1
+            return
+        try:
+            t.sendto(data, self.addr)
+        except OSError:
+            c.tx_errors += 1
+            return
+        c.tx_datagrams += 1
+        c.tx_messages += n
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, endpoint: VehicleEndpoint, kind: str) -> None:
+        self.endpoint = endpoint
+        self.kind = kind
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.endpoint.datagram_received(self.kind, data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable when nobody listens at the target: normal, count and go on.
+        self.endpoint.autopilot.counters.tx_errors += 1
+
+
+def _new_parser(sysid: int):
+    p = mavlink.MAVLink(None, sysid, 1)
+    p.robust_parsing = True
+    return p
+
+
+class VehicleEndpoint:
+    """Sockets and links of one vehicle; the simulation loop calls ``after_step`` each period."""
+
+    def __init__(
+        self,
+        autopilot: Autopilot,
+        listen_addr: Address | None,
+        out_addr: Address | None,
+        out_bind_host: str = "127.0.0.1",
+    ) -> None:
+        self.autopilot = autopilot
+        self.listen_addr_requested = listen_addr
+        self.out_addr = out_addr
+        self.out_bind_host = out_bind_host
+        self.listen_addr: Address | None = None  # actual, after start
+        self.out_local_addr: Address | None = None
+        self.out_link = Link("out", self, out_addr) if out_addr is not None else None
+        self.out_reply_link = Link("out-reply", self, None)
+        self.listen_link = Link("listen", self, None)
+        self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
+        self._cache: dict[int, object] = {}
+        self._cache_t = -1.0
+        self._error_reported = False
+
+    @property
+    def links(self) -> list[Link]:
+        links = [self.listen_link, self.out_reply_link]
+        if self.out_link is not None:
+            links.insert(0, self.out_link)
+        return links
+
+    async def start(self) -> None:
+        """Bind the sockets (port 0 = ephemeral; the actual ports are then in listen_addr etc.)."""
+        loop = asyncio.get_running_loop()
+        if self.listen_addr_requested is not None:
+            t, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self, "listen"), local_addr=self.listen_addr_requested
+            )
+            self.listen_link.transport = t
+            self.listen_addr = t.get_extra_info("sockname")[:2]
+        if self.out_link is not None:
+            t, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self, "out"), local_addr=(self.out_bind_host, 0)
+            )
+            self.out_link.transport = t
+            self.out_reply_link.transport = t
+            self.out_local_addr = t.get_extra_info("sockname")[:2]
+
+    def close(self) -> None:
+        for link in self.links:
+            link.flush()
+        for link in (self.listen_link, self.out_link):
+            if link is not None and link.transport is not None:
+                link.transport.close()
+
+    # inbound -------------------------------------------------------------------------------
+    def _link_for(self, kind: str, addr) -> Link:
+        addr = (addr[0], addr[1])
+        if kind == "listen":
+            self.listen_link.addr = addr  # answer whoever talked last
+            return self.listen_link
+        if self.out_link is not None and addr == self.out_addr:
+            return self.out_link
+        self.out_reply_link.addr = addr
+        return self.out_reply_link
+
+    def datagram_received(self, kind: str, data: bytes, addr) -> None:
+        ap = self.autopilot
+        c = ap.counters
+        c.rx_datagrams += 1
+        link = self._link_for(kind, addr)
+        p = self._parsers[kind]
+        # Fresh parser state per datagram: a truncated message must not eat the next datagram.
+        p.buf = bytearray()
+        p.buf_index = 0
+        p.expected_length = mavlink.HEADER_LEN_V1 + 2
+        p.have_prefix_error = False
+        try:
+            msgs = p.parse_buffer(data) or []
+        except Exception:
+            c.rx_bad += 1
+            return
+        if p.buf_len() > 0:
+            c.rx_truncated += 1
+        for m in msgs:
+            mid = m.get_msgId()
+            if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
+                c.rx_bad += 1
+                continue
+            if mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:
+                c.rx_unknown += 1
+                continue
+            c.rx_messages += 1
+            try:
+                replies = ap.handle(m, link)
+            except Exception as e:  # a handler bug must not take the vehicle down
+                c.rx_bad += 1
+                if not self._error_reported:
+                    self._error_reported = True
+                    print(f"sitl: vehicle {ap.sysid}: error handling {m.get_type()}: {e!r}", file=sys.stderr)
+                continue
+            for r in replies:
+                link.queue(r)
+        self._drain_outbox()
+        link.flush()
+
+    # outbound ------------------------------------------------------------------------------
+    def _drain_outbox(self) -> None:
+        ap = self.autopilot
+        if not ap.outbox:
+            return
+        msgs, ap.outbox = ap.outbox, []
+        for link in self.links:
+            if link.active:
+                for m in msgs:
+                    link.queue(m)
+                link.flush()
+
+    def after_step(self) -> None:
+        """Send what is due at the autopilot's current simulated time on every active link."""
+        ap = self.autopilot
+        t = ap.t_s
+        self._drain_outbox()
+        cache = self._cache
+        if t != self._cache_t:
+            cache.clear()
+            self._cache_t = t
+        for link in self.links:
+            if not link.active:
+                continue
+            due = link.schedule.due(t)
+            if not due:
+                continue
+            for mid in due:
+                m = cache.get(mid, cache)
+                if m is cache:
+                    m = build_message(mid, ap)
+                    cache[mid] = m
+                if m is not None:
+                    link.queue(m)
+            link.flush()

@@ -1,0 +1,240 @@
+"""``gcs-formation sitl`` / ``python -m sitl``: start N emulated vehicles in one process.
+
+Vehicle i (0-based) has system id i+1, sends its telemetry to 127.0.0.1:Q+10i (Q = --out-base,
+default 14550, 0 = off; --gcs HOST:PORT names one address for all instead), and listens on
+127.0.0.1:P+i (P = --base-port, default 15760, 0 = ephemeral ports) for clients that talk first.
+
+It prints one line per vehicle, then a ``SITL ready`` line, flushes stdout and runs until
+Ctrl-C or SIGTERM; then it prints each vehicle's counters on stderr and exits 0. The lines are
+``key=value`` tokens (no spaces inside values), for people and for programs::
+
+    SITL vehicle sysid=1 flavour=ardupilot listen=127.0.0.1:15760 out=127.0.0.1:14550 \
+        out_src=127.0.0.1:40211 home=-35.3632610,149.1652300,584.000
+
+(one line each; wrapped here).
+    SITL ready count=3 flavour=ardupilot speedup=1 ready_delay=2
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import math
+import signal
+import socket
+import sys
+import time
+from collections.abc import Sequence
+
+from sitl.autopilot import Autopilot
+from sitl.endpoint import VehicleEndpoint
+from sitl.flavours import FLAVOURS, make_flavour
+from sitl.frames import Geodetic, homes_along_east
+from sitl.simclock import SimClock
+
+DEFAULT_HOME = "-35.363261,149.165230,584"  # ArduPilot SITL's default location (CMAC)
+DEFAULT_OUT_BASE = 14550
+DEFAULT_BASE_PORT = 15760  # clear of 14540-14580 (MAVSDK/QGC/MAVProxy defaults)
+
+
+class LaunchError(ValueError):
+    """A bad command-line value; the message names the option and the value."""
+
+
+def parse_geodetic(text: str, what: str) -> Geodetic:
+    """'LAT,LON,ALT' (deg, deg, m AMSL) -> Geodetic; LaunchError naming ``what`` otherwise."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise LaunchError(f"{what}: expected LAT,LON,ALT, got {text!r}")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+        return Geodetic(lat, lon, alt)
+    except ValueError as e:
+        raise LaunchError(f"{what}: {text!r}: {e}") from None
+
+
+def parse_hostport(text: str, what: str) -> tuple[str, int]:
+    """'HOST:PORT' -> (numeric IPv4 address, port), resolving a host name once."""
+    host, sep, port_s = text.rpartition(":")
+    if not sep or not host:
+        raise LaunchError(f"{what}: expected HOST:PORT, got {text!r}")
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise LaunchError(f"{what}: port {port_s!r} is not a number") from None
+    if not 1 <= port <= 65535:
+        raise LaunchError(f"{what}: port {port} not in 1..65535")
+    try:
+        addr = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
+    except OSError as e:
+        raise LaunchError(f"{what}: cannot resolve {host!r}: {e}") from None
+    return (addr, port)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="gcs-formation sitl",
+        description="Emulated quadcopters (ArduCopter- or PX4-like) behind MAVLink UDP endpoints.",
+    )
+    p.add_argument(
+        "--count", type=int, default=None, help="number of vehicles (default 3, or as many as --homes)"
+    )
+    p.add_argument("--flavour", choices=sorted(FLAVOURS), default="ardupilot", help="autopilot flavour")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time (default 1)")
+    p.add_argument(
+        "--home",
+        default=DEFAULT_HOME,
+        help=f"first home LAT,LON,ALT (deg, deg, m AMSL; default {DEFAULT_HOME})",
+    )
+    p.add_argument(
+        "--homes", default=None, help='explicit homes "LAT,LON,ALT;LAT,LON,ALT;..." (overrides --home)'
+    )
+    p.add_argument("--spacing", type=float, default=5.0, help="metres between homes, toward east (default 5)")
+    p.add_argument(
+        "--out-base", type=int, default=DEFAULT_OUT_BASE,
+        help=f"vehicle i sends to 127.0.0.1:Q+10i (default {DEFAULT_OUT_BASE}; 0 = off)",
+    )  # fmt: skip
+    p.add_argument(
+        "--base-port", type=int, default=DEFAULT_BASE_PORT,
+        help=f"vehicle i listens on 127.0.0.1:P+i (default {DEFAULT_BASE_PORT}; 0 = ephemeral)",
+    )  # fmt: skip
+    p.add_argument("--gcs", default=None, help="HOST:PORT every vehicle sends to (instead of --out-base)")
+    p.add_argument(
+        "--ready-delay", type=float, default=2.0, help="simulated s until arming is allowed (default 2)"
+    )
+    return p
+
+
+class Plan:
+    """Validated launch settings: one (sysid, home, listen address, out address) per vehicle."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        if not (math.isfinite(args.speedup) and 0.01 <= args.speedup <= 10000.0):
+            raise LaunchError(f"--speedup: {args.speedup!r} not in [0.01, 10000]")
+        if not (math.isfinite(args.ready_delay) and 0.0 <= args.ready_delay <= 3600.0):
+            raise LaunchError(f"--ready-delay: {args.ready_delay!r} s not in [0, 3600]")
+        if not (math.isfinite(args.spacing) and 0.0 <= args.spacing <= 10000.0):
+            raise LaunchError(f"--spacing: {args.spacing!r} m not in [0, 10000]")
+        if args.homes is not None:
+            items = [h for h in args.homes.split(";") if h.strip()]
+            homes = [parse_geodetic(h.strip(), f"--homes item {k + 1}") for k, h in enumerate(items)]
+            if not homes:
+                raise LaunchError(f"--homes: no LAT,LON,ALT in {args.homes!r}")
+            count = args.count if args.count is not None else len(homes)
+            if count != len(homes):
+                raise LaunchError(f"--count {count} but --homes lists {len(homes)} homes")
+        else:
+            count = args.count if args.count is not None else 3
+            if not 1 <= count <= 250:
+                raise LaunchError(f"--count: {count} not in 1..250")
+            homes = homes_along_east(parse_geodetic(args.home, "--home"), count, args.spacing)
+        if not 1 <= count <= 250:
+            raise LaunchError(f"--count: {count} not in 1..250")
+        if args.base_port != 0 and not 1 <= args.base_port <= 65535 - count + 1:
+            raise LaunchError(f"--base-port: {args.base_port} (+{count - 1}) not in 1..65535 (0 = ephemeral)")
+        if args.out_base != 0 and not 1 <= args.out_base <= 65535 - 10 * (count - 1):
+            raise LaunchError(f"--out-base: {args.out_base} (+10 x {count - 1}) not in 1..65535 (0 = off)")
+        gcs = parse_hostport(args.gcs, "--gcs") if args.gcs is not None else None
+        self.count = count
+        self.flavour = args.flavour
+        self.speedup = args.speedup
+        self.ready_delay_s = args.ready_delay
+        self.homes = homes
+        self.out_bind_host = "127.0.0.1" if gcs is None or gcs[0].startswith("127.") else "0.0.0.0"
+        self.listen: list[tuple[str, int]] = [
+            ("127.0.0.1", 0 if args.base_port == 0 else args.base_port + i) for i in range(count)
+        ]
+        if gcs is not None:
+            self.out: list[tuple[str, int] | None] = [gcs] * count
+        elif args.out_base == 0:
+            self.out = [None] * count
+        else:
+            self.out = [("127.0.0.1", args.out_base + 10 * i) for i in range(count)]
+
+
+def _fmt_addr(a) -> str:
+    return "none" if a is None else f"{a[0]}:{a[1]}"
+
+
+def vehicle_line(ep: VehicleEndpoint) -> str:
+    """The machine-parseable line that announces one vehicle."""
+    ap = ep.autopilot
+    h = ap.home
+    return (
+        f"SITL vehicle sysid={ap.sysid} flavour={ap.flavour.name} listen={_fmt_addr(ep.listen_addr)} "
+        f"out={_fmt_addr(ep.out_addr)} out_src={_fmt_addr(ep.out_local_addr)} "
+        f"home={h.lat_deg:.7f},{h.lon_deg:.7f},{h.alt_m:.3f}"
+    )
+
+
+def counters_line(ep: VehicleEndpoint) -> str:
+    c = ep.autopilot.counters
+    return (
+        f"sitl: vehicle {ep.autopilot.sysid}: rx {c.rx_datagrams} datagrams / {c.rx_messages} messages, "
+        f"dropped bad={c.rx_bad} truncated={c.rx_truncated} unknown={c.rx_unknown}, "
+        f"setpoints ok={c.setpoints_accepted} rejected={c.setpoints_rejected} ignored={c.setpoints_ignored}, "
+        f"tx {c.tx_datagrams} datagrams / {c.tx_messages} messages, tx errors {c.tx_errors}"
+    )
+
+
+def make_vehicles(plan: Plan, boot_unix_s: float | None = None) -> list[VehicleEndpoint]:
+    """Autopilots and endpoints for a plan (sockets not yet bound: ``await ep.start()``)."""
+    boot = time.time() if boot_unix_s is None else boot_unix_s
+    eps = []
+    for i in range(plan.count):
+        ap = Autopilot(i + 1, make_flavour(plan.flavour), plan.homes[i], plan.ready_delay_s, boot_unix_s=boot)
+        eps.append(VehicleEndpoint(ap, plan.listen[i], plan.out[i], plan.out_bind_host))
+    return eps
+
+
+async def run(plan: Plan, stop: asyncio.Event | None = None) -> int:
+    """Start the vehicles, print their lines, run until ``stop`` (or a signal), return 0."""
+    stop = stop if stop is not None else asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        # Not possible off the main thread (in-process tests): the caller sets `stop` then.
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, stop.set)
+    eps = make_vehicles(plan)
+    try:
+        for ep in eps:
+            await ep.start()
+    except OSError as e:
+        for ep in eps:
+            ep.close()
+        raise LaunchError(f"cannot bind a vehicle socket: {e}") from None
+    for ep in eps:
+        print(vehicle_line(ep))
+    print(
+        f"SITL ready count={plan.count} flavour={plan.flavour} speedup={plan.speedup:g} "
+        f"ready_delay={plan.ready_delay_s:g}",
+        flush=True,
+    )
+    clock = SimClock(eps, plan.speedup)
+    try:
+        await clock.run(stop)
+    finally:
+        for ep in eps:
+            ep.close()
+        for ep in eps:
+            print(counters_line(ep), file=sys.stderr)
+        if clock.slips:
+            print(
+                f"sitl: fell behind the wall clock {clock.slips} times (worst {clock.max_lag_s:.2f} s)",
+                file=sys.stderr,
+            )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: parse ``argv``, run until Ctrl-C/SIGTERM; 0 on a clean stop, 2 on bad options."""
+    args = build_parser().parse_args(list(argv) if argv is not None else None)
+    try:
+        plan = Plan(args)
+        return asyncio.run(run(plan))
+    except LaunchError as e:
+        print(f"gcs-formation sitl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0

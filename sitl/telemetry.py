@@ -1,0 +1,302 @@
+"""Telemetry messages built from an autopilot's state, and the default stream rates.
+
+Every timestamp is simulated time (``Autopilot.t_s``); NED and geodetic values come from
+sitl.frames. ``build_message(msg_id, ap)`` returns None when the vehicle cannot send that
+message now (no position before the GPS fix, as a real autopilot) or does not know it.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl import frames
+from sitl.autopilot import Autopilot
+from sitl.flavours import GUIDED, OFFBOARD, RTL, TAKEOFF
+
+M = mavlink
+MAV_TYPE_QUADROTOR = 2
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+
+# Streams sent without being asked, simulated Hz. Positions at 25 Hz serve a 20 Hz ground
+# station (a sample is at most 40 ms old); SET_MESSAGE_INTERVAL changes any of them per link.
+DEFAULT_RATES_HZ: dict[int, float] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 25.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 25.0,
+    M.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,  # ardupilot flavour only
+}
+
+# Messages that may be streamed on request (SET_MESSAGE_INTERVAL) but are off by default.
+OPTIONAL_STREAMS = (
+    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+)
+
+# Legacy REQUEST_DATA_STREAM groups (MAV_DATA_STREAM), as ArduPilot maps them.
+DATA_STREAMS: dict[int, tuple[int, ...]] = {
+    1: (M.MAVLINK_MSG_ID_GPS_RAW_INT,),  # RAW_SENSORS (ArduPilot sends more)
+    2: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+    6: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    10: (M.MAVLINK_MSG_ID_ATTITUDE,),
+    11: (M.MAVLINK_MSG_ID_VFR_HUD,),
+    12: (M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT),
+}
+DATA_STREAMS[0] = tuple(m for ids in DATA_STREAMS.values() for m in ids)
+
+# SYS_STATUS sensor bits
+_GYRO, _ACCEL, _MAG, _BARO, _GPS = 0x1, 0x2, 0x4, 0x8, 0x20
+_RATE_CTRL, _ATT_STAB, _YAW_POS, _Z_CTRL, _XY_CTRL, _MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
+_AHRS, _BATTERY, _PREARM = 0x200000, 0x2000000, 0x10000000
+_SENSORS = (
+    _GYRO
+    | _ACCEL
+    | _MAG
+    | _BARO
+    | _GPS
+    | _RATE_CTRL
+    | _ATT_STAB
+    | _YAW_POS
+    | _Z_CTRL
+    | _XY_CTRL
+    | _MOTORS
+    | _AHRS
+    | _BATTERY
+    | _PREARM
+)
+
+
+def streamable(ap: Autopilot) -> set[int]:
+    """Message ids this vehicle can stream."""
+    ids = set(DEFAULT_RATES_HZ) | set(OPTIONAL_STREAMS)
+    if ap.flavour.name != "ardupilot":
+        ids.discard(M.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
+    return ids
+
+
+def default_intervals_s(ap: Autopilot) -> dict[int, float]:
+    """Stream -> default interval (s; inf = off) for a new link."""
+    out = {mid: 1.0 / hz for mid, hz in DEFAULT_RATES_HZ.items()}
+    for mid in OPTIONAL_STREAMS:
+        out[mid] = math.inf
+    if ap.flavour.name != "ardupilot":
+        del out[M.MAVLINK_MSG_ID_EKF_STATUS_REPORT]
+    return out
+
+
+def _clip_i16(v: float) -> int:
+    return max(-32768, min(32767, round(v)))
+
+
+def _u16(n: int) -> int:
+    return min(n, 65535)
+
+
+def _heading_cdeg(ap: Autopilot) -> int:
+    yaw_ned = frames.yaw_enu_to_ned(ap.model.yaw_enu_rad)
+    return round(math.degrees(yaw_ned) * 100.0) % 36000
+
+
+def heartbeat(ap: Autopilot):
+    base = 1 | 16 | 64  # CUSTOM_MODE_ENABLED | STABILIZE_ENABLED | MANUAL_INPUT_ENABLED
+    if ap.armed:
+        base |= 128  # SAFETY_ARMED
+    guided_like = ap.flavour.name == "ardupilot" and ap.mode in (5, 16, 17)  # LOITER, POSHOLD, BRAKE
+    if guided_like or ap.behaviour in (GUIDED, OFFBOARD, TAKEOFF, RTL):
+        base |= 8  # GUIDED_ENABLED
+    # ArduCopter: ACTIVE once off the ground; PX4: ACTIVE while armed.
+    active = ap.landed_state != 1 if ap.flavour.name == "ardupilot" else ap.armed
+    status = MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY
+    return ap._codec.heartbeat_encode(MAV_TYPE_QUADROTOR, ap.flavour.autopilot_type, base, ap.mode, status, 3)
+
+
+def sys_status(ap: Autopilot):
+    health = _SENSORS
+    if not ap.gps_fixed:
+        health &= ~_GPS
+    if not ap.ready:
+        health &= ~(_AHRS | _PREARM)
+    c = ap.counters
+    return ap._codec.sys_status_encode(
+        _SENSORS, _SENSORS, health, 200, 12600, 500, 100, 0,
+        _u16(c.rx_dropped), _u16(c.setpoints_rejected), _u16(c.rx_not_for_us),
+        _u16(c.setpoints_ignored), _u16(c.params_rejected),
+    )  # fmt: skip
+
+
+def system_time(ap: Autopilot):
+    return ap._codec.system_time_encode(int((ap.boot_unix_s + ap.t_s) * 1e6), ap.time_boot_ms)
+
+
+def gps_raw_int(ap: Autopilot):
+    if not ap.gps_fixed:
+        return ap._codec.gps_raw_int_encode(ap.time_usec, 1, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
+    lat, lon, alt = ap.geodetic()
+    ve, vn, _ = ap.model.velocity_enu
+    gs = math.hypot(ve, vn)
+    cog = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000 if gs > 0.2 else 65535
+    alt_mm = round(alt * 1000.0)
+    return ap._codec.gps_raw_int_encode(
+        ap.time_usec, 3, round(lat * 1e7), round(lon * 1e7), alt_mm, 80, 120,
+        round(gs * 100.0), cog, 12, alt_mm, 300, 500, 100, 0, 0,
+    )  # fmt: skip
+
+
+def attitude(ap: Autopilot):
+    r, p, y = ap.model.attitude_ned_frd()
+    rs, ps, ys = ap.model.body_rates_frd()
+    return ap._codec.attitude_encode(ap.time_boot_ms, r, p, y, rs, ps, ys)
+
+
+def attitude_quaternion(ap: Autopilot):
+    r, p, y = ap.model.attitude_ned_frd()
+    rs, ps, ys = ap.model.body_rates_frd()
+    cr, sr = math.cos(r / 2), math.sin(r / 2)
+    cp, sp = math.cos(p / 2), math.sin(p / 2)
+    cy, sy = math.cos(y / 2), math.sin(y / 2)
+    q = (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+    return ap._codec.attitude_quaternion_encode(ap.time_boot_ms, *q, rs, ps, ys)
+
+
+def local_position_ned(ap: Autopilot):
+    if not ap.gps_fixed:
+        return None
+    x, y, z = frames.enu_to_ned(ap.model.position_enu)
+    vx, vy, vz = frames.enu_to_ned(ap.model.velocity_enu)
+    return ap._codec.local_position_ned_encode(ap.time_boot_ms, x, y, z, vx, vy, vz)
+
+
+def global_position_int(ap: Autopilot):
+    if not ap.gps_fixed:
+        return None
+    lat, lon, alt = ap.geodetic()
+    vn, ve, vd = frames.enu_to_ned(ap.model.velocity_enu)
+    return ap._codec.global_position_int_encode(
+        ap.time_boot_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
+        round((alt - ap.home.alt_m) * 1000.0),
+        _clip_i16(vn * 100.0), _clip_i16(ve * 100.0), _clip_i16(vd * 100.0), _heading_cdeg(ap),
+    )  # fmt: skip
+
+
+def vfr_hud(ap: Autopilot):
+    ve, vn, vu = ap.model.velocity_enu
+    gs = math.hypot(ve, vn)
+    alt = ap.home.alt_m + ap.model.position_enu[2]
+    throttle = 0 if not ap.armed or ap.setpoint is None else 50
+    return ap._codec.vfr_hud_encode(gs, gs, _heading_cdeg(ap) // 100, throttle, alt, vu)
+
+
+def home_position(ap: Autopilot):
+    if not ap.gps_fixed:
+        return None
+    h = ap.home
+    return ap._codec.home_position_encode(
+        round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round(h.alt_m * 1000.0),
+        0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, ap.time_usec,
+    )  # fmt: skip
+
+
+def gps_global_origin(ap: Autopilot):
+    if not ap.gps_fixed:
+        return None
+    h = ap.home
+    return ap._codec.gps_global_origin_encode(
+        round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round(h.alt_m * 1000.0), ap.time_usec
+    )
+
+
+def extended_sys_state(ap: Autopilot):
+    return ap._codec.extended_sys_state_encode(0, ap.landed_state)
+
+
+def battery_status(ap: Autopilot):
+    cells = [4200, 4200, 4200] + [65535] * 7
+    return ap._codec.battery_status_encode(0, 0, 1, 32767, cells, 500 if ap.armed else 0, -1, -1, 100)
+
+
+def ekf_status_report(ap: Autopilot):
+    if ap.ready:
+        flags = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x100 | 0x200
+    elif ap.gps_fixed:
+        flags = 0x1 | 0x2 | 0x4 | 0x20 | 0x80  # attitude, velocities, vertical; constant-position mode
+    else:
+        flags = 0x1 | 0x4 | 0x20 | 0x80
+    return ap._codec.ekf_status_report_encode(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
+
+
+def position_target_local_ned(ap: Autopilot):
+    sp = ap.setpoint
+    if sp is None:
+        return None
+    mask = 0
+    pos = sp.pos_enu
+    if pos is None:
+        mask |= 0x7
+        pos = (0.0, 0.0, 0.0)
+    vel = sp.vel_enu or (0.0, 0.0, 0.0)
+    acc = sp.acc_enu or (0.0, 0.0, 0.0)
+    x, y, z = frames.enu_to_ned(pos)
+    vx, vy, vz = frames.enu_to_ned(vel)
+    ax, ay, az = frames.enu_to_ned(acc)
+    yaw = frames.yaw_enu_to_ned(sp.yaw_rad) if sp.yaw_rad is not None else 0.0
+    yr = -(sp.yaw_rate_rad_s or 0.0)
+    return ap._codec.position_target_local_ned_encode(
+        ap.time_boot_ms, 1, mask, x, y, z, vx, vy, vz, ax, ay, az, yaw, yr
+    )
+
+
+def autopilot_version(ap: Autopilot):
+    f = ap.flavour
+    vendor, product = (0x1209, 0x5740) if f.name == "px4" else (0, 0)
+    uid = 0x5117 << 16 | ap.sysid
+    return ap._codec.autopilot_version_encode(
+        f.capabilities, f.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, vendor, product, uid
+    )
+
+
+BUILDERS = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
+    M.MAVLINK_MSG_ID_SYS_STATUS: sys_status,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: system_time,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: gps_raw_int,
+    M.MAVLINK_MSG_ID_ATTITUDE: attitude,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: attitude_quaternion,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: local_position_ned,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: global_position_int,
+    M.MAVLINK_MSG_ID_VFR_HUD: vfr_hud,
+    M.MAVLINK_MSG_ID_HOME_POSITION: home_position,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: gps_global_origin,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: battery_status,
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: ekf_status_report,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: position_target_local_ned,
+    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+}
+
+_REQUEST_ONLY = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+
+
+def build_message(msg_id: int, ap: Autopilot, requested: bool = False):
+    """The message ``msg_id`` as the vehicle would send it now, or None (unknown or unavailable)."""
+    if msg_id in _REQUEST_ONLY and not requested:
+        return None
+    if msg_id == M.MAVLINK_MSG_ID_EKF_STATUS_REPORT and ap.flavour.name != "ardupilot":
+        return None
+    b = BUILDERS.get(msg_id)
+    return None if b is None else b(ap)
