@@ -103,10 +103,9 @@ class TrackingGains:
 def _vec3(v: Sequence[float] | None, name: str) -> Vec3 | None:
     if v is None:
         return None
-    t = tuple(float(c) for c in v)
-    if len(t) != 3:
-        raise ValueError(f"Setpoint.{name}: expected 3 values (east, north, up), got {len(t)}")
-    return t  # type: ignore[return-value]
+    if len(v) != 3:
+        raise ValueError(f"Setpoint.{name}: expected 3 values (east, north, up), got {len(v)}")
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 @dataclass(frozen=True)
@@ -200,6 +199,8 @@ class TrackingController:
                     sp = None
         g = self.gains
         acc: Vec3 | None = sp.acc_enu if sp is not None else None
+        if acc is not None and self.limits:
+            acc = self._clamp_acc_ff(acc)
         horizon = g.ff_horizon_s
         if acc is None and sp is not None and sp.vel_enu is not None and g.estimate_acc_ff:
             acc, horizon = self._estimate_acc(sp.vel_enu, horizon)
@@ -213,6 +214,17 @@ class TrackingController:
         self._hold = None
         return True
 
+    def _clamp_acc_ff(self, a: Vec3) -> Vec3:
+        """An acceleration feed-forward (m/s^2, ENU) within the acceleration limits."""
+        p = self.params
+        ax, ay = a[0], a[1]
+        ah = math.hypot(ax, ay)
+        if ah > p.max_accel_xy_m_s2:
+            sc = p.max_accel_xy_m_s2 / ah
+            ax *= sc
+            ay *= sc
+        return (ax, ay, _clamp(a[2], -p.max_accel_down_m_s2, p.max_accel_up_m_s2))
+
     def _estimate_acc(self, vel: Vec3, horizon: float) -> tuple[Vec3 | None, float]:
         """Acceleration feed-forward from two successive velocity setpoints (m/s^2, ENU), and
         how long to extrapolate it (s); (None, horizon) when there is no recent predecessor."""
@@ -223,16 +235,9 @@ class TrackingController:
             self._acc_est = None
             return None, horizon
         if gap >= 0.5 * g.period_s:
-            p = self.params
             pv = prev.vel_enu
-            ax, ay = (vel[0] - pv[0]) / gap, (vel[1] - pv[1]) / gap
-            az = _clamp((vel[2] - pv[2]) / gap, -p.max_accel_down_m_s2, p.max_accel_up_m_s2)
-            ah = math.hypot(ax, ay)
-            if ah > p.max_accel_xy_m_s2:
-                sc = p.max_accel_xy_m_s2 / ah
-                ax *= sc
-                ay *= sc
-            self._acc_est = ((ax, ay, az), gap)
+            a = ((vel[0] - pv[0]) / gap, (vel[1] - pv[1]) / gap, (vel[2] - pv[2]) / gap)
+            self._acc_est = (self._clamp_acc_ff(a), gap)
         elif self._acc_est is None:  # a burst within one sample: keep the last estimate
             return None, horizon
         acc, gap = self._acc_est
@@ -315,10 +320,32 @@ class TrackingController:
         acc = self._acc
         if pos is None and vel is None:
             pos, acc = self._hold_point(state), None
-        tn = self._age_s + to  # time of sample n+1 since the setpoint was accepted
+        age = self._age_s
+        x, y, z = state[0], state[2], state[4]
+        vdx, vdy, vdz = self._vel_ref(pos, vel, acc, age + to, x, y, z)
+        if self._fresh:
+            # Re-base v_d(n): the new reference evaluated one sample back (position one
+            # sample back along the measured velocity). A jump of the setpoint is then a
+            # new target for the P term, not a step fed forward as dv/To; the reference's
+            # own increment (acceleration, motion of the position feedback) still is.
+            self._vdx, self._vdy, self._vdz = self._vel_ref(
+                pos, vel, acc, age, x - state[1] * to, y - state[3] * to, z - state[5] * to
+            )
+            self._fresh = False
+        ryd = self._yaw_rate_ref(state, sp)
+        self._age_s = min(age + to, max(g.ff_horizon_s, g.estimate_max_gap_s) + to)
+        return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)
+
+    def _vel_ref(
+        self, pos: Vec3 | None, vel: Vec3 | None, acc: Vec3 | None, t: float, x: float, y: float, z: float
+    ) -> Vec3:
+        """Velocity reference v_d (m/s, ENU) at time ``t`` (s) after the setpoint was accepted, for
+        a vehicle measured at (x, y, z) (m) one sample earlier: eqs. (48)+(49) on the setpoint's
+        trajectory, with p_d one sample back along it (C1 reference), then the speed limits."""
+        to = self.gains.period_s
         ha = self._horizon_s  # the acceleration acts this long (<= ff_horizon_s) ...
-        hv = g.ff_horizon_s  # ... and a position reference moves this long
-        ta = tn if tn < ha else ha
+        hv = self.gains.ff_horizon_s  # ... and a position reference moves this long
+        ta = t if t < ha else ha
         ax = ay = az = 0.0
         if acc is not None:
             ax, ay, az = acc
@@ -327,37 +354,23 @@ class TrackingController:
         else:
             vx = vy = vz = 0.0
         if pos is not None:
-            # p_d(n+1) on the setpoint's trajectory and p_d(n) one sample back along
-            # it, so a setpoint jump is a target, not a step fed forward (C1 reference).
             if vel is not None:
-                tv = tn if tn < hv else hv
+                tv = t if t < hv else hv
                 c = 0.5 * ta * ta + ta * (tv - ta)
                 px = pos[0] + vel[0] * tv + ax * c
                 py = pos[1] + vel[1] * tv + ay * c
                 pz = pos[2] + vel[2] * tv + az * c
-                if tn > hv:  # the reference has stopped
+                if t > hv:  # the reference has stopped
                     vx = vy = vz = 0.0
             else:
                 px, py, pz = pos
-            vdx, vdy, vdz = self._position_feedback(
-                px - vx * to - state[0], py - vy * to - state[2], pz - vz * to - state[4]
-            )
-            vdx += vx
-            vdy += vy
-            vdz += vz
-        else:
-            vdx, vdy, vdz = vx, vy, vz
+            fx, fy, fz = self._position_feedback(px - vx * to - x, py - vy * to - y, pz - vz * to - z)
+            vx += fx
+            vy += fy
+            vz += fz
         if self.limits:
-            vdx, vdy, vdz = self._clamp_speed(vdx, vdy, vdz)
-        if self._fresh:
-            # Re-base v_d(n): the new setpoint's velocity is a target, not a step to feed forward.
-            if ha < to:
-                ax = ay = az = 0.0
-            self._vdx, self._vdy, self._vdz = vdx - ax * to, vdy - ay * to, vdz - az * to
-            self._fresh = False
-        ryd = self._yaw_rate_ref(state, sp)
-        self._age_s = min(tn, max(hv, g.estimate_max_gap_s) + to)
-        return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)
+            return self._clamp_speed(vx, vy, vz)
+        return (vx, vy, vz)
 
     def _hold_point(self, s: Sequence[float]) -> Vec3:
         """Latched hold position: the stopping point of the current motion (m, ENU)."""
