@@ -101,11 +101,16 @@ class TrackingGains:
 
 
 def _vec3(v: Sequence[float] | None, name: str) -> Vec3 | None:
-    if v is None:
-        return None
+    if v is None or (type(v) is tuple and len(v) == 3):
+        return v  # type: ignore[return-value]
     if len(v) != 3:
         raise ValueError(f"Setpoint.{name}: expected 3 values (east, north, up), got {len(v)}")
     return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _sane3(v: Vec3 | None) -> bool:
+    b = SETPOINT_BOUND
+    return v is None or (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b)  # False for NaN
 
 
 @dataclass(frozen=True)
@@ -138,20 +143,26 @@ class Setpoint:
 
     def __post_init__(self) -> None:
         for name in ("pos_enu", "vel_enu", "acc_enu"):
-            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+            v = getattr(self, name)
+            c = _vec3(v, name)
+            if c is not v:
+                object.__setattr__(self, name, c)
         for name in ("yaw_rad", "yaw_rate_rad_s"):
             v = getattr(self, name)
-            if v is not None:
+            if v is not None and type(v) is not float:
                 object.__setattr__(self, name, float(v))
 
     def is_sane(self) -> bool:
         """True when every given value is finite and at most ``SETPOINT_BOUND`` in magnitude."""
-        vals: list[float] = []
-        for v in (self.pos_enu, self.vel_enu, self.acc_enu):
-            if v is not None:
-                vals.extend(v)
-        vals.extend(v for v in (self.yaw_rad, self.yaw_rate_rad_s) if v is not None)
-        return all(abs(v) <= SETPOINT_BOUND for v in vals)  # False for NaN and inf too
+        b = SETPOINT_BOUND
+        y, r = self.yaw_rad, self.yaw_rate_rad_s
+        return (
+            _sane3(self.pos_enu)
+            and _sane3(self.vel_enu)
+            and _sane3(self.acc_enu)
+            and (y is None or abs(y) <= b)
+            and (r is None or abs(r) <= b)
+        )
 
 
 def _clamp(v: float, lo: float, hi: float) -> float:
@@ -182,6 +193,8 @@ class TrackingController:
         self._acc: Vec3 | None = None  # acceleration feed-forward of the setpoint (given or estimated)
         self._acc_est: tuple[Vec3, float] | None = None  # last estimate and its gap (s)
         self._horizon_s = self.gains.ff_horizon_s
+        self._const_for: tuple[object, object] = (None, None)
+        self._const: tuple[float, ...] = ()
         self.reset()
 
     # --- setpoints -----------------------------------------------------------------------------
@@ -429,6 +442,36 @@ class TrackingController:
         return (wrap_angle(psi1 - psi) - g.k_yaw * wrap_angle(psi0 - psi)) / to
 
     # --- shared levels: velocity (50), attitude refs (45)/(46), attitude (48)-(50), (51)/(52) ----------
+    def _constants(self) -> tuple[float, ...]:
+        """Per-sample constants of the cascade, recomputed when params or gains are replaced."""
+        p, g = self.params, self.gains
+        if p is self._const_for[0] and g is self._const_for[1]:
+            return self._const
+        to = g.period_s
+        fmax = p.max_thrust_n / p.mass_kg  # specific thrust, m/s^2
+        self._const = (
+            to,
+            g.k_vel,
+            g.k_att,
+            g.k_rate,
+            g.k_yawrate,
+            p.g_m_s2 * to,
+            p.mass_kg / to,
+            p.min_thrust_n,
+            p.max_thrust_n,
+            p.max_rate_rad_s,
+            p.max_yaw_rate_rad_s,
+            p.max_ang_acc_rad_s2,
+            p.max_yaw_acc_rad_s2,
+            (p.g_m_s2 - p.max_accel_down_m_s2) * to,  # b3 range
+            min(p.g_m_s2 + p.max_accel_up_m_s2, fmax) * to,
+            fmax * to,
+            math.tan(p.max_tilt_rad),
+            p.max_accel_xy_m_s2 * to,
+        )
+        self._const_for = (p, g)
+        return self._const
+
     def _cascade(
         self,
         s: Sequence[float],
@@ -441,71 +484,56 @@ class TrackingController:
         ryd: float,
     ) -> tuple[float, float, float, float]:
         _, xd, _, yd, _, zd, ph, phd, th, thd, _, psd = s
-        g = self.gains
-        p = self.params
-        to = g.period_s
-        kv = g.k_vel
-        gto = p.g_m_s2 * to
-        # Step 2, eq. (50).
+        to, kv, ka, kr, kyr, gto, m_to, umin, umax, rmax, yrmax, tmax, ytmax, b3lo, b3hi, bmax, tant, bxy = (
+            self._constants()
+        )
+        # Step 2, eq. (50); b = (a + g e_z) To is the demanded specific force times To.
         b1 = vdx - xd - kv * (vpx - xd)
         b2 = vdy - yd - kv * (vpy - yd)
         b3 = vdz - zd - kv * (vpz - zd) + gto
         lim = self.limits
         if lim:
-            b1, b2, b3 = self._clamp_accel(b1, b2, b3)
+            # Vertical first, then horizontal by the acceleration, tilt and thrust limits
+            # (the tilt of b is the commanded tilt).
+            b3 = b3lo if b3 < b3lo else b3hi if b3 > b3hi else b3
+            bh_max = b3 * tant
+            if bxy < bh_max:
+                bh_max = bxy
+            rem = bmax * bmax - b3 * b3
+            if rem < bh_max * bh_max:
+                bh_max = math.sqrt(rem) if rem > 0.0 else 0.0
+            bh = math.sqrt(b1 * b1 + b2 * b2)
+            if bh > bh_max:
+                sc = bh_max / bh
+                b1 *= sc
+                b2 *= sc
         # Step 3, eqs. (45) and (46) corrected (E22).
         phr = math.atan2(b2, b3)
         thr = math.atan2(-b1, math.sqrt(b2 * b2 + b3 * b3))
         # Step 6, eqs. (51)/(52): u = m a.b / To with a the current thrust axis.
-        sp_, cp_ = math.sin(ph), math.cos(ph)
-        st_, ct_ = math.sin(th), math.cos(th)
-        u = p.mass_kg * (-st_ * b1 + ct_ * (sp_ * b2 + cp_ * b3)) / to
+        ct_ = math.cos(th)
+        u = m_to * (-math.sin(th) * b1 + ct_ * (math.sin(ph) * b2 + math.cos(ph) * b3))
         # Step 4, eqs. (48)+(49) on phi, theta.
-        ka = g.k_att
         rdp = (phr - ph - ka * (self._phr - ph)) / to
         rdt = (thr - th - ka * (self._thr - th)) / to
         if lim:
-            u = _clamp(u, p.min_thrust_n, p.max_thrust_n)
-            m = p.max_rate_rad_s
-            rdp = _clamp(rdp, -m, m)
-            rdt = _clamp(rdt, -m, m)
-            m = p.max_yaw_rate_rad_s
-            ryd = _clamp(ryd, -m, m)
+            u = umin if u < umin else umax if u > umax else u
+            rdp = -rmax if rdp < -rmax else rmax if rdp > rmax else rdp
+            rdt = -rmax if rdt < -rmax else rmax if rdt > rmax else rdt
+            ryd = -yrmax if ryd < -yrmax else yrmax if ryd > yrmax else ryd
         # Step 5, eq. (50) on the rates, then tau~ = dr / To.
-        kr = g.k_rate
         tp = (rdp - phd - kr * (self._rdp - phd)) / to
         tt = (rdt - thd - kr * (self._rdt - thd)) / to
-        ts = (ryd - psd - g.k_yawrate * (self._rdy - psd)) / to
+        ts = (ryd - psd - kyr * (self._rdy - psd)) / to
         if lim:
-            m = p.max_ang_acc_rad_s2
-            tp = _clamp(tp, -m, m)
-            tt = _clamp(tt, -m, m)
-            m = p.max_yaw_acc_rad_s2
-            ts = _clamp(ts, -m, m)
+            tp = -tmax if tp < -tmax else tmax if tp > tmax else tp
+            tt = -tmax if tt < -tmax else tmax if tt > tmax else tt
+            ts = -ytmax if ts < -ytmax else ytmax if ts > ytmax else ts
         self._vdx, self._vdy, self._vdz = vdx, vdy, vdz
         self._phr, self._thr = phr, thr
         self._rdp, self._rdt, self._rdy = rdp, rdt, ryd
         self.phi_ref_rad, self.theta_ref_rad = phr, thr
         return (u, tp, tt, ts)
-
-    def _clamp_accel(self, b1: float, b2: float, b3: float) -> Vec3:
-        """Limit the demand b = (a + g e_z) To: vertical first, then horizontal by the
-        acceleration, tilt and thrust limits (the tilt of b is the commanded tilt)."""
-        p = self.params
-        to = self.gains.period_s
-        fmax = p.max_thrust_n / p.mass_kg  # specific thrust, m/s^2
-        fz = _clamp(b3 / to, p.g_m_s2 - p.max_accel_down_m_s2, p.g_m_s2 + p.max_accel_up_m_s2)
-        if fz > fmax:
-            fz = fmax
-        ah_max = min(p.max_accel_xy_m_s2, fz * math.tan(p.max_tilt_rad))
-        rem = fmax * fmax - fz * fz
-        ah_max = min(ah_max, math.sqrt(rem)) if rem > 0.0 else 0.0
-        ah = math.hypot(b1, b2) / to
-        if ah > ah_max:
-            sc = ah_max / ah
-            b1 *= sc
-            b2 *= sc
-        return (b1, b2, fz * to)
 
 
 def _sqrt_controller(e: float, k: float, a: float) -> float:
