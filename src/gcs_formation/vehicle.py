@@ -127,7 +127,7 @@ class Vehicle:
         self.params: dict[str, float] = {}
         self.time_boot_ms: int | None = None  # vehicle clock of the latest timed telemetry
         # Vehicle seconds per monotonic second (an emulator's speed-up), measured from
-        # GLOBAL_POSITION_INT over windows of >= 1 s; 1.0 until measured.
+        # GLOBAL_POSITION_INT over windows of >= 0.5 s; 1.0 until measured.
         self.sim_rate = 1.0
         self._rate_anchor: tuple[int, float] | None = None
 
@@ -218,7 +218,7 @@ class Vehicle:
         a = self._rate_anchor
         if a is None or g.time_boot_ms < a[0]:  # first sample, or the vehicle rebooted
             self._rate_anchor = (g.time_boot_ms, now)
-        elif now - a[1] >= 1.0:
+        elif now - a[1] >= 0.5:
             self.sim_rate = (g.time_boot_ms - a[0]) * 1e-3 / (now - a[1])
             self._rate_anchor = (g.time_boot_ms, now)
         if self.frame is not None:
@@ -485,7 +485,10 @@ class Vehicle:
                 if time.monotonic() + retry_s > deadline:
                     raise NotReady(
                         f"{self}: not ready to arm after {readiness_timeout_s:g} s ({tries} tries): "
-                        f"{e.result}: {e.reason or 'no STATUSTEXT reason'}"
+                        f"{e.result}: {e.reason or 'no STATUSTEXT reason'}",
+                        command=e.command,
+                        result=e.result,
+                        reason=e.reason,
                     ) from None
             await asyncio.sleep(retry_s)
         await self.wait_armed(True, timeout=max(3.0, 3 * self.command_retry_s))
@@ -494,23 +497,48 @@ class Vehicle:
         await self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, _FORCE_ARM_MAGIC if force else 0)
 
     async def start_offboard(self) -> None:
-        """Make the vehicle follow setpoints: ArduPilot GUIDED; PX4 zero setpoints streamed, then
-        OFFBOARD. Starts the setpoint keep-alive (zero velocity whenever the station is silent)."""
+        """Make the vehicle follow setpoints: ArduPilot GUIDED; PX4 zero-velocity setpoints
+        streamed first, then OFFBOARD, and the keep-alive left running (PX4 leaves OFFBOARD
+        when the stream stops)."""
         await self.flavour.start_offboard(self)
-        self.start_setpoint_keepalive()
 
     async def takeoff(
-        self, altitude_m: float, *, timeout_s: float | None = None, fraction: float = 0.95
-    ) -> None:
-        """Climb to ``altitude_m`` above home and return once ``fraction`` of it is reached, the
-        vehicle then following setpoints again (PX4: back in OFFBOARD). Arm first."""
+        self,
+        altitude_m: float,
+        *,
+        timeout_s: float | None = None,
+        fraction: float = 0.85,
+        settle_speed_mps: float = 0.3,
+    ) -> GlobalPosition:
+        """Climb to ``altitude_m`` above home; return once the vehicle is near it and settling
+        (relative altitude >= ``fraction`` x target and vertical speed <= ``settle_speed_mps``,
+        or within 5 cm of the target), then following setpoints again (PX4: back in OFFBOARD)
+        with the keep-alive on. Arm first.
+
+        Send no setpoints during the climb: ArduCopter's GUIDED take-off gives way to any
+        velocity target, so the keep-alive is paused until the climb ends. Waiting for the
+        climb to settle keeps the first velocity setpoints from overshooting the altitude.
+        Real ArduCopter may settle a little low (1.8 m for 2 m, MAVLINK.md), hence ``fraction``.
+        """
         self._require_bound("NAV_TAKEOFF")
+        self.stop_setpoint_keepalive()
         await self.flavour.takeoff(self, altitude_m)
-        await self.wait_altitude(
-            fraction * altitude_m, timeout_s if timeout_s is not None else 20 + 5 * altitude_m
+
+        def arrived(g: GlobalPosition) -> bool:
+            h = g.relative_alt_m
+            return h >= altitude_m - 0.05 or (
+                h >= fraction * altitude_m and abs(g.velocity_ned_mps[2]) <= settle_speed_mps
+            )
+
+        g = await self._wait(
+            self.global_position,
+            f"take-off to {altitude_m:g} m",
+            timeout_s if timeout_s is not None else 20 + 5 * altitude_m,
+            arrived,
         )
         await self.flavour.after_takeoff(self)
         self.start_setpoint_keepalive()
+        return g
 
     async def hold(self) -> None:
         """Stop and hold position: ArduPilot BRAKE, PX4 AUTO.LOITER. Stops the keep-alive."""

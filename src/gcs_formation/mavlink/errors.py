@@ -35,5 +35,6 @@ class CommandDenied(VehicleError):
         self.reason = reason
 
 
-class NotReady(VehicleError):
-    """A vehicle kept refusing to arm (pre-arm checks) until the readiness timeout."""
+class NotReady(CommandDenied):
+    """A vehicle kept refusing to arm (pre-arm checks) until the readiness timeout; ``result``
+    and ``reason`` are those of the last refusal."""
