@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 import struct
 
 import numpy as np
@@ -11,8 +12,15 @@ import pytest
 from test_link_peer import PymavlinkPeer, async_test, default_script, mav2
 
 from gcs_formation.frames import LocalTangentPlane
-from gcs_formation.mavlink import CommandDenied, CommandTimeout, Link, NotReady, VehicleTimeout
-from gcs_formation.vehicle import MASK_VELOCITY, MASK_VELOCITY_ACCEL, Vehicle, positions_enu
+from gcs_formation.mavlink import CommandDenied, CommandTimeout, Link, LinkError, NotReady, VehicleTimeout
+from gcs_formation.vehicle import (
+    MASK_VELOCITY,
+    MASK_VELOCITY_ACCEL,
+    Vehicle,
+    close_vehicles,
+    open_vehicles,
+    positions_enu,
+)
 
 
 @contextlib.asynccontextmanager
@@ -336,3 +344,23 @@ async def test_setpoints_before_the_first_heartbeat_are_an_error():
         v = Vehicle(link, name="R3")
         with pytest.raises(Exception, match="before the vehicle's first HEARTBEAT"):
             v.send_velocity_ned(0, 0, 0)
+
+
+@async_test
+async def test_open_vehicles_waits_for_all_and_closes_everything_on_a_silent_one():
+    with PymavlinkPeer("udpin:127.0.0.1:0", system_id=1) as peer:
+        silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        silent.bind(("127.0.0.1", 0))
+        try:
+            good = f"udpout:127.0.0.1:{peer.port}"
+            bad = f"udpout:127.0.0.1:{silent.getsockname()[1]}"
+            vs = await open_vehicles([good], heartbeat_timeout_s=5)
+            assert vs[0].system_id == 1 and vs[0].name == "R1" and vs[0].link.is_open
+            await close_vehicles(vs)
+            assert not vs[0].link.is_open
+            with pytest.raises(VehicleTimeout, match=rf"vehicle R2 \(system id \?, {bad}\)"):
+                await open_vehicles([good, bad], heartbeat_timeout_s=0.5)
+        finally:
+            silent.close()
+    with pytest.raises(LinkError, match=r"udpin:1\.2\.3.*missing port"):
+        await open_vehicles(["udpin:1.2.3"])

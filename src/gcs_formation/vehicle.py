@@ -31,8 +31,10 @@ from numpy.typing import ArrayLike, NDArray
 from gcs_formation.flavours import GENERIC, Flavour, flavour_for
 from gcs_formation.frames import LocalTangentPlane, ned_origin_in_enu, swap_enu_ned
 from gcs_formation.mavlink.codec import MAVLinkMessage, mavlink2
+from gcs_formation.mavlink.endpoints import Endpoint
 from gcs_formation.mavlink.errors import CommandDenied, CommandTimeout, NotReady, VehicleError, VehicleTimeout
 from gcs_formation.mavlink.link import Link
+from gcs_formation.mavlink.tlog import TlogWriter
 from gcs_formation.vehicle_state import (
     GlobalPosition,
     Heartbeat,
@@ -50,6 +52,8 @@ __all__ = [
     "Vehicle",
     "VehicleError",
     "VehicleTimeout",
+    "close_vehicles",
+    "open_vehicles",
     "positions_enu",
 ]
 
@@ -724,6 +728,11 @@ class Vehicle:
         """Stop the keep-alive and stop listening (the link stays open)."""
         self.stop_setpoint_keepalive()
         self._unsubscribe()
+        self._unsubscribe = _noop
+
+
+def _noop() -> None:
+    pass
 
 
 def _is_autopilot(m: MAVLinkMessage) -> bool:
@@ -743,3 +752,40 @@ def positions_enu(vehicles: Iterable[Vehicle]) -> tuple[NDArray[np.float64], NDA
             raise VehicleError(f"{v}: no position in the common frame yet")
         snaps.append(s)
     return np.array([s.position_enu_m for s in snaps]), np.array([s.time_boot_s for s in snaps])
+
+
+async def open_vehicles(
+    connections: Sequence[str | Endpoint],
+    *,
+    tlog: TlogWriter | None = None,
+    names: Sequence[str] | None = None,
+    heartbeat_timeout_s: float = 10.0,
+    heartbeat_hz: float = 1.0,
+    **vehicle_kw,
+) -> list[Vehicle]:
+    """Open one link per connection string and wait (concurrently) for every vehicle's first
+    HEARTBEAT. On any failure every link opened so far is closed and the first error raised
+    (``LinkError`` for a bad or unusable string, ``VehicleTimeout`` for a silent vehicle).
+
+    ``tlog`` is shared by all links; ``vehicle_kw`` goes to ``Vehicle`` (e.g. ``frame``,
+    ``command_retry_s``, ``setpoint_keepalive_hz``). Close with ``close_vehicles``.
+    """
+    links: list[Link] = []
+    try:
+        for c in connections:
+            links.append(await Link(c, heartbeat_hz=heartbeat_hz, tlog=tlog).open())
+        labels = list(names) if names is not None else [f"R{i + 1}" for i in range(len(links))]
+        vehicles = [Vehicle(link, name=n, **vehicle_kw) for link, n in zip(links, labels, strict=True)]
+        await asyncio.gather(*(v.wait_heartbeat(heartbeat_timeout_s) for v in vehicles))
+    except BaseException:
+        for link in links:
+            await link.close()
+        raise
+    return vehicles
+
+
+async def close_vehicles(vehicles: Iterable[Vehicle]) -> None:
+    """Stop each vehicle's keep-alive and close its link (idempotent)."""
+    for v in vehicles:
+        v.close()
+        await v.link.close()
