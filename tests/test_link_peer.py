@@ -200,6 +200,21 @@ def default_script(peer: PymavlinkPeer, m: object) -> tuple[int, str | None]:
     return mav2.MAV_RESULT_ACCEPTED, None
 
 
+def refusing(command: int, result: int, text: str | None, times: int | None = None) -> Script:
+    """A script that refuses ``command`` with ``result`` and STATUSTEXT ``text`` (the first
+    ``times`` times, or always), and otherwise behaves as ``default_script``."""
+    left = {"n": times}
+
+    def script(peer: PymavlinkPeer, m: object) -> tuple[int, str | None]:
+        if m.command == command and (left["n"] is None or left["n"] > 0):
+            if left["n"] is not None:
+                left["n"] -= 1
+            return result, text
+        return default_script(peer, m)
+
+    return script
+
+
 def async_test(fn):
     """Run an ``async def`` test in a fresh event loop (the project has no pytest-asyncio)."""
     import asyncio

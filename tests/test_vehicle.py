@@ -9,7 +9,7 @@ import struct
 
 import numpy as np
 import pytest
-from test_link_peer import PymavlinkPeer, async_test, default_script, mav2
+from test_link_peer import PymavlinkPeer, async_test, default_script, mav2, refusing
 
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import CommandDenied, CommandTimeout, Link, LinkError, NotReady, VehicleTimeout
@@ -160,11 +160,9 @@ async def test_set_mode_is_acknowledged_and_seen_in_the_heartbeat():
 
 @async_test
 async def test_denied_command_carries_the_result_and_statustext_reason():
-    def script(peer, m):
-        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
-            return mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate"
-        return default_script(peer, m)
-
+    script = refusing(
+        mav2.MAV_CMD_COMPONENT_ARM_DISARM, mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate"
+    )
     async with vehicle_with_peer(2, script=script) as (v, _):
         with pytest.raises(CommandDenied) as e:
             await v.command_long(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -176,14 +174,9 @@ async def test_denied_command_carries_the_result_and_statustext_reason():
 
 @async_test
 async def test_arm_waits_for_readiness_then_arms():
-    refusals = {"left": 3}
-
-    def script(peer, m):
-        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM and refusals["left"] > 0:
-            refusals["left"] -= 1
-            return mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate"
-        return default_script(peer, m)
-
+    script = refusing(
+        mav2.MAV_CMD_COMPONENT_ARM_DISARM, mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate", times=3
+    )
     async with vehicle_with_peer(1, script=script) as (v, peer):
         await v.arm(readiness_timeout_s=10, retry_s=0.05)
         assert v.armed
@@ -193,11 +186,9 @@ async def test_arm_waits_for_readiness_then_arms():
 
 @async_test
 async def test_arm_gives_up_after_the_readiness_timeout_with_the_last_reason():
-    def script(peer, m):
-        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
-            return mav2.MAV_RESULT_TEMPORARILY_REJECTED, "PreArm: GPS 1: Bad fix"
-        return default_script(peer, m)
-
+    script = refusing(
+        mav2.MAV_CMD_COMPONENT_ARM_DISARM, mav2.MAV_RESULT_TEMPORARILY_REJECTED, "PreArm: GPS 1: Bad fix"
+    )
     async with vehicle_with_peer(1, script=script) as (v, peer):
         with pytest.raises(NotReady) as e:
             await v.arm(readiness_timeout_s=0.5, retry_s=0.1)
@@ -250,11 +241,7 @@ async def test_in_progress_waits_for_the_final_ack():
 
 @async_test
 async def test_ardupilot_land_falls_back_to_mode_land_when_nav_land_is_unsupported():
-    def script(peer, m):
-        if m.command == mav2.MAV_CMD_NAV_LAND:
-            return mav2.MAV_RESULT_UNSUPPORTED, None
-        return default_script(peer, m)
-
+    script = refusing(mav2.MAV_CMD_NAV_LAND, mav2.MAV_RESULT_UNSUPPORTED, None)
     async with vehicle_with_peer(1, script=script) as (v, _):
         await v.land()
         await v.wait_mode("LAND", timeout=5)
