@@ -512,7 +512,7 @@ class Vehicle:
         *,
         timeout_s: float | None = None,
         fraction: float = 0.85,
-        settle_speed_mps: float = 0.3,
+        settle_speed_mps: float = 0.15,
     ) -> GlobalPosition:
         """Climb to ``altitude_m`` above home; return once the vehicle is near it and settling
         (relative altitude >= ``fraction`` x target and vertical speed <= ``settle_speed_mps``,
