@@ -66,14 +66,15 @@ class QuadrotorParams:
     max_tilt_rad: float = math.radians(35.0)  # angle between thrust axis and vertical
     max_rate_rad_s: float = math.radians(220.0)  # |phidot|, |thetadot| commanded
     max_yaw_rate_rad_s: float = math.radians(120.0)  # |psidot| commanded
-    max_speed_xy_m_s: float = 5.0  # horizontal speed commanded
-    max_climb_m_s: float = 2.5
-    max_descent_m_s: float = 1.5
+    max_speed_xy_m_s: float = 12.0  # horizontal speed commanded
+    max_climb_m_s: float = 3.0
+    max_descent_m_s: float = 2.0
     max_accel_xy_m_s2: float = 5.0  # horizontal acceleration commanded (<= g tan(max_tilt))
     max_accel_up_m_s2: float = 5.0  # vertical acceleration commanded, upward
     max_accel_down_m_s2: float = 5.0  # vertical acceleration commanded, downward (< g)
     physics_dt_s: float = 0.01  # longest integrator sub-step
     landed_clear_m: float = 0.05  # `landed` clears once this high after lift-off
+    rest_thrust_ratio: float = 0.9  # in contact with vertical thrust below this * m g: comes to rest
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -86,6 +87,10 @@ class QuadrotorParams:
                 raise ValueError(f"QuadrotorParams.{name}: must be finite and > 0, got {v!r}")
         if self.max_tilt_rad >= math.pi / 2:
             raise ValueError(f"QuadrotorParams.max_tilt_rad: must be < pi/2, got {self.max_tilt_rad!r}")
+        if not 0.0 < self.rest_thrust_ratio <= 1.0:
+            raise ValueError(
+                f"QuadrotorParams.rest_thrust_ratio: must be in (0, 1], got {self.rest_thrust_ratio!r}"
+            )
         if self.thrust_to_weight <= 1.0:
             raise ValueError(f"QuadrotorParams.thrust_to_weight: must be > 1, got {self.thrust_to_weight!r}")
         if self.max_accel_down_m_s2 > self.g_m_s2 and self.max_accel_down_m_s2 != math.inf:
@@ -164,19 +169,25 @@ def _as_state(values: Sequence[float], what: str) -> list[float]:
 
 
 class Quadrotor:
-    """One vehicle: eq. 40 integrated with RK4, ground contact at z = 0, actuator limits.
+    """One vehicle: eq. 40 integrated (see the module docstring), ground contact at z = 0, actuator limits.
 
-    Ground contact: the vehicle never goes below z = 0. On the ground it rests
-    level (phi = theta = 0) with zero velocity and rates, keeping x, y and psi;
-    it lifts off on the first sub-step whose thrust exceeds its weight.
-    Touchdown (z reaching 0 from above) zeroes the velocities and rates,
-    levels the vehicle, records :attr:`last_touchdown_speed_m_s` and sets
-    :attr:`landed`. ``landed`` stays set after lift-off until the vehicle is
-    ``params.landed_clear_m`` above the ground, so it does not flicker while
-    the vehicle skims the ground; :attr:`on_ground` is the raw contact state.
+    Ground contact: the vehicle never goes below z = 0. When it reaches the
+    ground (z = 0, descending) with a vertical thrust below
+    ``params.rest_thrust_ratio`` of its weight, or is in contact and its thrust
+    drops below that, it comes to rest: velocities and rates are zeroed, it is
+    levelled (phi = theta = 0; x, y and psi kept), and :attr:`landed` and
+    :attr:`on_ground` are set. Resting, it stays put until the thrust exceeds
+    its weight (lift-off). With more vertical thrust than that (flying at
+    ground level, e.g. a formation whose final altitude is the ground) it skims:
+    the vertical velocity is zeroed so it does not sink, the horizontal motion
+    and attitude are free, and it is not ``landed``. The first contact records
+    :attr:`last_touchdown_speed_m_s`. ``landed`` stays set after lift-off until
+    the vehicle is ``params.landed_clear_m`` above the ground, so it does not
+    flicker while the vehicle leaves the ground.
     """
 
     __slots__ = (
+        "_contact",
         "_cp",
         "_ct",
         "_landed",
@@ -207,6 +218,7 @@ class Quadrotor:
         self._s = s
         self._on_ground = False
         self._landed = False
+        self._contact = False
         if s[4] == 0.0 and s[5] <= 0.0:
             self._touch_down()
             self.last_touchdown_speed_m_s = 0.0
@@ -218,11 +230,14 @@ class Quadrotor:
         self._st, self._ct = math.sin(s[8]), math.cos(s[8])
 
     def _touch_down(self) -> None:
+        """Come to rest on the ground."""
         s = self._s
-        self.last_touchdown_speed_m_s = math.sqrt(s[1] * s[1] + s[3] * s[3] + s[5] * s[5])
+        if not self._contact:
+            self.last_touchdown_speed_m_s = math.sqrt(s[1] * s[1] + s[3] * s[3] + s[5] * s[5])
         self._s = [s[0], 0.0, s[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, s[10], 0.0]
         self._sp, self._cp, self._st, self._ct = 0.0, 1.0, 0.0, 1.0
         self._on_ground = True
+        self._contact = True
         self._landed = True
 
     def step(self, w: Sequence[float], dt_s: float) -> None:
@@ -257,7 +272,7 @@ class Quadrotor:
             if u <= p.mass_kg * p.g_m_s2:
                 self.last_accel_enu = (0.0, 0.0, 0.0)
                 return  # resting: the ground carries the rest of the weight
-            self._on_ground = False
+            self._on_ground = False  # lift-off
         x, xd, y, yd, z, zd, ph, phd, th, thd, ps, psd = self._s
         um = u / p.mass_kg
         g = p.g_m_s2
@@ -291,9 +306,19 @@ class Quadrotor:
         self._sp, self._cp, self._st, self._ct = sp1, cp1, st1, ct1
         self.last_accel_enu = (ax1, ay1, az1)
         if z <= 0.0 and (z < 0.0 or zd <= 0.0):
-            self._touch_down()
-        elif self._landed and z >= p.landed_clear_m:
-            self._landed = False
+            if um * ct1 * cp1 < p.rest_thrust_ratio * g:
+                self._touch_down()
+                return
+            if not self._contact:
+                self.last_touchdown_speed_m_s = math.sqrt(xd * xd + yd * yd + zd * zd)
+                self._contact = True
+            s = self._s
+            s[4] = s[5] = 0.0  # skimming: the ground stops the descent only
+            self.last_accel_enu = (ax1, ay1, 0.0)
+        else:
+            self._contact = False
+            if self._landed and z >= p.landed_clear_m:
+                self._landed = False
 
     # --- read-outs ---------------------------------------------------------------------------
     @property
@@ -308,8 +333,13 @@ class Quadrotor:
 
     @property
     def on_ground(self) -> bool:
-        """Raw contact: resting on the ground (z = 0, level, no velocity)."""
+        """Resting on the ground (z = 0, level, no velocity)."""
         return self._on_ground
+
+    @property
+    def in_contact(self) -> bool:
+        """Touching the ground: resting, or skimming it at z = 0 with thrust near its weight."""
+        return self._contact
 
     @property
     def position_enu(self) -> tuple[float, float, float]:

@@ -25,9 +25,16 @@ Limits (``limits=True``; values in :class:`sitl.quadrotor.QuadrotorParams`). The
 literal controller is dead-beat (SPEC §5 "Behaviour"), so the flying one:
 
 * builds C1 references from setpoints: a position reference moves with the
-  setpoint's velocity (and acceleration) feed-forward, and a newly accepted
-  setpoint re-bases the velocity memory ``v_d(n)`` so that a jump in the
-  commanded velocity is not fed forward as a ``dv/To`` acceleration spike;
+  setpoint's velocity (and acceleration) feed-forward, and ``p_d(n)`` is taken
+  one sample back along it, so a position jump is a new target, not a
+  ``dp/To`` velocity spike; a newly accepted setpoint re-bases the velocity
+  memory ``v_d(n)`` (the new reference evaluated one sample back) so that a
+  jump in the commanded velocity is not fed forward as a ``dv/To``
+  acceleration spike, while the reference's own acceleration still is;
+* acceleration feed-forward: the setpoint's ``acc_enu``, clamped to the
+  acceleration limits, or (``TrackingGains.estimate_acc_ff``) estimated from
+  successive velocity setpoints, so a 20 Hz velocity stream is followed
+  without the lag of the velocity loop;
 * shapes the position feedback with a square-root braking curve (constant
   deceleration far from the target, the linear law of eq. 48 near it) and
   clamps the velocity reference to the speed limits;
@@ -91,11 +98,15 @@ class TrackingGains:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name == "estimate_acc_ff":
-                continue
-            if f.name.startswith("k_") or f.name == "brake_fraction":
-                ok = isinstance(v, (int, float)) and 0.0 < v < 1.0 if f.name.startswith("k_") else 0 < v <= 1
+                ok = isinstance(v, bool)
+            elif not isinstance(v, (int, float)) or isinstance(v, bool):
+                ok = False
+            elif f.name.startswith("k_"):
+                ok = 0.0 < v < 1.0
+            elif f.name == "brake_fraction":
+                ok = 0.0 < v <= 1.0
             else:
-                ok = isinstance(v, (int, float)) and 0.0 < v < math.inf
+                ok = 0.0 < v < math.inf
             if not ok:
                 raise ValueError(f"TrackingGains.{f.name}: out of range, got {v!r}")
 
@@ -175,6 +186,10 @@ class TrackingController:
     ``params`` supplies mass, g and the limits; ``limits=False`` runs the exact
     formulas (no clamping, no braking curve). Memories are initialised from the
     measured state at the first sample after construction or :meth:`reset`.
+    ``params`` and ``gains`` may be replaced at any time (e.g. a parameter set).
+
+    Use: :meth:`set_setpoint` whenever a setpoint arrives (any rate), then every
+    ``To``: ``w = ctrl.update(quad.state)``; ``quad.step(w, To)``.
     """
 
     def __init__(

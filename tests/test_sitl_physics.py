@@ -129,7 +129,7 @@ def test_bad_params_name_the_field():
 
 def test_dropped_from_1_m_never_goes_below_ground_and_lands():
     quad = Quadrotor(P, _state(z=1.0))
-    assert not quad.landed
+    assert not quad.landed and not quad.in_contact
     zs = _fly(quad, (0.0, 0.0, 0.0, 0.0), 1.0)
     assert min(zs) >= 0.0
     assert quad.landed and quad.on_ground
@@ -165,6 +165,20 @@ def test_takes_off_when_thrust_exceeds_weight_and_landed_clears_with_height():
     assert quad.landed  # below landed_clear_m: still counts as landed
     zs = _fly(quad, (1.2 * HOVER, 0.0, 0.0, 0.0), 1.0)
     assert zs[-1] > P.landed_clear_m and not quad.landed
+
+
+def test_at_ground_level_with_thrust_near_weight_it_skims_and_lands_when_thrust_drops():
+    s0 = _state(z=0.05, theta=-0.1)  # tilted toward +x, a little above the ground
+    s0[1], s0[5] = 2.0, -0.5
+    quad = Quadrotor(P, s0)
+    _fly(quad, (HOVER, 0.0, 0.0, 0.0), 1.0)  # vertical thrust c(0.1) m g: sinks to z = 0, then skims
+    assert quad.in_contact and not quad.on_ground and not quad.landed
+    assert quad.position_enu[2] == 0.0 and quad.velocity_enu[2] == 0.0
+    assert quad.velocity_enu[0] > 2.0 and quad.position_enu[0] > 2.0  # still flying east
+    assert quad.last_touchdown_speed_m_s > 0.5
+    _fly(quad, (0.8 * HOVER, 0.0, 0.0, 0.0), 0.02)
+    assert quad.landed and quad.on_ground and quad.velocity_enu == (0.0, 0.0, 0.0)
+    assert quad.attitude[:2] == (0.0, 0.0)
 
 
 def test_a_large_dt_is_split_into_sub_steps_and_still_lands():

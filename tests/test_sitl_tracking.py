@@ -111,8 +111,8 @@ def test_velocity_only_has_no_position_integrator_to_wind_up():
     """Pushed off course by a long saturated command, it does not come back once it is reachable."""
     quad, ctrl, _ = _fly(lambda t: Setpoint(vel_enu=(50.0, 0.0, 0.0)), 3.0)
     x0 = quad.position_enu[0]
-    quad, _, log = _fly(lambda t: Setpoint(vel_enu=(1.0, 0.0, 0.0)), 3.0, quad=quad, ctrl=ctrl)
-    assert _max(log, lambda s: s[1], after=2.0) == pytest.approx(1.0, abs=1e-3)
+    quad, _, log = _fly(lambda t: Setpoint(vel_enu=(1.0, 0.0, 0.0)), 5.0, quad=quad, ctrl=ctrl)
+    assert _max(log, lambda s: s[1], after=4.0) == pytest.approx(1.0, abs=1e-3)
     assert min(s[1] for t, s, w in log) > 0.99  # never slower than commanded: no backlog
     assert quad.position_enu[0] > x0
 
