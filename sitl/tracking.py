@@ -176,6 +176,11 @@ class Setpoint:
         )
 
 
+def _holds(sp: Setpoint | None) -> bool:
+    """A setpoint that asks to hold position (no position, no velocity)."""
+    return sp is None or (sp.pos_enu is None and sp.vel_enu is None)
+
+
 def _clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
@@ -234,12 +239,13 @@ class TrackingController:
             acc, horizon = self._estimate_acc(sp.vel_enu, horizon)
         else:
             self._acc_est = None
+        if not (_holds(sp) and _holds(self._setpoint)):
+            self._hold = None  # re-sending a hold keeps the latched hold point
         self._setpoint = sp
         self._acc = acc
         self._horizon_s = horizon
         self._fresh = True
         self._age_s = 0.0
-        self._hold = None
         return True
 
     def _clamp_acc_ff(self, a: Vec3) -> Vec3:
@@ -280,6 +286,7 @@ class TrackingController:
         """Forget the memories (e.g. at arming): re-initialised from ``state`` now if given,
         else from the measured state at the next sample. The setpoint is kept."""
         self._init = False
+        self._prev_pos: Vec3 | None = None  # measured position at the previous update (m, ENU)
         self._vdx = self._vdy = self._vdz = 0.0
         self._phr = self._thr = 0.0
         self._rdp = self._rdt = self._rdy = 0.0
@@ -352,14 +359,17 @@ class TrackingController:
         x, y, z = state[0], state[2], state[4]
         vdx, vdy, vdz = self._vel_ref(pos, vel, acc, age + to, x, y, z)
         if self._fresh:
-            # Re-base v_d(n): the new reference evaluated one sample back (position one
-            # sample back along the measured velocity). A jump of the setpoint is then a
-            # new target for the P term, not a step fed forward as dv/To; the reference's
-            # own increment (acceleration, motion of the position feedback) still is.
-            self._vdx, self._vdy, self._vdz = self._vel_ref(
-                pos, vel, acc, age, x - state[1] * to, y - state[3] * to, z - state[5] * to
-            )
+            # Re-base v_d(n): the new reference evaluated one sample back, on the position
+            # measured then. A jump of the setpoint is then a new target for the P term,
+            # not a step fed forward as dv/To; the reference's own increment (acceleration,
+            # motion of the position feedback) still is, and re-sending the same position
+            # or velocity setpoint changes nothing.
+            prev = self._prev_pos
+            if prev is None:
+                prev = (x - state[1] * to, y - state[3] * to, z - state[5] * to)
+            self._vdx, self._vdy, self._vdz = self._vel_ref(pos, vel, acc, age, *prev)
             self._fresh = False
+        self._prev_pos = (x, y, z)
         ryd = self._yaw_rate_ref(state, sp)
         self._age_s = min(age + to, max(g.ff_horizon_s, g.estimate_max_gap_s) + to)
         return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)

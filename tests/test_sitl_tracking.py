@@ -283,3 +283,19 @@ def test_gains_out_of_range_name_the_field():
         TrackingGains(k_vel=1.0)
     with pytest.raises(ValueError, match="period_s"):
         TrackingGains(period_s=0.0)
+
+
+@pytest.mark.parametrize(
+    "sp",
+    [Setpoint(pos_enu=(5.0, -2.0, 3.0)), Setpoint(vel_enu=(2.0, 1.0, 0.5)), None, Setpoint(yaw_rad=1.0)],
+)
+def test_re_sending_the_same_setpoint_at_20_hz_changes_nothing(sp):
+    def fly(resend_every):
+        quad, ctrl = Quadrotor(P, _hover_state(s1=1.5, s3=-1.0)), TrackingController(P)
+        for i in range(400):
+            if i == 0 or (resend_every and i % resend_every == 0):
+                assert ctrl.set_setpoint(sp)
+            quad.step(ctrl.update(quad.state), TO)
+        return quad.state
+
+    assert fly(resend_every=5) == fly(resend_every=0)
