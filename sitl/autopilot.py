@@ -374,19 +374,11 @@ class Autopilot:
         sh = self.shaper
         zero2, zero = (0.0, 0.0), 0.0
         if self.nav == NAV_TAKEOFF:
-            vz = self.flavour.takeoff_speed_m_s(self.params)
-            err = self._takeoff_alt - sh.p[2]
-            sh.step(
-                dt,
-                (self._hold_pos[0], self._hold_pos[1]),
-                zero2,
-                zero2,
-                None,
-                min(vz, max(err, 0.0) * 2.0 + 0.05),
-                0.0,
-            )
-            if sh.p[2] >= self._takeoff_alt - 0.02 or err <= 0.0:
-                self._takeoff_done()
+            hp = self._hold_pos
+            up = self.flavour.takeoff_speed_m_s(self.params)
+            sh.step(dt, (hp[0], hp[1]), zero2, zero2, self._takeoff_alt, zero, zero, speed_up_m_s=up)
+            if abs(self._takeoff_alt - sh.p[2]) < 0.05:
+                self._takeoff_done()  # the hold takes the last centimetres
         elif self.nav == NAV_HOLD:
             if self._braking:
                 sh.step(dt, None, zero2, zero2, None, zero, zero)

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 from sitl.frames import wrap_pi
 
+BRAKE_FRACTION = 0.5
+
 
 @dataclass
 class ShaperLimits:
@@ -115,16 +117,24 @@ class ReferenceShaper:
         pos_z: float | None,
         vel_z: float,
         acc_z: float,
+        speed_up_m_s: float | None = None,
     ) -> None:
-        """Advance one period; position targets None mean velocity tracking on that axis group."""
+        """Advance one period; position targets None mean velocity tracking on that axis group.
+
+        ``speed_up_m_s`` lowers the climb-speed limit for this step (take-off climbs slower).
+        """
         lim = self.limits
+        # The square-root braking curves use part of the acceleration limit: the rest is margin
+        # for the velocity lag (tau), so a position target is reached without overshoot.
+        brake_xy, brake_z = BRAKE_FRACTION * lim.accel_xy_m_s2, BRAKE_FRACTION * lim.accel_z_m_s2
+        up = lim.speed_up_m_s if speed_up_m_s is None else min(speed_up_m_s, lim.speed_up_m_s)
         # Horizontal velocity target (position loop first if asked).
         vx, vy = vel_xy
         if pos_xy is not None:
             ex, ey = pos_xy[0] - self.p[0], pos_xy[1] - self.p[1]
             d = math.hypot(ex, ey)
             if d > 1e-9:
-                s = sqrt_controller(d, lim.kp_xy_1_s, lim.accel_xy_m_s2) / d
+                s = sqrt_controller(d, lim.kp_xy_1_s, brake_xy) / d
                 vx, vy = vx + s * ex, vy + s * ey
         vx, vy = _clip_norm2(vx, vy, lim.speed_xy_m_s)
         tau = lim.tau_xy_s
@@ -137,8 +147,8 @@ class ReferenceShaper:
         # Vertical.
         vz = vel_z
         if pos_z is not None:
-            vz += sqrt_controller(pos_z - self.p[2], lim.kp_z_1_s, lim.accel_z_m_s2)
-        vz = min(max(vz, -lim.speed_down_m_s), lim.speed_up_m_s)
+            vz += sqrt_controller(pos_z - self.p[2], lim.kp_z_1_s, brake_z)
+        vz = min(max(vz, -lim.speed_down_m_s), up)
         az = acc_z + (vz - self.v[2]) / lim.tau_z_s
         az = min(max(az, -lim.accel_z_m_s2), lim.accel_z_m_s2)
         jz = lim.jerk_z_m_s3 * dt_s
@@ -146,7 +156,7 @@ class ReferenceShaper:
         # Integrate; the speed clip keeps the reference within what the airframe may fly.
         nvx, nvy = self.v[0] + self.a[0] * dt_s, self.v[1] + self.a[1] * dt_s
         nvx, nvy = _clip_norm2(nvx, nvy, lim.speed_xy_m_s)
-        nvz = min(max(self.v[2] + self.a[2] * dt_s, -lim.speed_down_m_s), lim.speed_up_m_s)
+        nvz = min(max(self.v[2] + self.a[2] * dt_s, -lim.speed_down_m_s), max(up, self.v[2]))
         self.p[0] += 0.5 * (self.v[0] + nvx) * dt_s
         self.p[1] += 0.5 * (self.v[1] + nvy) * dt_s
         self.p[2] += 0.5 * (self.v[2] + nvz) * dt_s
