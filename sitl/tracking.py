@@ -377,9 +377,10 @@ class TrackingController:
     def _vel_ref(
         self, pos: Vec3 | None, vel: Vec3 | None, acc: Vec3 | None, t: float, x: float, y: float, z: float
     ) -> Vec3:
-        """Velocity reference v_d (m/s, ENU) at time ``t`` (s) after the setpoint was accepted, for
-        a vehicle measured at (x, y, z) (m) one sample earlier: eqs. (48)+(49) on the setpoint's
-        trajectory, with p_d one sample back along it (C1 reference), then the speed limits."""
+        """Velocity reference v_d (m/s, ENU) due at time ``t`` (s) after the setpoint was accepted,
+        from the position (x, y, z) (m) measured one sample before it (p(n) for v_d(n+1)):
+        eqs. (48)+(49) on the setpoint's trajectory, with p_d one sample back along it (C1
+        reference), then the speed limits."""
         to = self.gains.period_s
         ha = self._horizon_s  # the acceleration acts this long (<= ff_horizon_s) ...
         hv = self.gains.ff_horizon_s  # ... and a position reference moves this long
