@@ -144,12 +144,13 @@ async def test_udpin_link_hears_a_pymavlink_vehicle_and_answers_the_sender():
             )
             cmd = next(r.msg for r in got if r.msg.get_type() == "COMMAND_LONG")
             assert (cmd.get_srcSystem(), cmd.get_srcComponent(), cmd.param1) == (255, 190, 242.0)
-            hbs = peer.of_type("HEARTBEAT", src_system=255)
-            assert (
-                hbs
-                and hbs[0].msg.type == mav2.MAV_TYPE_GCS
-                and hbs[0].msg.autopilot == mav2.MAV_AUTOPILOT_INVALID
+            # Our heartbeat reaches it too, once the vehicle has spoken.
+            await asyncio.to_thread(
+                peer.wait,
+                lambda rs: any(r.msg.get_srcSystem() == 255 and r.msg.get_type() == "HEARTBEAT" for r in rs),
             )
+            hbs = peer.of_type("HEARTBEAT", src_system=255)
+            assert hbs[0].msg.type == mav2.MAV_TYPE_GCS and hbs[0].msg.autopilot == mav2.MAV_AUTOPILOT_INVALID
         assert link.peer_address is not None
         assert link.counters.rx >= 2 and link.counters.tx >= 2 and link.counters.bad == 0
 
