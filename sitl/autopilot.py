@@ -707,7 +707,7 @@ class Autopilot:
         elif interval_us == 0:
             interval = None
         elif interval_us > 0:
-            interval = max(interval_us * 1e-6, 0.001)
+            interval = interval_us * 1e-6
         else:
             return MAV_RESULT_DENIED
         return (

@@ -34,6 +34,7 @@ Address = tuple[str, int]
 
 MAX_DATAGRAM_BYTES = 1200  # coalesce messages up to this size
 MAX_SEND_BUFFER_BYTES = 256 * 1024  # drop telemetry rather than queue without bound
+MIN_INTERVAL_S = 1.0 / 400.0  # fastest stream a client may ask for (ArduPilot's main loop rate)
 
 
 class _Sink:
@@ -103,6 +104,8 @@ class Link(LinkContext):
 
     # LinkContext ---------------------------------------------------------------------------
     def set_message_interval(self, msg_id: int, interval_s: float | None) -> bool:
+        if interval_s is not None:
+            interval_s = max(interval_s, MIN_INTERVAL_S)
         return self.schedule.set_interval(msg_id, interval_s, self.endpoint.autopilot.t_s)
 
     def message_interval(self, msg_id: int) -> float | None:

@@ -24,10 +24,13 @@ M = mavlink
 class Client:
     """A mavutil ``udpout`` connection to one vehicle (system id ``target``)."""
 
-    def __init__(self, port: int, target: int = 1, host: str = "127.0.0.1", source_system: int = 255) -> None:
+    def __init__(
+        self, port: int, target: int = 1, host: str = "127.0.0.1", device: str | None = None
+    ) -> None:
+        """``device``: a mavutil connection string instead of ``udpout:host:port``."""
         self.conn = mavutil.mavlink_connection(
-            f"udpout:{host}:{port}",
-            source_system=source_system,
+            device or f"udpout:{host}:{port}",
+            source_system=255,
             source_component=190,
             dialect="ardupilotmega",
         )
@@ -36,7 +39,8 @@ class Client:
         self.last: dict[str, object] = {}
         self.texts: list[str] = []
         self.t_sim_s = 0.0
-        self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        if device is None:  # udpout talks first; a udpin client waits to be talked to
+            self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
     def close(self) -> None:
         self.conn.close()
