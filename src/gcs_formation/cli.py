@@ -64,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sitl",
         help="start emulated vehicles (all further arguments go to the emulator)",
         add_help=False,
+        prefix_chars="\0",  # no options of its own: REMAINDER then keeps leading "--count" etc.
     )
     s.add_argument("sitl_args", nargs=argparse.REMAINDER)
     s.set_defaults(func=_cmd_sitl)
