@@ -40,6 +40,7 @@ from sitl.shaper import ReferenceShaper
 from sitl.vehicle_model import CONTROL_PERIOD_S, GAIN_PARAMS, Setpoint, VehicleModel
 
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: skip the checks
+NAV_DIVIDER = 4  # navigation layer at 25 Hz, tracking controller and physics at 100 Hz (To)
 
 MAV_SEVERITY_CRITICAL = 2
 MAV_SEVERITY_WARNING = 4
@@ -316,16 +317,24 @@ class Autopilot:
 
     # ------------------------------------------------------------------ flight logic
     def step(self) -> None:
-        """Advance the vehicle by one control period (To, simulated)."""
+        """Advance the vehicle by one control period (To, simulated).
+
+        The tracking controller and the physics run every period; the navigation layer
+        (modes, timers, reference shaping) every ``NAV_DIVIDER`` periods, as an autopilot's
+        position controller runs slower than its attitude loops. Between navigation ticks the
+        tracking controller extrapolates the reference with its velocity and acceleration,
+        which is exact for the shaper's piecewise-constant acceleration.
+        """
         dt = self.dt_s
-        self._announce()
-        sp = self._flight_logic(dt) if self.armed else None
-        self.setpoint = sp
-        self.model.step(sp, dt)
+        fresh = False
+        if self._steps % NAV_DIVIDER == 0:
+            self._announce()
+            self.setpoint = self._flight_logic(dt * NAV_DIVIDER) if self.armed else None
+            fresh = True
+        self.model.step(self.setpoint, dt, fresh)
         self._steps += 1
         self.t_s = self._steps * dt  # no accumulated round-off in the stream schedule
-        landed = self.model.landed
-        if not landed:
+        if not self.model.landed:
             self._airborne = True
         elif self._airborne:
             self._airborne = False

@@ -37,18 +37,6 @@ MAX_SEND_BUFFER_BYTES = 256 * 1024  # drop telemetry rather than queue without b
 MIN_INTERVAL_S = 1.0 / 400.0  # fastest stream a client may ask for (ArduPilot's main loop rate)
 
 
-class _Sink:
-    """File-like target for pymavlink's ``send``: collects the packed bytes."""
-
-    __slots__ = ("chunks",)
-
-    def __init__(self) -> None:
-        self.chunks: list[bytes] = []
-
-    def write(self, b: bytes) -> None:
-        self.chunks.append(b)
-
-
 class TelemetrySchedule:
     """Which streams are due when: msg id -> interval (simulated s, inf = off) and next due time."""
 
@@ -57,7 +45,7 @@ class TelemetrySchedule:
         self.allowed = allowed
         self.intervals = dict(defaults)
         self.next_due = {mid: 0.0 for mid, iv in defaults.items() if math.isfinite(iv)}
-        self._earliest = 0.0
+        self.earliest = 0.0  # simulated s of the next stream due
 
     def set_interval(self, msg_id: int, interval_s: float | None, now_s: float) -> bool:
         """None = back to the default; inf = off. False if the message cannot be streamed."""
@@ -69,13 +57,13 @@ class TelemetrySchedule:
             self.next_due[msg_id] = now_s  # first one now, then every interval
         else:
             self.next_due.pop(msg_id, None)
-        self._earliest = min(self.next_due.values(), default=math.inf)
+        self.earliest = min(self.next_due.values(), default=math.inf)
         return True
 
     def due(self, now_s: float) -> list[int]:
         """Streams due at ``now_s``; each then moves on by its interval (no catch-up bursts)."""
         eps = 1e-7
-        if now_s + eps < self._earliest:
+        if now_s + eps < self.earliest:
             return []
         out = []
         for mid, t in self.next_due.items():
@@ -83,7 +71,7 @@ class TelemetrySchedule:
                 out.append(mid)
                 nt = t + self.intervals[mid]
                 self.next_due[mid] = nt if nt > now_s + eps else now_s + self.intervals[mid]
-        self._earliest = min(self.next_due.values(), default=math.inf)
+        self.earliest = min(self.next_due.values(), default=math.inf)
         return out
 
 
@@ -96,8 +84,7 @@ class Link(LinkContext):
         self.addr = addr
         self.transport: asyncio.DatagramTransport | None = None
         ap = endpoint.autopilot
-        self._sink = _Sink()
-        self.mav = mavlink.MAVLink(self._sink, ap.sysid, ap.compid)
+        self.mav = mavlink.MAVLink(None, ap.sysid, ap.compid)
         self.schedule = TelemetrySchedule(default_intervals_s(ap), streamable(ap))
         self._pending: list[bytes] = []
         self._pending_len = 0
@@ -106,6 +93,7 @@ class Link(LinkContext):
     def set_message_interval(self, msg_id: int, interval_s: float | None) -> bool:
         if interval_s is not None:
             interval_s = max(interval_s, MIN_INTERVAL_S)
+        self.endpoint._next_due = 0.0
         return self.schedule.set_interval(msg_id, interval_s, self.endpoint.autopilot.t_s)
 
     def message_interval(self, msg_id: int) -> float | None:
@@ -128,8 +116,9 @@ class Link(LinkContext):
 
     def queue(self, msg) -> None:
         """Pack ``msg`` with this link's sequence number and add it to the pending datagram."""
-        self.mav.send(msg)
-        b = self._sink.chunks.pop()
+        mav = self.mav
+        b = msg.pack(mav)  # pack() does not advance seq (mav.send would, with more overhead)
+        mav.seq = (mav.seq + 1) & 0xFF
         if self._pending_len + len(b) > MAX_DATAGRAM_BYTES:
             self.flush()
         self._pending.append(b)
@@ -198,7 +187,7 @@ class VehicleEndpoint:
         self.listen_link = Link("listen", self, None)
         self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
         self._cache: dict[int, object] = {}
-        self._cache_t = -1.0
+        self._next_due = 0.0  # earliest stream due on any active link, simulated s
         self._error_reported = False
 
     @property
@@ -236,12 +225,15 @@ class VehicleEndpoint:
     def _link_for(self, kind: str, addr) -> Link:
         addr = (addr[0], addr[1])
         if kind == "listen":
-            self.listen_link.addr = addr  # answer whoever talked last
-            return self.listen_link
-        if self.out_link is not None and addr == self.out_addr:
+            link = self.listen_link
+        elif self.out_link is not None and addr == self.out_addr:
             return self.out_link
-        self.out_reply_link.addr = addr
-        return self.out_reply_link
+        else:
+            link = self.out_reply_link
+        if link.addr is None:
+            self._next_due = 0.0  # a link just became active: its streams start now
+        link.addr = addr  # answer whoever talked last
+        return link
 
     def datagram_received(self, kind: str, data: bytes, addr) -> None:
         ap = self.autopilot
@@ -298,23 +290,27 @@ class VehicleEndpoint:
     def after_step(self) -> None:
         """Send what is due at the autopilot's current simulated time on every active link."""
         ap = self.autopilot
+        if ap.outbox:
+            self._drain_outbox()
         t = ap.t_s
-        self._drain_outbox()
+        if t + 1e-7 < self._next_due:
+            return  # the common case: nothing due this period
         cache = self._cache
-        if t != self._cache_t:
-            cache.clear()
-            self._cache_t = t
+        cache.clear()
+        next_due = math.inf
         for link in self.links:
             if not link.active:
                 continue
-            due = link.schedule.due(t)
-            if not due:
-                continue
-            for mid in due:
-                m = cache.get(mid, cache)
-                if m is cache:
-                    m = build_message(mid, ap)
-                    cache[mid] = m
-                if m is not None:
-                    link.queue(m)
-            link.flush()
+            sched = link.schedule
+            due = sched.due(t)
+            if due:
+                for mid in due:
+                    m = cache.get(mid, cache)
+                    if m is cache:
+                        m = build_message(mid, ap)
+                        cache[mid] = m
+                    if m is not None:
+                        link.queue(m)
+                link.flush()
+            next_due = min(next_due, sched.earliest)
+        self._next_due = next_due

@@ -22,19 +22,22 @@ MAV_STATE_ACTIVE = 4
 
 # Streams sent without being asked, simulated Hz. Positions at 25 Hz serve a 20 Hz ground
 # station (a sample is at most 40 ms old); SET_MESSAGE_INTERVAL changes any of them per link.
+# Every default interval is a multiple of 40 ms, so what is due in one period shares one
+# datagram (25 datagrams per simulated second per link instead of ~32): the odd-looking
+# 12.5 and 2.5 Hz are on purpose.
 DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 2.5,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
-    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 12.5,
     M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 25.0,
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 25.0,
-    M.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+    M.MAVLINK_MSG_ID_VFR_HUD: 2.5,
     M.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,  # ardupilot flavour only
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.5,  # ardupilot flavour only
 }
 
 # Messages that may be streamed on request (SET_MESSAGE_INTERVAL) but are off by default.

@@ -48,8 +48,12 @@ class VehicleModel:
         self._engaged = False
         self.rejected_setpoints = 0
 
-    def step(self, setpoint: Setpoint | None, dt_s: float) -> None:
-        """Advance dt_s seconds (one control period) with ``setpoint`` held; None = motors off."""
+    def step(self, setpoint: Setpoint | None, dt_s: float, fresh: bool = True) -> None:
+        """Advance dt_s seconds (one control period); ``setpoint`` None = motors off.
+
+        ``fresh``: the setpoint is new since the last step (else the controller keeps following
+        the one it has, extrapolated along its velocity and acceleration).
+        """
         q = self.quad
         if setpoint is None:
             self._engaged = False
@@ -59,7 +63,8 @@ class VehicleModel:
         if not self._engaged:
             self.controller.reset(state)
             self._engaged = True
-        if not self.controller.set_setpoint(setpoint):
+            fresh = True
+        if fresh and not self.controller.set_setpoint(setpoint):
             self.rejected_setpoints += 1  # the previous setpoint stays; never integrate junk
         q.step(self.controller.update(state), dt_s)
 

@@ -341,8 +341,9 @@ def test_px4_offboard_needs_a_setpoint_stream_and_is_left_when_it_stops(px4):
     lp1 = c.wait_type("LOCAL_POSITION_NED")
     assert lp1.y - lp0.y > 0.6 and abs(lp1.x - lp0.x) < 0.05
     t_stop = c.t_sim_s - 0.1
-    c.wait_type("HEARTBEAT", lambda h: h.custom_mode == PX4_LOITER, timeout_s=2.0)
-    assert 1.0 - 0.05 <= c.t_sim_s - t_stop <= 1.0 + 0.3  # COM_OF_LOSS_T = 1 s
+    c.wait_type("STATUSTEXT", lambda s: "offboard" in s.text, timeout_s=2.0)
+    assert 1.0 - 0.05 <= c.t_sim_s - t_stop <= 1.0 + 0.1  # COM_OF_LOSS_T = 1 s
+    c.wait_type("HEARTBEAT", lambda h: h.custom_mode == PX4_LOITER, timeout_s=1.0)
     c.wait_type("LOCAL_POSITION_NED", lambda p: _speed(p) < 0.02, timeout_s=3.0)
 
 
