@@ -52,10 +52,10 @@ def test_geodetic_ecef_round_trip(lat):
 def test_tangent_plane_places_offsets_north_east_up_and_back():
     home = Geodetic(-35.363261, 149.165230, 584.0)
     plane = TangentPlane(home)
-    lat, lon, alt = plane.to_geodetic((0.0, 1000.0, 0.0))
+    lat, lon, _ = plane.to_geodetic((0.0, 1000.0, 0.0))
     assert lat > home.lat_deg and lon == pytest.approx(home.lon_deg, abs=1e-9)
     assert (lat - home.lat_deg) * 110_950 == pytest.approx(1000.0, rel=2e-3)  # ~m per deg at 35 S
-    lat, lon, alt = plane.to_geodetic((1000.0, 0.0, 0.0))
+    lat, lon, _ = plane.to_geodetic((1000.0, 0.0, 0.0))
     assert lon > home.lon_deg and abs(lat - home.lat_deg) < 1e-6
     for enu in [(3.0, -4.0, 2.0), (1234.5, -987.6, 55.0), (-20_000.0, 15_000.0, 300.0)]:
         back = plane.to_enu(*plane.to_geodetic(enu))
