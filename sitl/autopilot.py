@@ -567,14 +567,13 @@ class Autopilot:
         self.nav = NAV_GROUND
         self.target = None
         self.setpoint = None
-        if why == "auto":
-            self.statustext(
-                "Disarming motors" if self.flavour.name == "ardupilot" else "Disarmed by auto disarm"
-            )
+        if self.flavour.name == "ardupilot":
+            self.statustext("Disarming motors")
+        elif why == "auto":
+            landed = self._landed_after_flight
+            self.statustext("Disarmed by landing" if landed else "Disarmed by auto preflight disarming")
         else:
-            self.statustext(
-                "Disarming motors" if self.flavour.name == "ardupilot" else "Disarmed by external command"
-            )
+            self.statustext("Disarmed by external command")
 
     # ------------------------------------------------------------------ message dispatch
     def handle(self, msg, link: LinkContext) -> list:
@@ -623,7 +622,7 @@ class Autopilot:
             if self.armed:
                 return MAV_RESULT_ACCEPTED
             if not force:
-                if not self.ready:
+                if not self.ready and self.params.values.get("ARMING_CHECK", 1.0) != 0.0:
                     self.statustext(self.flavour.text_not_ready, MAV_SEVERITY_CRITICAL)
                     return self.flavour.refused
                 info = self.mode_info

@@ -188,6 +188,7 @@ class ArduPilotFlavour(Flavour):
             ParamSpec("LAND_SPEED", 50.0, 30.0, 200.0, PARAM_REAL32, "final descent speed, cm/s"),
             ParamSpec("RTL_ALT", 1500.0, 200.0, 8000.0, PARAM_REAL32, "return altitude, cm"),
             ParamSpec("DISARM_DELAY", 10.0, 0.0, 127.0, PARAM_INT8, "auto-disarm on the ground, s"),
+            ParamSpec("ARMING_CHECK", 1.0, 0.0, 1.0, PARAM_INT8, "0: arm without waiting for readiness"),
             ParamSpec("ATC_SLEW_YAW", 6000.0, 500.0, 18000.0, PARAM_REAL32, "yaw rate limit, cdeg/s"),
         ]
 

@@ -61,7 +61,7 @@ DATA_STREAMS[0] = tuple(m for ids in DATA_STREAMS.values() for m in ids)
 # SYS_STATUS sensor bits
 _GYRO, _ACCEL, _MAG, _BARO, _GPS = 0x1, 0x2, 0x4, 0x8, 0x20
 _RATE_CTRL, _ATT_STAB, _YAW_POS, _Z_CTRL, _XY_CTRL, _MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
-_AHRS, _BATTERY, _PREARM = 0x200000, 0x2000000, 0x10000000
+_GEOFENCE, _AHRS, _BATTERY, _PREARM = 0x100000, 0x200000, 0x2000000, 0x10000000
 _SENSORS = (
     _GYRO
     | _ACCEL
@@ -125,7 +125,7 @@ def heartbeat(ap: Autopilot):
 
 
 def sys_status(ap: Autopilot):
-    health = _SENSORS
+    health = _SENSORS | _GEOFENCE  # no fence, so never breached (MAVProxy reads this bit)
     if not ap.gps_fixed:
         health &= ~_GPS
     if not ap.ready:
