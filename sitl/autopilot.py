@@ -766,6 +766,37 @@ class Autopilot:
         self.shaper.limits = self._limits()
         return MAV_RESULT_ACCEPTED
 
+    def _cmd_reposition(self, p, frame, out, link) -> int:
+        """DO_REPOSITION (MAVSDK's goto_location): fly to lat/lon (alt AMSL, NaN = keep) and hold.
+
+        COMMAND_INT carries lat/lon as degE7 in x/y; COMMAND_LONG as degrees in param5/6.
+        PX4 flies it in AUTO.LOITER, ArduCopter in GUIDED.
+        """
+        lat, lon, alt = p[4], p[5], p[6]
+        if frame is not None:
+            lat, lon = lat * 1e-7, lon * 1e-7
+        if not (math.isfinite(lat) and math.isfinite(lon) and -90 < lat < 90 and -180 <= lon <= 180):
+            return MAV_RESULT_DENIED
+        if not self.armed or self.nav == NAV_GROUND:
+            self.statustext("Reposition: not flying", MAV_SEVERITY_WARNING)
+            return self.flavour.refused
+        if frame in (_FRAME_GLOBAL_RELATIVE_ALT, _FRAME_GLOBAL_RELATIVE_ALT_INT) and math.isfinite(alt):
+            alt += self.home.alt_m
+        e, n, u = self.plane.to_enu(lat, lon, alt if math.isfinite(alt) else self.home.alt_m)
+        if not math.isfinite(alt):
+            u = self.shaper.p[2]
+        tg = self._checked_target((e, n, u), None, None, None, None)
+        if tg is None:
+            return MAV_RESULT_DENIED
+        if self.flavour.name == "px4":
+            self._set_mode(self.flavour.hold_mode)
+            self.nav, self._braking, self._hold_pos = NAV_HOLD, False, tg.pos
+        else:
+            if self.mode != self.flavour.guided_mode:
+                self._set_mode(self.flavour.guided_mode)
+            self._apply_target(tg)
+        return MAV_RESULT_ACCEPTED
+
     def _cmd_condition_yaw(self, p, frame, out, link) -> int:
         angle, direction, relative = p[0], p[2], p[3]
         if not (math.isfinite(angle) and math.isfinite(direction) and math.isfinite(relative)):
@@ -1069,4 +1100,5 @@ _COMMANDS = {
     mavlink.MAV_CMD_GET_HOME_POSITION: Autopilot._cmd_get_home,
     mavlink.MAV_CMD_DO_CHANGE_SPEED: Autopilot._cmd_change_speed,
     mavlink.MAV_CMD_CONDITION_YAW: Autopilot._cmd_condition_yaw,
+    mavlink.MAV_CMD_DO_REPOSITION: Autopilot._cmd_reposition,
 }

@@ -420,3 +420,30 @@ def test_each_vehicle_has_its_own_home_and_local_origin():
                 assert abs(e - 5.0 * i) < 0.02 and abs(n) < 0.02 and abs(u) < 0.01
                 home = c.wait_type("HOME_POSITION")
                 assert (home.latitude, home.longitude) == (gp.lat, gp.lon)
+
+
+def test_global_targets_and_reposition_fly_to_lat_lon(ardupilot):
+    sitl, c = ardupilot
+    c.takeoff_ardupilot(2.0, SPEED)
+    plane = TangentPlane(sitl.plan.homes[0])
+    lat, lon, _ = plane.to_geodetic((2.0, 3.0, 0.0))  # 2 m east, 3 m north
+    c.mav.set_position_target_global_int_send(
+        0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3576, round(lat * 1e7), round(lon * 1e7), 3.0,
+        0, 0, 0, 0, 0, 0, 0, 0,
+    )  # fmt: skip
+    c.wait_type("LOCAL_POSITION_NED", lambda p: math.dist((p.x, p.y, p.z), (3, 2, -3)) < 0.05, 15.0)
+    lat, lon, alt = plane.to_geodetic((-1.0, 0.0, 4.0))
+    ack = c.command_int(
+        M.MAV_CMD_DO_REPOSITION,
+        M.MAV_FRAME_GLOBAL,
+        -1,
+        0,
+        0,
+        math.nan,
+        round(lat * 1e7),
+        round(lon * 1e7),
+        alt,
+    )
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    c.wait_type("LOCAL_POSITION_NED", lambda p: math.dist((p.x, p.y, p.z), (0, -1, -4)) < 0.05, 15.0)
+    assert c.command_int(M.MAV_CMD_DO_REPOSITION, 0, x=10**9, y=0, z=math.nan).result == M.MAV_RESULT_DENIED
