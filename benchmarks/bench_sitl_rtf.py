@@ -115,17 +115,24 @@ _GROUPS = (
 )
 
 
+def _group_of(file: str, func: str) -> str:
+    key = f"{file}:{func}"
+    for g, pats in _GROUPS:
+        if any(p in key for p in pats):
+            return g
+    return "other"
+
+
 def _grouped(profile: cProfile.Profile) -> list[tuple[str, float]]:
+    """Own time per group; a built-in (min, max, math.*, ...) counts for the code that called it."""
     st = pstats.Stats(profile)
     totals = dict.fromkeys([g for g, _ in _GROUPS] + ["other"], 0.0)
-    for (file, _line, func), (_cc, _nc, tt, _ct, _callers) in st.stats.items():
-        key = f"{file}:{func}"
-        for g, pats in _GROUPS:
-            if any(p in key for p in pats):
-                totals[g] += tt
-                break
+    for (file, _line, func), (_cc, _nc, tt, _ct, callers) in st.stats.items():
+        if file == "~" and callers and not any(p in func for p in ("sendto", "pack")):
+            for (cfile, _cl, cfunc), (_pcc, _pnc, ptt, _pct) in callers.items():
+                totals[_group_of(cfile, cfunc)] += ptt
         else:
-            totals["other"] += tt
+            totals[_group_of(file, func)] += tt
     return sorted(totals.items(), key=lambda kv: -kv[1])
 
 
