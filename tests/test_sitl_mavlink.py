@@ -447,3 +447,40 @@ def test_global_targets_and_reposition_fly_to_lat_lon(ardupilot):
     assert ack.result == M.MAV_RESULT_ACCEPTED
     c.wait_type("LOCAL_POSITION_NED", lambda p: math.dist((p.x, p.y, p.z), (0, -1, -4)) < 0.05, 15.0)
     assert c.command_int(M.MAV_CMD_DO_REPOSITION, 0, x=10**9, y=0, z=math.nan).result == M.MAV_RESULT_DENIED
+
+
+def _ramp_error(c: Client, mask: int, a: float = 0.5, sim_s: float = 2.0) -> float:
+    """Fly a north velocity ramp v = a t at 10 Hz with ``mask``; return v_cmd - v_flown at the end."""
+    v = t_sent = 0.0
+    for _ in range(round(sim_s * 10)):
+        v += a * 0.1
+        t_sent = c.t_sim_s
+        c.target_local(mask, vel=(v, 0.0, 0.0), acc=(a, 0.0, 0.0))
+        c.wait_sim(0.1)
+    lp = c.wait_type("LOCAL_POSITION_NED")
+    return v + a * (lp.time_boot_ms / 1000 - t_sent) - lp.vx  # the ramp's value when measured
+
+
+def test_acceleration_feed_forward_removes_the_velocity_lag(ardupilot):
+    """ArduCopter shapes velocity targets with tau = WPNAV_ACCEL / PSC_JERK_XY = 0.5 s; a matching
+    acceleration (type_mask 3079) leaves nothing to correct (MAVLINK.md, measured on ArduCopter)."""
+    _, c = ardupilot
+    c.takeoff_ardupilot(2.0, SPEED)
+    lag_vel_only = _ramp_error(c, 3527)  # acceleration ignored
+    _fly_velocity(c, 0.0, 0.0, 0.0, 3.0)
+    lag_vel_acc = _ramp_error(c, 3079)
+    assert 0.15 < lag_vel_only < 0.35  # ~ a tau = 0.25 m/s
+    assert abs(lag_vel_acc) < 0.06
+
+
+def test_position_plus_velocity_targets_track_a_moving_point(ardupilot):
+    _, c = ardupilot
+    c.takeoff_ardupilot(2.0, SPEED)
+    t0 = c.t_sim_s
+    for _ in range(30):  # a point moving east at 1 m/s from (0, 0, 2), type_mask 3520
+        t = c.t_sim_s - t0
+        c.target_local(3520, pos=(0.0, t, -2.0), vel=(0.0, 1.0, 0.0))
+        c.wait_sim(0.1)
+    lp = c.wait_type("LOCAL_POSITION_NED")
+    expected_e = lp.time_boot_ms / 1000 - t0
+    assert abs(lp.vy - 1.0) < 0.05 and abs(lp.y - expected_e) < 0.35 and abs(lp.x) < 0.02
