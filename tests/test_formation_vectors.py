@@ -13,7 +13,7 @@ import pytest
 
 from gcs_formation.formation import direct, inverse, jacobian, wrap_angle
 
-SHARED = Path("/work/shared/vectors/formation.json")
+SHARED = Path(__file__).parent / "vectors" / "formation.json"  # copy of /work/shared/vectors
 
 EMBEDDED = """
     0.0 0.0 0.0 3.0 0.0 0.0 0.0 3.0 0.0 1.0 1.0 0.0 3.0 3.0 1.570796326795 0.0 -0.0 -2.356194490192

@@ -12,7 +12,7 @@ import pytest
 
 from sitl.quadrotor import QuadrotorParams, derivative
 
-SHARED = Path("/work/shared/vectors/quadrotor.json")
+SHARED = Path(__file__).parent / "vectors" / "quadrotor.json"  # copy of /work/shared/vectors
 
 EMBEDDED = """
     0.250190933209 0.794427601939 0.55137138049 -0.549585620019 -0.399667430178 0.747106890793

@@ -19,7 +19,7 @@ import pytest
 from sitl.quadrotor import Quadrotor, QuadrotorParams, derivative
 from sitl.tracking import TrackingController, TrackingGains
 
-SHARED = Path("/work/shared/vectors/quadrotor.json")
+SHARED = Path(__file__).parent / "vectors" / "quadrotor.json"  # copy of /work/shared/vectors
 
 EMBEDDED = """
     0.0 2.0 0.0 -0.0 2.0 0.0 0.0 0.0 0.0 0.0 0.0 0.0 0.0 0.0 2.0 0.019999916667 -1.2499993e-05 2.0
