@@ -79,6 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mission", required=True, help="mission file (TOML)")
     s.add_argument("--rate", type=float, default=20.0, help="control rate, Hz (default 20)")
     s.add_argument("--log", default=None, help="log directory (default runs/fly-<time>)")
+    s.add_argument(
+        "--max-speed", type=float, default=None, dest="max_speed",
+        help="flight speed limit, m/s (default: the mission's, at most 3)",
+    )  # fmt: skip
+    s.add_argument(
+        "--connect-timeout", type=float, default=15.0, dest="connect_timeout",
+        help="seconds to wait for every vehicle's heartbeat and position (default 15)",
+    )  # fmt: skip
     s.set_defaults(func=_cmd_fly)
 
     s = sub.add_parser("demo", help="fly the paper's mission against three bundled SITL vehicles")

@@ -1,0 +1,863 @@
+"""The flight: preflight -> arm -> take-off -> fixed-rate formation ticks -> land (`gcs-formation fly`).
+
+    mission validated -> --vehicles parsed -> links opened -> HEARTBEATs -> flavours -> streams
+    -> common ENU frame (mission origin, else R1's home) -> positions, geofence, spacing
+    -> vehicle clock rate measured -> flight parameters -> per vehicle: (GUIDED) arm (waiting for
+    readiness) -> take-off -> offboard mode -> ticks at --rate Hz of mission (simulated) time
+    -> LAND all -> disarmed -> parameters restored -> exit 0
+
+Failures and their exit codes: bad input 2 (``UserError``); anything before arming 4
+(``PreflightFailed``, nothing armed); a refusal or fault once something armed 3
+(``FlightAborted``, what flew lands); geofence breach 3 (all brake and land); a vehicle silent
+> 1 s: the others hold (zero-velocity setpoints, mission time paused), still silent 3 s later:
+all land, 3; back in time: resume. Ctrl-C / SIGTERM: all brake and land, wait (bounded), 130 /
+143 (``Interrupted``); a second Ctrl-C stops waiting for the landing.
+
+The station composes: maths in ``tick`` (and ``formation``), rules in ``safety``, mission time
+in ``mission_clock``, bytes in ``mavlink`` and ``vehicle``. docs/notes-station.md has the why.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Coroutine, Sequence
+from dataclasses import asdict, dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs_formation.errors import FlightAborted, UserError
+from gcs_formation.frames import LocalTangentPlane
+from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
+from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
+from gcs_formation.mission import Mission, load_mission
+from gcs_formation.mission_clock import MissionClock
+from gcs_formation.safety import LinkAction, LinkLossPolicy, geofence_breaches, too_close
+from gcs_formation.status import LinkHealth, StatusLine, error_norms, format_status
+from gcs_formation.tick import FormationTick, TickOutput
+from gcs_formation.vehicle import Vehicle, VehicleError
+
+VEHICLE_NAMES = ("R1", "R2", "R3")
+TLOG_NAME = "flight.tlog"
+SUMMARY_NAME = "summary.json"
+
+EXIT_OK = 0
+EXIT_ABORTED = FlightAborted.exit_code  # 3
+EXIT_PREFLIGHT = 4
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
+
+OFFBOARD_MODE = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}  # where each follows SET_POSITION_TARGET_*
+FLIGHT_SPEED_CAP_M_S = 3.0  # default flight speed limit (see FlightConfig.max_speed_m_s)
+# Set before arming, restored after landing. ArduCopter shapes GUIDED velocity targets with a
+# time constant WPNAV_ACCEL / PSC_JERK_XY: 2.5 / 5 = 0.5 s by default, 0.125 s at 20 (MAVLINK.md).
+DEFAULT_VEHICLE_PARAMS: dict[str, dict[str, float]] = {"ardupilot": {"PSC_JERK_XY": 20.0}, "px4": {}}
+
+
+class PreflightFailed(UserError):
+    """Something was wrong before anything armed (no heartbeat, bad position, geofence, ...)."""
+
+    exit_code = EXIT_PREFLIGHT
+
+
+class Interrupted(FlightAborted):
+    """Ctrl-C (SIGINT, exit 130) or SIGTERM (exit 143); what flew was told to land."""
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.exit_code = EXIT_SIGTERM if signum == signal.SIGTERM else EXIT_SIGINT
+
+
+class _Abort(Exception):
+    """Internal: stop the formation now, brake and land all (geofence, link loss, mode change)."""
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """Settings of a flight. "sim" times are the vehicles' (simulated) seconds, turned into wall
+    time with the measured speed-up; "wall" times are this computer's."""
+
+    rate_hz: float = 20.0  # control ticks per second of mission (sim) time
+    connect_timeout_s: float = 15.0  # wall: every HEARTBEAT, then every first position
+    # The flight's speed limit is min(mission's max_speed_m_s, this), m/s; None: the mission's.
+    # 3 m/s: the figure-eight needs 2.24; faster transients overshoot on vehicles that brake at
+    # 2.5-3 m/s^2 (docs/notes-station.md, measured).
+    max_speed_m_s: float | None = FLIGHT_SPEED_CAP_M_S
+    lookahead_s: float = 0.1  # sim: each command is computed for t + this (vehicles trail ~0.1 s)
+    lead_s: float = 0.0  # sim: MAVLINK.md's simpler variant, v + lead * a (0: use lookahead_s)
+    accel_feedforward: bool = True  # type_mask 3079 with the mission's centroid acceleration
+    telemetry_hz: float = 50.0  # sim: GLOBAL_POSITION_INT rate asked of every vehicle
+    lost_after_s: float = 1.0  # sim: a vehicle silent for longer is lost; the others hold
+    land_after_s: float = 3.0  # sim: still lost after this much holding -> all land
+    readiness_timeout_s: float = 90.0  # sim: arming retried while pre-arm checks refuse
+    takeoff_timeout_s: float | None = None  # sim: default 20 + 5 x take-off altitude (m)
+    land_timeout_s: float = 60.0  # sim: LAND -> disarmed
+    speedup_timeout_s: float = 5.0  # wall: to measure the vehicles' clock rate
+    min_separation_m: float = 0.5  # preflight: vehicles closer than this are refused
+    origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL); else mission/R1 home
+    vehicle_params: dict[str, dict[str, float]] = field(default_factory=lambda: dict(DEFAULT_VEHICLE_PARAMS))
+
+
+def flight_speed_limit(mission: Mission, cap_m_s: float | None) -> float | None:
+    """The speed limit the flight uses, m/s: the mission's, capped at ``cap_m_s``."""
+    limits = [v for v in (mission.max_speed_m_s, cap_m_s) if v is not None]
+    return min(limits) if limits else None
+
+
+@dataclass
+class PhaseEnd:
+    """The last tick of a phase: task errors q_d - q (SPEC order, angles wrapped)."""
+
+    phase: str
+    t_s: float
+    error: list[float]
+    shape: float  # |[d1, d2, beta]| (m, rad)
+    orientation_rad: float  # |[phi, theta, psi]|
+    centroid_m: float  # |[x, y, z]|
+
+
+@dataclass
+class FlightReport:
+    """What happened; written to DIR/summary.json."""
+
+    log_dir: str
+    outcome: str = "not started"  # "landed", "aborted", "interrupted", "preflight failed", "error"
+    exit_code: int = EXIT_OK
+    reason: str = ""
+    vehicles: list[dict] = field(default_factory=list)
+    origin: list[float] | None = None
+    speedup: float | None = None
+    speed_limit_m_s: float | None = None
+    ticks: int = 0
+    late_ticks: int = 0
+    holds: int = 0
+    tick_wall_us_p50: float | None = None
+    tick_wall_us_p99: float | None = None
+    tick_cpu_us_mean: float | None = None
+    mission_time_s: float = 0.0
+    phase_ends: list[PhaseEnd] = field(default_factory=list)
+    landed_positions_enu_m: list[list[float]] | None = None
+    wall_s: dict[str, float] = field(default_factory=dict)
+    files: list[str] = field(default_factory=list)
+
+    def write(self, path: Path) -> None:
+        path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
+
+
+def default_log_dir(now: datetime | None = None) -> Path:
+    """runs/fly-YYYYmmdd-HHMMSS (with -2, -3, ... if taken)."""
+    base = Path("runs") / f"fly-{(now or datetime.now()).strftime('%Y%m%d-%H%M%S')}"
+    p, k = base, 2
+    while p.exists():
+        p, k = Path(f"{base}-{k}"), k + 1
+    return p
+
+
+def check_rate(mission: Mission, rate_hz: float) -> None:
+    """--rate: a positive number of Hz, above the largest gain (lambda / rate < 1), at most 200."""
+    if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
+        raise UserError(f"--rate must be a positive number of Hz, got {rate_hz!r}")
+    lam = float(max(mission.lambda1.max(), mission.lambda2.max()))
+    if lam / rate_hz >= 1.0:
+        raise UserError(
+            f"--rate {rate_hz:g} Hz is too slow for the gains in {mission.source} "
+            f"(largest lambda {lam:g} 1/s): need more than {lam:g} Hz"
+        )
+    if rate_hz > 200:
+        raise UserError(f"--rate {rate_hz:g} Hz: at most 200 Hz (autopilots take setpoints at up to ~50 Hz)")
+
+
+def _positive(name: str, value: float | None) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UserError(f"{name} must be a positive number, got {value!r}")
+
+
+class Station:
+    """One flight of three vehicles. ``await Station(...).run()`` -> FlightReport (or raises)."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        endpoints: Sequence[Endpoint],
+        log_dir: Path,
+        config: FlightConfig | None = None,
+        status: StatusLine | None = None,
+    ) -> None:
+        if len(endpoints) != 3:
+            raise UserError(f"--vehicles: need 3 connection strings, got {len(endpoints)}")
+        self.mission = mission
+        self.endpoints = list(endpoints)
+        self.log_dir = Path(log_dir)
+        self.config = cfg = config or FlightConfig()
+        self.status = status or StatusLine()
+        self.report = FlightReport(log_dir=str(self.log_dir))
+        self.speed_limit_m_s = flight_speed_limit(mission, cfg.max_speed_m_s)
+        self.report.speed_limit_m_s = self.speed_limit_m_s
+        self.tick = FormationTick(
+            mission,
+            lead_s=cfg.lead_s,
+            accel_feedforward=cfg.accel_feedforward,
+            max_speed_m_s=self.speed_limit_m_s,
+        )
+        self.clock = MissionClock(3)
+        self.links: list[Link] = []
+        self.vehicles: list[Vehicle] = []
+        self.tlog: TlogWriter | None = None
+        self.csv: FormationCsvWriter | None = None
+        self._stage = "preflight"
+        self._armed_any = False  # from the first arm command on, an abort lands or disarms
+        self._signal: int | None = None
+        self._signal_event = asyncio.Event()
+        self._last: TickOutput | None = None
+        self._phase_last: dict[int, TickOutput] = {}
+        self._tick_wall: list[float] = []
+        self._tick_cpu: list[float] = []
+        self._unsubscribe: list = []
+        self._restore: list[tuple[Vehicle, str, float]] = []
+        self._landing_summary = "the vehicles were told to land"
+
+    # ---- top level ---------------------------------------------------------------------------
+    async def run(self) -> FlightReport:
+        """Fly. Returns the report of a landed flight; raises PreflightFailed, FlightAborted,
+        Interrupted or UserError otherwise. Links and logs are closed and DIR/summary.json is
+        written in every case (``self.report``)."""
+        t0 = time.monotonic()
+        loop = asyncio.get_running_loop()
+        installed = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self._on_signal, sig)
+                installed.append(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass  # not the main thread: the caller stops the flight by cancelling it
+        r = self.report
+        try:
+            await self._guarded(self._flight())
+            r.outcome = "landed"
+            return r
+        except (UserError, FlightAborted) as e:
+            r.exit_code, r.reason = e.exit_code, str(e)
+            r.outcome = (
+                "interrupted"
+                if isinstance(e, Interrupted)
+                else "preflight failed"
+                if isinstance(e, PreflightFailed)
+                else "aborted"
+                if isinstance(e, FlightAborted)
+                else "error"
+            )
+            raise
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            self.status.end()
+            await self._close()
+            r.wall_s["total"] = round(time.monotonic() - t0, 3)
+            self._finish_report()
+
+    def _on_signal(self, signum: int) -> None:
+        if self._signal is None:
+            self._signal = signum
+        self._signal_event.set()  # the first stops the flight, a second one the landing wait
+
+    async def _guarded(self, flight: Coroutine[Any, Any, None]) -> None:
+        """Run the flight; on a fault or a signal, land what flew and raise the matching error."""
+        task = asyncio.ensure_future(flight)
+        sig_wait = asyncio.ensure_future(self._signal_event.wait())
+        try:
+            done, _ = await asyncio.wait({task, sig_wait}, return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:
+            task.cancel()
+            sig_wait.cancel()
+            raise
+        if task in done:
+            sig_wait.cancel()
+            exc = task.exception()
+            if exc is None:
+                return
+            if isinstance(exc, (UserError, FlightAborted)):
+                raise exc
+            if isinstance(exc, VehicleError) and not self._armed_any:
+                raise self._fail(str(exc)) from None
+            if isinstance(exc, (_Abort, VehicleError)):
+                await self._emergency_land(str(exc), hold_first=True)
+                raise FlightAborted(f"{exc}; {self._landing_summary}") from None
+            raise exc
+        task.cancel()  # a signal came first
+        with contextlib.suppress(BaseException):
+            await task
+        signum = self._signal or signal.SIGINT
+        name = "Ctrl-C (SIGINT)" if signum == signal.SIGINT else "SIGTERM"
+        stage = self._stage
+        if not self._armed_any:
+            raise Interrupted(f"{name} during {stage}: nothing was armed", signum)
+        self._signal_event.clear()
+        await self._emergency_land(name, hold_first=True)
+        raise Interrupted(f"{name} during {stage}; {self._landing_summary}", signum)
+
+    async def _flight(self) -> None:
+        for name, step in (
+            ("preflight", self._preflight),
+            ("launch", self._launch),
+            ("mission", self._mission),
+            ("landing", self._land_all_normally),
+        ):
+            t = time.monotonic()
+            await step()
+            self.report.wall_s[name] = round(time.monotonic() - t, 3)
+
+    # ---- preflight ---------------------------------------------------------------------------
+    def _fail(self, what: str) -> PreflightFailed:
+        return PreflightFailed(f"preflight: {what}; nothing was armed")
+
+    def _stage_is(self, stage: str) -> None:
+        self._stage = stage
+        self.status.show(format_status(stage, None, None, self.mission.end_s, None, ()), force=True)
+
+    async def _preflight(self) -> None:
+        cfg = self.config
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.tlog = TlogWriter(self.log_dir / TLOG_NAME)
+        self.status.message(f"fly: {self.mission.name} from {self.mission.source}; logs in {self.log_dir}")
+        await self.connect()
+
+        self._stage_is("preflight: positions")
+        await self._all(self._request_streams)
+        fixes = await self._all(lambda v: v.wait_position(timeout=cfg.connect_timeout_s))
+        for v, g in zip(self.vehicles, fixes, strict=True):
+            if not all(math.isfinite(c) for c in (g.lat_deg, g.lon_deg, g.alt_amsl_m)) or (
+                g.lat_deg == 0.0 and g.lon_deg == 0.0
+            ):
+                raise self._fail(
+                    f"{v}: no valid global position (lat {g.lat_deg}, lon {g.lon_deg}): GPS fix?"
+                )
+        frame = await self._world_frame()
+        for v in self.vehicles:
+            v.set_frame(frame)
+        x = self._positions()
+        self._check_start(x)
+        self.report.vehicles = [
+            {
+                "name": v.name,
+                "system_id": v.system_id,
+                "connection": v.link.endpoint.text,
+                "flavour": v.flavour.name,
+                "initial_position_enu_m": [round(c, 4) for c in p.tolist()],
+            }
+            for v, p in zip(self.vehicles, x, strict=True)
+        ]
+        for v, p in zip(self.vehicles, x, strict=True):
+            self.status.message(
+                f"fly: {v.name}: system id {v.system_id}, {v.flavour.name}, {v.mode}, at "
+                f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m ENU, via {v.link.endpoint.text}"
+            )
+
+        self._stage_is("preflight: timing the vehicle clocks")
+        deadline = time.monotonic() + cfg.speedup_timeout_s
+        while any(vc.speedup is None for vc in self.clock.vehicles):
+            if time.monotonic() > deadline:
+                slow = ", ".join(
+                    str(v)
+                    for v, vc in zip(self.vehicles, self.clock.vehicles, strict=True)
+                    if vc.speedup is None
+                )
+                raise self._fail(f"no steady GLOBAL_POSITION_INT stream to take the time from: {slow}")
+            await asyncio.sleep(0.05)
+        s = self.clock.speedup or 1.0
+        self.report.speedup = round(s, 4)
+        for link in self.links:
+            link.set_heartbeat_rate(s)  # 1 Hz of the vehicles' time
+        self.status.message(
+            f"fly: vehicle clocks run at {s:.3g} x wall time; {cfg.rate_hz:g} ticks per vehicle second; "
+            f"speed limit {self.speed_limit_m_s} m/s"
+        )
+        await self._all(self._tune)
+
+    async def connect(self) -> None:
+        """Open the three links (tlog'd when ``self.tlog`` is set) and wait for every autopilot
+        HEARTBEAT; refuse unknown autopilots and vehicles already armed."""
+        cfg = self.config
+        for ep in self.endpoints:
+            link = Link(ep, tlog=self.tlog)
+            await link.open()  # LinkError (a UserError, exit 2): port in use, bad host, refused
+            self.links.append(link)
+        self.vehicles = [Vehicle(link, name=n) for link, n in zip(self.links, VEHICLE_NAMES, strict=True)]
+
+        self._stage_is("preflight: waiting for heartbeats")
+        await self._all(lambda v: v.wait_heartbeat(timeout=cfg.connect_timeout_s))
+        for v in self.vehicles:
+            if v.flavour.name not in OFFBOARD_MODE:
+                hb = v.heartbeat.value
+                autopilot = hb.autopilot if hb is not None else "?"
+                raise self._fail(f"{v}: autopilot type {autopilot} is neither ArduPilot (3) nor PX4 (12)")
+            if v.armed:
+                raise self._fail(f"{v} is already armed (mode {v.mode}): land and disarm it first")
+        for i, v in enumerate(self.vehicles):
+            self._unsubscribe.append(v.link.add_handler(self._clock_handler(i), v.system_id))
+
+    async def _all(self, fn) -> list:
+        """fn(v) for every vehicle concurrently; the first failure(s) raise as one PreflightFailed."""
+        results = await asyncio.gather(*(fn(v) for v in self.vehicles), return_exceptions=True)
+        errors = [r for r in results if isinstance(r, BaseException)]
+        for e in errors:
+            if not isinstance(e, Exception):
+                raise e
+        if errors:
+            if all(isinstance(e, VehicleError) for e in errors):
+                raise self._fail("; ".join(str(e) for e in errors))
+            raise errors[0]
+        return results
+
+    def _clock_handler(self, i: int):
+        observe = self.clock.observe
+        mono = time.monotonic
+
+        def handler(m) -> None:
+            if m._type == "GLOBAL_POSITION_INT":
+                observe(i, m.time_boot_ms * 1e-3, mono())
+
+        return handler
+
+    async def _request_streams(self, v: Vehicle) -> None:
+        """Positions at telemetry_hz, landed state at 5 Hz; a refusal only costs a note."""
+        for msg_id, hz in (
+            (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.config.telemetry_hz),
+            (mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+        ):
+            try:
+                await v.set_message_interval(msg_id, hz)
+            except VehicleError as e:
+                self.status.message(f"fly: note: {e} (keeping the vehicle's own stream rate)")
+
+    async def _world_frame(self) -> LocalTangentPlane:
+        """The common ENU frame: the given origin, the mission's [origin], else R1's home."""
+        if self.config.origin is not None:
+            lat, lon, alt = self.config.origin
+            src = "given"
+        elif self.mission.origin is not None:
+            o = self.mission.origin
+            lat, lon, alt = o.lat_deg, o.lon_deg, o.alt_m
+            src = f"{self.mission.source} [origin]"
+        else:
+            v = self.vehicles[0]
+            try:
+                h = await v.wait_home(timeout=min(5.0, self.config.connect_timeout_s))
+                lat, lon, alt = h.lat_deg, h.lon_deg, h.alt_amsl_m
+                src = f"{v.name}'s home"
+            except VehicleError:
+                g = v.global_position.value
+                lat, lon, alt = g.lat_deg, g.lon_deg, g.alt_amsl_m
+                src = f"{v.name}'s position (no HOME_POSITION)"
+        self.report.origin = [lat, lon, alt]
+        self.status.message(f"fly: world ENU origin {lat:.7f}, {lon:.7f}, {alt:.2f} m AMSL ({src})")
+        return LocalTangentPlane(lat, lon, alt)
+
+    def _check_start(self, x: np.ndarray) -> None:
+        """Geofence and spacing of the start positions (3, 3) world ENU m."""
+        fence = self.mission.geofence
+        if fence is not None:
+            breaches = geofence_breaches(x, fence.max_horizontal_m, fence.max_altitude_m)
+            if breaches:
+                what = "; ".join(b.describe(str(self.vehicles[b.vehicle])) for b in breaches)
+                raise self._fail(f"{self.mission.source}: geofence: {what}")
+        close = too_close(x, self.config.min_separation_m)
+        if close is not None:
+            i, j, d = close
+            raise self._fail(
+                f"{self.vehicles[i]} and {self.vehicles[j]} are {d:.2f} m apart (need "
+                f"{self.config.min_separation_m:g} m): the same vehicle twice, or too close for a formation"
+            )
+
+    async def _tune(self, v: Vehicle) -> None:
+        """Set the flight's parameters for this flavour, remembering the old values."""
+        for name, value in self.config.vehicle_params.get(v.flavour.name, {}).items():
+            try:
+                old = await v.get_param(name)
+                if float(np.float32(old)) != float(np.float32(value)):
+                    await v.set_param(name, value)
+                    self._restore.append((v, name, old))
+                    self.status.message(f"fly: {v.name}: {name} = {value:g} for the flight (was {old:g})")
+            except VehicleError as e:
+                self.status.message(f"fly: note: {v.name}: {name} not set ({e}); flying with its own value")
+
+    async def _restore_params(self) -> None:
+        """Put back what ``_tune`` changed (the vehicles are on the ground, disarmed)."""
+        restore, self._restore = self._restore, []
+        for v, name, old in restore:
+            try:
+                await v.set_param(name, old)
+            except VehicleError as e:
+                self.status.message(f"fly: warning: {v.name}: {name} not restored to {old:g}: {e}")
+
+    def _positions(self) -> np.ndarray:
+        """(3, 3) world ENU m, the latest position of each vehicle (VehicleError before the first)."""
+        rows = []
+        for v in self.vehicles:
+            s = v.snapshot()
+            if s is None:
+                raise VehicleError(f"{v}: no position in the common frame yet")
+            rows.append(s.position_enu_m)
+        return np.array(rows, dtype=float)
+
+    def _predicted(self, now: float, ahead_s: float) -> np.ndarray:
+        """(3, 3) world ENU m: each latest position moved along its measured velocity from its
+        own timestamp (the vehicle's clock) to ``ahead_s`` simulated seconds after now."""
+        rows = []
+        for v, vc in zip(self.vehicles, self.clock.vehicles, strict=True):
+            s = v.snapshot()
+            if s is None:
+                raise VehicleError(f"{v}: no position in the common frame yet")
+            t_v = vc.now(now)
+            h = ahead_s + (max(0.0, t_v - s.time_boot_s) if t_v is not None else 0.0)
+            (px, py, pz), (vx, vy, vz) = s.position_enu_m, s.velocity_enu_mps
+            rows.append((px + h * vx, py + h * vy, pz + h * vz))
+        return np.array(rows, dtype=float)
+
+    # ---- launch ------------------------------------------------------------------------------
+    async def _launch(self) -> None:
+        self._stage_is("arming and take-off")
+        results = await asyncio.gather(*(self._launch_one(v) for v in self.vehicles), return_exceptions=True)
+        errors = [r for r in results if isinstance(r, BaseException)]
+        for e in errors:
+            if not isinstance(e, Exception):
+                raise e
+        if errors:
+            await self._emergency_land(str(errors[0]), hold_first=False)
+            raise FlightAborted(
+                f"before the formation moved: {'; '.join(map(str, errors))}; {self._landing_summary}"
+            )
+        self.status.message(f"fly: all at the take-off altitude ({self.mission.takeoff_altitude_m:g} m)")
+
+    async def _launch_one(self, v: Vehicle) -> None:
+        """Mode, arm (retried while pre-arm checks refuse), take off, back in the offboard mode.
+        Each vehicle climbs as soon as it is armed (an armed vehicle left on the ground disarms)."""
+        cfg, clock = self.config, self.clock
+        alt = self.mission.takeoff_altitude_m
+        if v.flavour.name == "ardupilot":
+            await v.set_mode("GUIDED")  # ArduCopter takes off (NAV_TAKEOFF) in GUIDED only
+        self._armed_any = True
+        await v.arm(
+            readiness_timeout_s=clock.wall_s(cfg.readiness_timeout_s) + 1.0, retry_s=clock.wall_s(1.0)
+        )
+        climb = cfg.takeoff_timeout_s if cfg.takeoff_timeout_s is not None else 20.0 + 5.0 * alt
+        await v.takeoff(alt, timeout_s=clock.wall_s(climb) + 1.0)
+        await v.wait_mode(OFFBOARD_MODE[v.flavour.name], timeout=clock.wall_s(5.0) + 1.0)
+
+    # ---- the mission -------------------------------------------------------------------------
+    async def _mission(self) -> None:
+        cfg, clock, mission, vehicles = self.config, self.clock, self.mission, self.vehicles
+        self._stage = "mission"
+        self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
+        self.csv = FormationCsvWriter(self.log_dir / FORMATION_CSV_NAME)
+        policy = LinkLossPolicy(cfg.lost_after_s, cfg.land_after_s)
+        period = 1.0 / cfg.rate_hz
+        mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
+        clock.start(mono())
+        next_elapsed = 0.0
+        while True:
+            w0, c0 = perf(), cpu()
+            now = mono()
+            elapsed = clock.elapsed(now)
+            silences = [clock.silence_s(i, now) for i in range(3)]
+            decision = policy.update(elapsed, silences)
+            if decision.action is LinkAction.LAND:
+                lost = ", ".join(str(vehicles[i]) for i in decision.lost)
+                raise _Abort(f"link lost: {lost} silent for {max(silences):.1f} s")
+            t = clock.mission_time(now)
+            if decision.action is LinkAction.HOLD:
+                if not clock.paused:
+                    clock.pause(now)
+                    self.report.holds += 1
+                    lost = ", ".join(str(vehicles[i]) for i in decision.lost)
+                    self.status.message(
+                        f"fly: link lost: {lost} silent {max(silences):.1f} s: the others hold position, "
+                        f"mission time stopped at {t:.2f} s; all land in {cfg.land_after_s:g} s unless "
+                        "it returns"
+                    )
+                v0, a0 = self.tick.hold()
+                for v in vehicles:
+                    v.send_velocity_enu(v0[0], a0)
+                self._show_live(t, silences, decision.lost)
+            else:
+                if decision.resumed:
+                    await self._resume(now)
+                    now = mono()
+                    clock.resume(now)
+                    t = clock.mission_time(now)
+                if t >= mission.end_s:
+                    break
+                self.fly_tick(t, now)
+                self._tick_wall.append(perf() - w0)
+                self._tick_cpu.append(cpu() - c0)
+                if self.status.due():
+                    self._show_live(t, silences, ())
+            # Ticks every `period` of elapsed simulated time (holding included), never in bursts.
+            next_elapsed += period
+            e_now = clock.elapsed(mono())
+            if next_elapsed < e_now:
+                self.report.late_ticks += 1
+                next_elapsed = e_now
+            await asyncio.sleep(clock.wall_s(next_elapsed - e_now))
+
+    def fly_tick(self, t: float, now: float) -> TickOutput:
+        """One control tick at mission time ``t`` (s), wall time ``now`` (monotonic s): checks,
+        eq. 21 on the positions, three setpoints out, one formation-log row. No awaiting."""
+        vehicles = self.vehicles
+        for v in vehicles:
+            want = OFFBOARD_MODE[v.flavour.name]
+            if v.mode != want or not v.armed:
+                state = "armed" if v.armed else "disarmed"
+                raise _Abort(f"{v} left {want} (now {v.mode}, {state}): a pilot or a failsafe took over")
+        x_now = self._predicted(now, 0.0)  # every position as of now (ages <= one telemetry period)
+        fence = self.mission.geofence
+        if fence is not None:
+            breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
+            if breaches:
+                what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
+                raise _Abort(f"geofence breach: {what}")
+        h = self.config.lookahead_s
+        x_cmd = self._predicted(now, h) if h else x_now
+        cmd = self.tick.command(t, x_cmd.reshape(9), h)
+        vel, acc = cmd.velocity_enu, cmd.accel_enu
+        for i, v in enumerate(vehicles):
+            v.send_velocity_enu(vel[i], acc)
+        # Off the latency path: the formation as of now, for the log and the status line.
+        x = x_now.reshape(9)
+        out = self.tick.observe(t, x, cmd)
+        if self.csv is not None:
+            self.csv.write_row(t, x, out.q, out.reference.q_d)
+        self._last = out
+        self._phase_last[out.reference.phase_index] = out
+        self.report.ticks += 1
+        self.report.mission_time_s = t
+        return out
+
+    async def _resume(self, now: float) -> None:
+        """Every lost vehicle is back: put any that left its offboard mode back into it (PX4 leaves
+        OFFBOARD after COM_OF_LOSS_T without setpoints), then the mission goes on."""
+        back = [(v, OFFBOARD_MODE[v.flavour.name]) for v in self.vehicles if v.armed]
+        for v, want in back:
+            if v.mode == want:
+                continue
+            try:
+                await asyncio.wait_for(v.set_mode(want), self.clock.wall_s(3.0) + 2.0)
+            except (VehicleError, TimeoutError) as e:
+                raise _Abort(f"{v} came back in {v.mode} and refused {want}: {e}") from None
+        self.status.message(
+            f"fly: link back: resuming the mission at t = {self.clock.mission_time(now):.2f} s"
+        )
+
+    def _show_live(self, t: float, silences: Sequence[float], lost: Sequence[int]) -> None:
+        out = self._last
+        links = [
+            LinkHealth(v.name or "?", silences[i], "LOST" if i in lost else "ok")
+            for i, v in enumerate(self.vehicles)
+        ]
+        line = format_status(
+            "HOLD" if lost else "fly",
+            out.reference.phase_name if out is not None else None,
+            t,
+            self.mission.end_s,
+            out.error if out is not None else None,
+            links,
+            "saturated" if out is not None and out.command.control.saturated else "",
+        )
+        self.status.show(line)
+
+    # ---- landing -----------------------------------------------------------------------------
+    async def _land_all_normally(self) -> None:
+        """End of the mission: LAND all where they are (vertical descent), wait for disarm."""
+        self._stage = "landing"
+        self.status.message(f"fly: mission time {self.report.mission_time_s:.2f} s: landing all")
+        if self.csv is not None:
+            self.csv.close()
+        results = await asyncio.gather(*(v.land() for v in self.vehicles), return_exceptions=True)
+        errors = [r for r in results if isinstance(r, Exception)]
+        if errors:
+            await self._emergency_land("LAND refused", hold_first=False)
+            raise FlightAborted(f"landing: {'; '.join(map(str, errors))}; {self._landing_summary}")
+        timeout = self.clock.wall_s(self.config.land_timeout_s) + 2.0
+        results = await asyncio.gather(
+            *(v.wait_disarmed(timeout=timeout) for v in self.vehicles), return_exceptions=True
+        )
+        errors = [r for r in results if isinstance(r, Exception)]
+        self._record_landed()
+        if errors:
+            raise FlightAborted(
+                f"landing: {'; '.join(map(str, errors))} (LAND was accepted; check the vehicles)"
+            )
+        self.status.message("fly: all landed and disarmed")
+        await self._restore_params()
+
+    async def _emergency_land(self, reason: str, *, hold_first: bool) -> None:
+        """Stop now: zero velocity to all, then (brake and) land every armed vehicle, and wait,
+        bounded, for them to disarm. Never raises; ``_landing_summary`` says what happened."""
+        self._stage = "emergency landing"
+        self.status.message(f"fly: {reason}: stopping and landing all")
+        if self.csv is not None:
+            self.csv.close()
+        for v in self.vehicles:
+            if v.system_id is not None:
+                with contextlib.suppress(Exception):
+                    v.send_velocity_enu((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        wait_s = self.clock.wall_s(self.config.land_timeout_s) + 2.0
+
+        async def one(v: Vehicle) -> str:
+            if v.heartbeat.value is None or not v.armed:
+                return f"{v.name} not armed"
+            if hold_first:
+                with contextlib.suppress(VehicleError):
+                    await v.hold()
+            try:
+                await v.land()
+            except VehicleError as e:
+                g = v.global_position.value
+                if g is not None and g.relative_alt_m < 0.3:  # still on the ground: just disarm
+                    with contextlib.suppress(VehicleError):
+                        await v.disarm()
+                        return f"{v.name} disarmed on the ground"
+                return f"{v.name}: LAND failed ({e})"
+            try:
+                await v.wait_disarmed(timeout=wait_s)
+                return f"{v.name} landed"
+            except VehicleError:
+                return f"{v.name} not disarmed within {wait_s:.0f} s"
+
+        task = asyncio.ensure_future(asyncio.gather(*(one(v) for v in self.vehicles), return_exceptions=True))
+        sig = asyncio.ensure_future(self._signal_event.wait())
+        done, _ = await asyncio.wait({task, sig}, return_when=asyncio.FIRST_COMPLETED)
+        if task in done:
+            sig.cancel()
+            outcomes = [str(r) for r in task.result()]
+            await self._restore_params()
+        else:  # a second signal: stop waiting (LAND has gone out)
+            task.cancel()
+            outcomes = ["not waiting for the landing (second signal)"]
+        self._record_landed()
+        self._landing_summary = "landing: " + ", ".join(outcomes)
+        self.status.message(f"fly: {self._landing_summary}")
+
+    def _record_landed(self) -> None:
+        with contextlib.suppress(VehicleError, ValueError):
+            self.report.landed_positions_enu_m = [
+                [round(c, 4) for c in r] for r in self._positions().tolist()
+            ]
+
+    # ---- closing -----------------------------------------------------------------------------
+    async def _close(self) -> None:
+        for u in self._unsubscribe:
+            u()
+        for v in self.vehicles:
+            v.close()
+        for link in self.links:
+            with contextlib.suppress(Exception):
+                await link.close()
+        if self.csv is not None:
+            self.csv.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    def _finish_report(self) -> None:
+        r = self.report
+        for idx in sorted(self._phase_last):
+            out = self._phase_last[idx]
+            s, o, c = error_norms(out.error)
+            err = [round(e, 6) for e in out.error.tolist()]
+            r.phase_ends.append(PhaseEnd(out.reference.phase_name, round(out.t_s, 4), err, s, o, c))
+        if self._tick_wall:
+            w = np.array(self._tick_wall) * 1e6
+            r.tick_wall_us_p50 = round(float(np.percentile(w, 50)), 1)
+            r.tick_wall_us_p99 = round(float(np.percentile(w, 99)), 1)
+            r.tick_cpu_us_mean = round(float(np.mean(self._tick_cpu)) * 1e6, 1)
+        if self.log_dir.exists():
+            r.files = [
+                str(p) for p in (self.log_dir / TLOG_NAME, self.log_dir / FORMATION_CSV_NAME) if p.exists()
+            ]
+            with contextlib.suppress(OSError):
+                r.write(self.log_dir / SUMMARY_NAME)
+
+
+def write_plots(station: Station) -> list[Path]:
+    """errors.png and formation3d.png from DIR/formation.csv (none without two mission ticks)."""
+    report = station.report
+    if report.ticks < 2:
+        return []
+    from gcs_formation.plots import plot_run_dir
+
+    try:
+        paths = list(plot_run_dir(station.log_dir))
+    except (UserError, ValueError, OSError) as e:
+        station.status.message(f"fly: plots not written: {e}")
+        return []
+    report.files += [str(p) for p in paths]
+    with contextlib.suppress(OSError):
+        report.write(station.log_dir / SUMMARY_NAME)
+    return paths
+
+
+def summary_lines(report: FlightReport) -> list[str]:
+    """The human summary: errors at each phase end, landed positions, tick figures."""
+    lines = [
+        f"phase {p.phase} end (t = {p.t_s:.2f} s): |e| shape {p.shape:.3f}, orientation "
+        f"{p.orientation_rad:.3f} rad, centroid {p.centroid_m:.3f} m"
+        for p in report.phase_ends
+    ]
+    for name, row in zip(VEHICLE_NAMES, report.landed_positions_enu_m or [], strict=False):
+        lines.append(f"{name} on the ground at ({row[0]:.3f}, {row[1]:.3f}, {row[2]:.3f}) m ENU")
+    if report.ticks:
+        lines.append(
+            f"{report.ticks} ticks over {report.mission_time_s:.2f} s of mission time at speed-up "
+            f"{report.speedup}, {report.late_ticks} late; tick {report.tick_wall_us_p50} us p50, "
+            f"{report.tick_wall_us_p99} us p99"
+        )
+    return lines
+
+
+async def fly(station: Station, *, plots: bool = True) -> FlightReport:
+    """Run ``station``'s flight, then write the plots (whatever the outcome, once it ticked).
+    Returns the report or raises as ``Station.run``; ``station.report`` has what happened."""
+    try:
+        return await station.run()
+    finally:
+        if plots:
+            write_plots(station)
+
+
+def config_from_args(args, **overrides) -> FlightConfig:
+    """FlightConfig from the `fly` options (--rate, --max-speed, --connect-timeout)."""
+    max_speed = getattr(args, "max_speed", None)
+    timeout = getattr(args, "connect_timeout", None)
+    _positive("--max-speed", max_speed)
+    _positive("--connect-timeout", timeout)
+    return FlightConfig(
+        rate_hz=float(args.rate),
+        max_speed_m_s=max_speed if max_speed is not None else FLIGHT_SPEED_CAP_M_S,
+        connect_timeout_s=timeout if timeout is not None else FlightConfig.connect_timeout_s,
+        **overrides,
+    )
+
+
+def run_fly_cli(args) -> int:
+    """`gcs-formation fly --vehicles A,B,C --mission FILE [--rate HZ] [--log DIR] ...` -> 0, or raises."""
+    mission = load_mission(Path(args.mission))  # first: a bad mission never opens a socket
+    endpoints = parse_connection_list(args.vehicles, count=3)
+    check_rate(mission, args.rate)
+    config = config_from_args(args)
+    station = Station(mission, endpoints, Path(args.log) if args.log else default_log_dir(), config)
+    try:
+        asyncio.run(fly(station))
+    finally:
+        for line in summary_lines(station.report):
+            print(line)
+        if station.log_dir.exists():
+            print(f"logs: {station.log_dir}")
+        sys.stdout.flush()
+    return EXIT_OK

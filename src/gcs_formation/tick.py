@@ -1,0 +1,123 @@
+"""One control tick as data: measured positions + mission time -> three velocity setpoints.
+
+    x (9,) world ENU m, t (s)  ->  mission q_d(t), q̇_d(t), q̈_d(t)  ->  eq. 21 (NullSpaceController,
+    saturated at max_speed_m_s)  ->  per vehicle v_i = ẋ_d,i + lead · a_c  ->  speed clamp
+
+with ``a_c = q̈_d[0:3]``, the mission's analytic centroid acceleration, sent as the
+acceleration feed-forward of each vehicle (SET_POSITION_TARGET_LOCAL_NED type_mask 3079).
+Why (../shared/MAVLINK.md): autopilots shape a velocity target with a first-order lag
+(ArduCopter: WPNAV_ACCEL / PSC_JERK_XY = 0.5 s); an acceleration target equal to the
+reference's derivative leaves that shaper nothing to correct, and ``lead`` (0.1 s) makes up
+the remaining ~0.1 s the vehicles trail the target. In phases A and B the formation moves
+rigidly with the centroid, so a_c is every robot's acceleration; in a positioning phase (and
+while the centroid altitude is floored) the mission gives 0.
+
+No I/O, no clock: the station calls ``compute`` and sends the result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs_formation.formation import ControlOutput, NullSpaceController, direct, wrap_angle
+from gcs_formation.mission import Mission, Reference
+from gcs_formation.safety import limit_speed
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Command:
+    """What goes on the wire, world ENU: ``velocity_enu`` (3, 3) m/s rows R1..R3 and ``accel_enu``
+    (3,) m/s² (None without feed-forward). ``reference`` and ``control`` are what it was computed
+    from (the reference ``lookahead`` ahead, the controller's step on the predicted positions)."""
+
+    reference: Reference
+    control: ControlOutput
+    velocity_enu: NDArray[np.float64]
+    accel_enu: NDArray[np.float64] | None
+    clamped: bool  # the per-vehicle speed clamp changed something (after the lead term)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TickOutput:
+    """One tick: the command sent, and the formation *now* for the log (mission time ``t_s``,
+    reference at ``t_s``, measured ``q`` and ``error`` = q_d - q with angles wrapped)."""
+
+    t_s: float
+    reference: Reference
+    q: NDArray[np.float64]
+    error: NDArray[np.float64]
+    command: Command
+
+
+class FormationTick:
+    """The pure part of a tick for ``mission`` (references floored at its min_altitude_m)."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        lead_s: float = 0.0,
+        accel_feedforward: bool = True,
+        max_speed_m_s: float | None = None,
+    ) -> None:
+        """``lead_s`` (s): velocity sent as v + lead * a (MAVLINK.md's recipe; 0 when the station
+        looks ahead instead). ``max_speed_m_s`` (m/s): the flight's speed limit, default the mission's."""
+        if not lead_s >= 0.0:
+            raise ValueError(f"lead_s must be >= 0 s, got {lead_s!r}")
+        self.mission = mission
+        self.lead_s = float(lead_s)
+        self.accel_feedforward = accel_feedforward
+        self.max_speed_m_s = max_speed_m_s if max_speed_m_s is not None else mission.max_speed_m_s
+        self.controller = NullSpaceController(
+            lambda1=mission.lambda1, lambda2=mission.lambda2, max_speed_m_s=self.max_speed_m_s
+        )
+        self._floor = mission.min_altitude_m
+
+    def reference(self, t_s: float) -> Reference:
+        """The flight's reference at mission time ``t_s``: the mission's, centroid z floored."""
+        return self.mission.reference(t_s, min_altitude_m=self._floor)
+
+    def command(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> Command:
+        """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``
+        (9,) world ENU m predicted to that instant: eq. 21 saturated, + lead * a, speed clamp."""
+        ref = self.reference(t_s + lookahead_s)
+        out = self.controller.step(x_enu, ref.q_d, ref.qdot_d)
+        v = out.xdot_d.reshape(3, 3).copy()
+        a = None
+        if self.accel_feedforward:
+            a = np.array(ref.qddot_d[0:3], dtype=float)
+            if self.lead_s:
+                v += self.lead_s * a
+        clamped = limit_speed(v, self.max_speed_m_s)
+        return Command(ref, out, v, a, clamped)
+
+    def observe(self, t_s: float, x_enu: NDArray[np.float64], command: Command) -> TickOutput:
+        """The formation at mission time ``t_s`` with positions ``x_enu`` (9,) world ENU m, for the
+        log: q = f(x) (SPEC §1), the reference at ``t_s``, and q_d - q."""
+        ref = self.reference(t_s)
+        q = direct(x_enu)
+        err = ref.q_d - q
+        err[6:9] = wrap_angle(err[6:9])
+        return TickOutput(t_s, ref, q, err, command)
+
+    def compute(
+        self,
+        t_s: float,
+        x_enu: NDArray[np.float64],
+        x_control_enu: NDArray[np.float64] | None = None,
+        lookahead_s: float = 0.0,
+    ) -> TickOutput:
+        """``command`` then ``observe``: the command for ``t_s + lookahead_s`` from ``x_control_enu``
+        (default ``x_enu``), the log view at ``t_s`` from ``x_enu``."""
+        xc = x_enu if x_control_enu is None else x_control_enu
+        cmd = self.command(t_s, xc, lookahead_s)
+        if lookahead_s == 0.0 and xc is x_enu:
+            return TickOutput(t_s, cmd.reference, cmd.control.q, cmd.control.error, cmd)
+        return self.observe(t_s, x_enu, cmd)
+
+    def hold(self) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Setpoints that hold position: zero velocity (and zero acceleration)."""
+        return np.zeros((3, 3)), (np.zeros(3) if self.accel_feedforward else None)
