@@ -16,16 +16,16 @@ import time
 
 import pytest
 
-mavsdk = pytest.importorskip("mavsdk.asyncio")
+# A hard import on purpose: mavsdk is a pinned test dependency (.ci/run installs it), and a
+# skipped MAVSDK test would let CI pass without the independent client ever flying.
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.offboard import VelocityNedYaw
 
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync, ActionError  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.offboard import VelocityNedYaw  # noqa: E402
-
-from sitl.frames import TangentPlane  # noqa: E402
-from sitl.harness import SitlThread  # noqa: E402
+from sitl.frames import TangentPlane
+from sitl.harness import SitlThread
 
 SPEED = 5.0
 # Velocity (north, east) each vehicle flies, m/s.
@@ -70,9 +70,20 @@ async def _until(agen, pred, timeout_s: float, what: str):
         raise AssertionError(f"timed out after {timeout_s} s waiting for {what}") from None
 
 
-async def _fly_one(sysid: int, system, home, flavour: str) -> None:
+async def _sim_wait(sitl: SitlThread, sim_s: float, timeout_s: float = 30.0) -> None:
+    """Let ``sim_s`` seconds of the vehicles' simulated time pass (not wall time: a loaded
+    machine runs the emulator slower than its speed-up, and the flight must still last as long)."""
+    t_end = sitl.clock.t_s + sim_s
+    deadline = time.monotonic() + timeout_s
+    while sitl.clock.t_s < t_end:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"simulated time did not reach {t_end:.2f} s within {timeout_s} s")
+        await asyncio.sleep(0.01)
+
+
+async def _fly_one(sitl: SitlThread, sysid: int, system, flavour: str) -> None:
     action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
-    plane = TangentPlane(home)
+    plane = TangentPlane(sitl.plan.homes[sysid - 1])
     refusals = await _arm_when_ready(action, timeout_s=10.0)
     assert refusals >= 1, "the vehicle should refuse to arm before its position estimate is ready"
     alt = await action.get_takeoff_altitude()
@@ -80,17 +91,17 @@ async def _fly_one(sysid: int, system, home, flavour: str) -> None:
     await _until(
         tel.subscribe_position(), lambda p: p.relative_altitude_m > alt - 0.1, 15.0, "take-off altitude"
     )
-    await asyncio.sleep(1.0)  # hover a little (5 s simulated)
+    await _sim_wait(sitl, 5.0)  # hover a little
     lp0, gp0 = await tel.position_velocity_ned(), await tel.position()
     assert abs(gp0.relative_altitude_m - alt) < 0.1 and abs(-lp0.position.down_m - alt) < 0.1
 
     vn, ve = DIRECTIONS[sysid]
     await off.set_velocity_ned(VelocityNedYaw(vn, ve, 0.0, 0.0))
     await off.start()
-    await asyncio.sleep(0.8)  # 4 s simulated
+    await _sim_wait(sitl, 4.0)
     lp1, gp1 = await tel.position_velocity_ned(), await tel.position()
     await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -0.5, 0.0))  # up
-    await asyncio.sleep(0.6)
+    await _sim_wait(sitl, 3.0)
     lp2, gp2 = await tel.position_velocity_ned(), await tel.position()
     await off.stop()
 
@@ -130,9 +141,7 @@ def test_mavsdk_flies_three_vehicles(flavour):
                     await m.add_any_connection(f"udpout://127.0.0.1:{port}")
                 systems = await _systems(m, 3, timeout_s=10.0)
                 assert sorted(systems) == [1, 2, 3]
-                await asyncio.gather(
-                    *(_fly_one(i, systems[i], sitl.plan.homes[i - 1], flavour) for i in (1, 2, 3))
-                )
+                await asyncio.gather(*(_fly_one(sitl, i, systems[i], flavour) for i in (1, 2, 3)))
             counters = sitl.call(lambda: [ap.counters for ap in sitl.autopilots])
             for c in counters:
                 assert c.rx_dropped == 0 and c.setpoints_rejected == 0 and c.setpoints_accepted > 10
