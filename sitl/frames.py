@@ -6,7 +6,9 @@ with the origin at the vehicle's own home. On the wire MAVLink wants NED:
     n = y_enu,  e = x_enu,  d = -z_enu        (the same map back: it is its own inverse)
 
 Yaw: ENU yaw is measured from +x (east) counter-clockwise, NED yaw from north clockwise, so
-``yaw_ned = pi/2 - yaw_enu`` and ``yaw_rate_ned = -yaw_rate_enu``.
+``yaw_ned = pi/2 - yaw_enu`` and ``yaw_rate_ned = -yaw_rate_enu``. Attitude: ZYX Euler angles of
+a z-up world with FLU body axes become those of NED with FRD body axes as
+``(roll, -pitch, pi/2 - yaw)``. Angles are wrapped into (-pi, pi] (SPEC §0).
 
 Geodetic: each vehicle publishes ``GLOBAL_POSITION_INT`` as its home plus its local offset on
 the tangent plane at that home, computed exactly (WGS-84 geodetic -> ECEF -> ENU and back),
@@ -25,6 +27,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 Vec3 = tuple[float, float, float]
+
+_TWO_PI = 2.0 * math.pi
 
 # WGS-84 ellipsoid.
 WGS84_A_M = 6378137.0
@@ -45,8 +49,14 @@ def ned_to_enu(v_ned: Sequence[float]) -> Vec3:
 
 
 def wrap_pi(angle_rad: float) -> float:
-    """Wrap an angle to [-pi, pi), rad."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+    """Wrap an angle (rad) into (-pi, pi]: ``pi - mod(pi - a, 2 pi)`` (SPEC §0).
+
+    Angles already in (-pi, pi] come back unchanged (the formula would round them to multiples
+    of ulp(pi), which the central differences of :func:`euler_rates_to_body_frd` would amplify).
+    """
+    if -math.pi < angle_rad <= math.pi:
+        return angle_rad
+    return math.pi - (math.pi - angle_rad) % _TWO_PI
 
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
@@ -62,6 +72,28 @@ def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
 def yaw_rate_ned_to_enu(yaw_rate_ned_rad_s: float) -> float:
     """NED yaw rate (clockwise seen from above positive) -> ENU yaw rate, rad/s."""
     return -yaw_rate_ned_rad_s
+
+
+def attitude_enu_flu_to_ned_frd(roll_rad: float, pitch_rad: float, yaw_enu_rad: float) -> Vec3:
+    """ZYX (roll, pitch, yaw) of a z-up ENU world / FLU body attitude -> the NED world / FRD body
+    angles MAVLink's ATTITUDE carries, rad: roll kept, pitch negated, yaw = pi/2 - yaw_enu."""
+    return (roll_rad, -pitch_rad, yaw_enu_to_ned(yaw_enu_rad))
+
+
+def euler_rates_to_body_frd(
+    roll_rad: float, pitch_rad: float, roll_rate: float, pitch_rate: float, yaw_rate: float
+) -> Vec3:
+    """ZYX Euler-angle rates (rad/s) at (roll, pitch) -> body rates (p, q, r) about the same
+    frame's body axes, rad/s: ``p = rolldot - yawdot s(pitch)``,
+    ``q = pitchdot c(roll) + yawdot s(roll) c(pitch)``,
+    ``r = -pitchdot s(roll) + yawdot c(roll) c(pitch)``."""
+    sr, cr = math.sin(roll_rad), math.cos(roll_rad)
+    sp, cp = math.sin(pitch_rad), math.cos(pitch_rad)
+    return (
+        roll_rate - yaw_rate * sp,
+        pitch_rate * cr + yaw_rate * sr * cp,
+        -pitch_rate * sr + yaw_rate * cr * cp,
+    )
 
 
 def body_xy_to_ned(forward: float, right: float, yaw_ned_rad: float) -> tuple[float, float]:

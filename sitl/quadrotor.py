@@ -36,13 +36,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
+from sitl.frames import attitude_enu_flu_to_ned_frd, euler_rates_to_body_frd, wrap_pi
+
 STATE_SIZE = 12
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(a_rad: float) -> float:
-    """Wrap an angle to (-pi, pi] (SPEC §0: ``wrap(a) = pi - mod(pi - a, 2 pi)``)."""
-    return math.pi - (math.pi - a_rad) % _TWO_PI
 
 
 @dataclass(frozen=True)
@@ -214,7 +210,7 @@ class Quadrotor:
         s = _as_state(state, "Quadrotor state")
         if s[4] < 0.0:
             raise ValueError(f"Quadrotor state[4] (z, ENU up, m): must be >= 0 (ground), got {s[4]!r}")
-        s[10] = wrap_angle(s[10])
+        s[10] = wrap_pi(s[10])
         self._s = s
         self._on_ground = False
         self._landed = False
@@ -301,7 +297,7 @@ class Quadrotor:
         yd += h6 * (ay0 + 4.0 * aym + ay1)
         zd += h6 * (az0 + 4.0 * azm + az1)
         if ps_1 > math.pi or ps_1 <= -math.pi:
-            ps_1 = wrap_angle(ps_1)
+            ps_1 = wrap_pi(ps_1)
         self._s = [x, xd, y, yd, z, zd, ph_1, phd + h * tp, th_1, thd + h * tt, ps_1, psd + h * ts]
         self._sp, self._cp, self._st, self._ct = sp1, cp1, st1, ct1
         self.last_accel_enu = (ax1, ay1, az1)
@@ -385,7 +381,11 @@ def attitude_enu_flu(phi_rad: float, theta_rad: float, psi_rad: float) -> tuple[
     cs, ss = math.cos(psi_rad), math.sin(psi_rad)
     d1 = cs * dx + ss * dy
     d2 = -ss * dx + cs * dy
-    return (math.atan2(-d2, math.hypot(d1, dz)), math.atan2(d1, dz), wrap_angle(psi_rad))
+    return (math.atan2(-d2, math.hypot(d1, dz)), math.atan2(d1, dz), wrap_pi(psi_rad))
+
+
+def _ned_frd(phi_rad: float, theta_rad: float, psi_rad: float) -> tuple[float, float, float]:
+    return attitude_enu_flu_to_ned_frd(*attitude_enu_flu(phi_rad, theta_rad, psi_rad))
 
 
 def attitude_ned_frd(state: Sequence[float]) -> tuple[float, float, float]:
@@ -393,11 +393,10 @@ def attitude_ned_frd(state: Sequence[float]) -> tuple[float, float, float]:
 
     ``roll`` > 0: right side down, the vehicle accelerates to its right;
     ``pitch`` > 0: nose up, it accelerates backwards; ``yaw``: heading from north,
-    clockwise, in (-pi, pi]. From :func:`attitude_enu_flu`: roll_ned = roll_enu,
-    pitch_ned = -pitch_enu, yaw_ned = wrap(pi/2 - psi).
+    clockwise, in (-pi, pi]. :func:`attitude_enu_flu` converted by
+    :func:`sitl.frames.attitude_enu_flu_to_ned_frd` (the one place frames change).
     """
-    roll, pitch, yaw = attitude_enu_flu(state[6], state[8], state[10])
-    return (roll, -pitch, wrap_angle(0.5 * math.pi - yaw))
+    return _ned_frd(state[6], state[8], state[10])
 
 
 def body_rates_frd(state: Sequence[float]) -> tuple[float, float, float]:
@@ -405,20 +404,14 @@ def body_rates_frd(state: Sequence[float]) -> tuple[float, float, float]:
 
     The Euler-angle rates of :func:`attitude_ned_frd` (central difference along
     the paper's angle rates, step 1e-6 s, accuracy ~1e-9 rad/s) mapped to body
-    rates with the ZYX kinematics ``p = rolldot - yawdot s(pitch)``,
-    ``q = pitchdot c(roll) + yawdot s(roll) c(pitch)``,
-    ``r = -pitchdot s(roll) + yawdot c(roll) c(pitch)``.
+    rates with the ZYX kinematics (:func:`sitl.frames.euler_rates_to_body_frd`).
     """
     h = 1e-6
     ph, phd, th, thd, ps, psd = state[6], state[7], state[8], state[9], state[10], state[11]
-    r0, p0, y0 = attitude_enu_flu(ph - h * phd, th - h * thd, ps - h * psd)
-    r1, p1, y1 = attitude_enu_flu(ph + h * phd, th + h * thd, ps + h * psd)
-    roll, pitch_enu, _ = attitude_enu_flu(ph, th, ps)
+    r0, p0, y0 = _ned_frd(ph - h * phd, th - h * thd, ps - h * psd)
+    r1, p1, y1 = _ned_frd(ph + h * phd, th + h * thd, ps + h * psd)
+    roll, pitch, _ = _ned_frd(ph, th, ps)
     k = 0.5 / h
-    rolld = wrap_angle(r1 - r0) * k
-    pitchd = -wrap_angle(p1 - p0) * k  # NED pitch = -ENU pitch
-    yawd = -wrap_angle(y1 - y0) * k  # NED yaw = pi/2 - ENU yaw
-    pitch = -pitch_enu
-    sr, cr = math.sin(roll), math.cos(roll)
-    sp, cp = math.sin(pitch), math.cos(pitch)
-    return (rolld - yawd * sp, pitchd * cr + yawd * sr * cp, -pitchd * sr + yawd * cr * cp)
+    return euler_rates_to_body_frd(
+        roll, pitch, wrap_pi(r1 - r0) * k, wrap_pi(p1 - p0) * k, wrap_pi(y1 - y0) * k
+    )

@@ -54,7 +54,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
-from sitl.quadrotor import QuadrotorParams, wrap_angle
+from sitl.frames import wrap_pi
+from sitl.quadrotor import QuadrotorParams
 
 Vec3 = tuple[float, float, float]
 
@@ -335,7 +336,7 @@ class TrackingController:
         vdz = (pd_next[2] - z - k * (pd_now[2] - z)) / to
         if self.limits:
             vdx, vdy, vdz = self._clamp_speed(vdx, vdy, vdz)
-        ryd = (wrap_angle(psid_next - psi) - g.k_yaw * wrap_angle(psid_now - psi)) / to
+        ryd = (wrap_pi(psid_next - psi) - g.k_yaw * wrap_pi(psid_now - psi)) / to
         return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)
 
     # --- the flying controller --------------------------------------------------------------------
@@ -460,12 +461,12 @@ class TrackingController:
             ff = rate if rate is not None and self._age_s + to <= g.ff_horizon_s else 0.0
             t1 = min(self._age_s + to, g.ff_horizon_s)
             psi1 = yaw + (rate * t1 if rate is not None else 0.0)
-            self._psi_d = wrap_angle(psi1)
+            self._psi_d = wrap_pi(psi1)
         else:
             psi1 = self._psi_d
             ff = 0.0
         psi0 = psi1 - ff * to
-        return (wrap_angle(psi1 - psi) - g.k_yaw * wrap_angle(psi0 - psi)) / to
+        return (wrap_pi(psi1 - psi) - g.k_yaw * wrap_pi(psi0 - psi)) / to
 
     # --- shared levels: velocity (50), attitude refs (45)/(46), attitude (48)-(50), (51)/(52) ----------
     def _constants(self) -> tuple[float, ...]:

@@ -33,6 +33,23 @@ def test_yaw_east_ccw_vs_north_cw(yaw_enu, yaw_ned):
     assert frames.yaw_rate_ned_to_enu(0.5) == -0.5
 
 
+def test_wrap_pi_is_half_open_and_keeps_angles_already_in_range():
+    assert frames.wrap_pi(-math.pi) == math.pi and frames.wrap_pi(math.pi) == math.pi
+    assert frames.wrap_pi(3 * math.pi) == pytest.approx(math.pi) and frames.wrap_pi(1e-300) == 1e-300
+    for a in (-7.0, -3.5, 0.1, 4.0, 100.0):
+        w = frames.wrap_pi(a)
+        assert -math.pi < w <= math.pi and math.cos(w) == pytest.approx(math.cos(a))
+        assert math.sin(w) == pytest.approx(math.sin(a), abs=1e-12)
+
+
+def test_attitude_enu_flu_to_ned_frd_keeps_roll_flips_pitch_and_turns_yaw():
+    assert frames.attitude_enu_flu_to_ned_frd(0.1, 0.2, 0.0) == pytest.approx((0.1, -0.2, math.pi / 2))
+    assert frames.attitude_enu_flu_to_ned_frd(0.0, 0.0, math.pi / 2)[2] == pytest.approx(0.0)
+    # Pure yaw rate: r = yawdot; pure roll rate: p = rolldot, whatever the heading.
+    assert frames.euler_rates_to_body_frd(0.0, 0.0, 0.0, 0.0, 0.7) == pytest.approx((0.0, 0.0, 0.7))
+    assert frames.euler_rates_to_body_frd(0.3, 0.2, 0.5, 0.0, 0.0) == pytest.approx((0.5, 0.0, 0.0))
+
+
 def test_body_velocity_is_rotated_by_heading_only():
     n, e = frames.body_xy_to_ned(1.0, 0.0, math.pi / 2)  # facing east, forward
     assert (n, e) == pytest.approx((0.0, 1.0), abs=1e-12)

@@ -5,6 +5,7 @@ import math
 
 import pytest
 
+from sitl.frames import wrap_pi
 from sitl.quadrotor import (
     Quadrotor,
     QuadrotorParams,
@@ -12,7 +13,6 @@ from sitl.quadrotor import (
     attitude_ned_frd,
     body_rates_frd,
     derivative,
-    wrap_angle,
 )
 
 P = QuadrotorParams()
@@ -78,7 +78,7 @@ def test_psi_stays_wrapped():
     quad = Quadrotor(P, _state(z=10.0, psi=3.1, psid=2.0))
     quad.step((HOVER, 0.0, 0.0, 0.0), 0.1)
     assert -math.pi < quad.attitude[2] <= math.pi
-    assert quad.attitude[2] == pytest.approx(wrap_angle(3.1 + 0.2))
+    assert quad.attitude[2] == pytest.approx(wrap_pi(3.1 + 0.2))
 
 
 # --- actuator limits ---------------------------------------------------------------------------
@@ -258,7 +258,7 @@ def test_ned_attitude_puts_the_thrust_where_the_paper_does(seed):
     assert up_ned == pytest.approx((d_enu[1], d_enu[0], -d_enu[2]), abs=1e-12)
     # and the nose points along the paper's heading when level
     roll0, pitch0, yaw0 = attitude_ned_frd(_state(psi=psi))
-    assert (roll0, pitch0) == (0.0, 0.0) and yaw0 == pytest.approx(wrap_angle(math.pi / 2 - psi))
+    assert (roll0, pitch0) == (0.0, 0.0) and yaw0 == pytest.approx(wrap_pi(math.pi / 2 - psi))
 
 
 def test_enu_attitude_is_minus_the_paper_angles_to_first_order():

@@ -6,7 +6,8 @@ import random
 
 import pytest
 
-from sitl.quadrotor import Quadrotor, QuadrotorParams, wrap_angle
+from sitl.frames import wrap_pi
+from sitl.quadrotor import Quadrotor, QuadrotorParams
 from sitl.tracking import Setpoint, TrackingController, TrackingGains
 
 P = QuadrotorParams()
@@ -230,7 +231,7 @@ def test_random_setpoints_at_20_hz_never_make_it_diverge():
 def test_yaw_turns_the_short_way_across_pi_and_settles():
     _, _, log = _fly(lambda t: Setpoint(pos_enu=(0.0, 0.0, 2.0), yaw_rad=-3.0), 4.0, _hover_state(s10=3.0))
     assert all(abs(s[10]) > 2.9 for t, s, w in log)  # never swung through zero
-    assert wrap_angle(log[-1][1][10] + 3.0) == pytest.approx(0.0, abs=1e-3)
+    assert wrap_pi(log[-1][1][10] + 3.0) == pytest.approx(0.0, abs=1e-3)
 
 
 def test_yaw_rate_setpoint_is_tracked():
