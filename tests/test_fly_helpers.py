@@ -1,0 +1,286 @@
+"""Helpers for the flight tests (no tests here): the bundled SITL as a subprocess, an independent
+pymavlink listener on the SITL's telemetry, and a UDP relay that can cut one vehicle's link."""
+
+from __future__ import annotations
+
+import math
+import queue
+import random
+import re
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "configs" / "paper.toml"
+ORIGIN = (-35.363261, 149.165230, 584.0)
+SPEC6_FINAL_XY = np.array(
+    [
+        [1.8477590650225735, 0.0],
+        [-0.9238795325112867, 1.1480502970952693],
+        [-0.9238795325112867, -1.1480502970952693],
+    ]
+)
+SPEEDUP = 10.0
+
+
+def paper_homes() -> str:
+    """--homes value putting the vehicles at paper.toml's initial positions around ORIGIN."""
+    from gcs_formation.demo import homes_for
+    from gcs_formation.mission import load_mission
+
+    homes, _ = homes_for(load_mission(PAPER), ORIGIN)
+    return ";".join(f"{a:.9f},{b:.9f},{c:.3f}" for a, b, c in homes)
+
+
+def free_out_base() -> int:
+    """A base port Q with Q, Q+10, Q+20 free for UDP (outside 14540-14580)."""
+    rng = random.Random()
+    for _ in range(200):
+        q = rng.randrange(20000, 40000)
+        socks = []
+        try:
+            for i in range(3):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", q + 10 * i))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return q
+    raise RuntimeError("no free UDP base port found")
+
+
+class SitlProcess:
+    """`python -m sitl` with ephemeral listen ports; ``out_base`` sends telemetry to Q+10i too."""
+
+    def __init__(
+        self,
+        flavour: str = "ardupilot",
+        *,
+        count: int = 3,
+        speedup: float = SPEEDUP,
+        homes: str | None = None,
+        out_base: int = 0,
+        extra: tuple[str, ...] = (),
+    ) -> None:
+        self.args = [
+            sys.executable, "-m", "sitl", "--count", str(count), "--flavour", flavour,
+            "--speedup", f"{speedup:g}", "--base-port", "0", "--out-base", str(out_base), *extra,
+        ]  # fmt: skip
+        if homes is not None:
+            self.args.append(f"--homes={homes}")
+        self.proc: subprocess.Popen | None = None
+        self.ports: list[int] = []
+        self.stderr = ""
+
+    def __enter__(self) -> SitlProcess:
+        self.proc = subprocess.Popen(
+            self.args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        deadline = time.monotonic() + 15
+        while True:
+            line = lines.get(timeout=max(0.01, deadline - time.monotonic()))
+            m = re.search(r"listen=127\.0\.0\.1:(\d+)", line)
+            if m:
+                self.ports.append(int(m.group(1)))
+            if line.startswith("SITL ready"):
+                return self
+
+    def __exit__(self, *exc: object) -> None:
+        p = self.proc
+        if p is not None and p.poll() is None:
+            p.terminate()  # the process this helper started, by its PID
+            try:
+                _, self.stderr = p.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.communicate()
+
+    def udpout(self, i: int) -> str:
+        return f"udpout:127.0.0.1:{self.ports[i]}"
+
+
+@dataclass
+class VehicleView:
+    """What the independent listener last heard from one system id."""
+
+    armed: bool | None = None
+    custom_mode: int | None = None
+    landed_state: int | None = None
+    relative_alt_m: float | None = None
+    armed_ever: bool = False
+    history: list[tuple[float, float, float, float, float, float]] = field(default_factory=list)
+    # (time_boot_s, lat deg, lon deg, alt m AMSL, vx m/s north, vy m/s east)
+
+
+class Watcher:
+    """Independent listener (pymavlink parser, its own sockets) on the SITL's out ports Q+10i."""
+
+    def __init__(self, out_base: int, count: int = 3) -> None:
+        self.socks = []
+        for i in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", out_base + 10 * i))
+            self.socks.append(s)
+        self.views: dict[int, VehicleView] = {i + 1: VehicleView() for i in range(count)}
+        self._parsers = [mavlink2.MAVLink(None) for _ in self.socks]
+        for p in self._parsers:
+            p.robust_parsing = True
+        self._stop = threading.Event()
+        self._cv = threading.Condition()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Watcher:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        for s in self.socks:
+            s.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select(self.socks, [], [], 0.1)
+            for s in ready:
+                data = s.recv(65536)
+                for m in self._parsers[self.socks.index(s)].parse_buffer(data) or []:
+                    self._note(m)
+
+    def _note(self, m) -> None:
+        v = self.views.get(m.get_srcSystem())
+        if v is None or m.get_srcComponent() != 1:
+            return
+        t = m.get_type()
+        with self._cv:
+            if t == "HEARTBEAT":
+                v.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+                v.armed_ever |= v.armed
+                v.custom_mode = m.custom_mode
+            elif t == "EXTENDED_SYS_STATE":
+                v.landed_state = m.landed_state
+            elif t == "GLOBAL_POSITION_INT":
+                v.relative_alt_m = m.relative_alt * 1e-3
+                v.history.append(
+                    (
+                        m.time_boot_ms * 1e-3,
+                        m.lat * 1e-7,
+                        m.lon * 1e-7,
+                        m.alt * 1e-3,
+                        m.vx * 0.01,
+                        m.vy * 0.01,
+                    )
+                )
+            self._cv.notify_all()
+
+    def wait(self, pred, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while not pred(self.views):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}: {self.views}")
+                self._cv.wait(left)
+
+    def all_landed_disarmed(self, sysids=(1, 2, 3)) -> bool:
+        return all(
+            self.views[i].armed is False
+            and self.views[i].landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
+            and self.views[i].relative_alt_m is not None
+            and self.views[i].relative_alt_m < 0.05
+            for i in sysids
+        )
+
+    def wait_all_landed(self, timeout_s: float = 20.0, sysids=(1, 2, 3)) -> None:
+        self.wait(lambda _v: self.all_landed_disarmed(sysids), timeout_s, "every vehicle landed and disarmed")
+
+
+class Relay:
+    """UDP relay station <-> vehicle: the station talks to ``port``; ``drop_down`` drops what the
+    vehicle sends, ``drop_up`` what the station sends (a radio link going bad)."""
+
+    def __init__(self, vehicle_port: int) -> None:
+        self.vehicle = ("127.0.0.1", vehicle_port)
+        self.a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.a.bind(("127.0.0.1", 0))
+        self.b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.b.bind(("127.0.0.1", 0))
+        self.port = self.a.getsockname()[1]
+        self.station: tuple[str, int] | None = None
+        self.drop_down = False
+        self.drop_up = False
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Relay:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.a.close()
+        self.b.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.a, self.b], [], [], 0.1)
+            for s in ready:
+                data, addr = s.recvfrom(65536)
+                if s is self.a:
+                    self.station = addr
+                    if self.drop_up:
+                        self.dropped += 1
+                    else:
+                        self.b.sendto(data, self.vehicle)
+                elif self.station is not None:
+                    if self.drop_down:
+                        self.dropped += 1
+                    else:
+                        self.a.sendto(data, self.station)
+
+
+def phase_end_errors(csv_path: Path, boundaries=(5.0, 15.0, 20.0)) -> list[tuple[float, np.ndarray]]:
+    """(t, q_d - q) of the last logged tick before each phase boundary (angles wrapped)."""
+    from gcs_formation.formation import wrap_angle
+    from gcs_formation.logs import read_formation_csv
+
+    log = read_formation_csv(csv_path)
+    out = []
+    for b in boundaries:
+        k = int(np.flatnonzero(log.t < b)[-1])
+        e = log.q_d[k] - log.q[k]
+        e[6:9] = wrap_angle(e[6:9])
+        out.append((float(log.t[k]), e))
+    return out
+
+
+def norms(e: np.ndarray) -> tuple[float, float, float]:
+    """(|[d1, d2, beta]|, |[phi, theta, psi]|, |[x, y, z]|)."""
+    return float(np.linalg.norm(e[3:6])), float(np.linalg.norm(e[6:9])), float(np.linalg.norm(e[0:3]))
+
+
+def enu_of(history_row, origin=ORIGIN) -> np.ndarray:
+    from gcs_formation.frames import LocalTangentPlane
+
+    _, lat, lon, alt, _, _ = history_row
+    return LocalTangentPlane(*origin).to_enu(lat, lon, alt)
+
+
+def speed_xy(history_row) -> float:
+    return math.hypot(history_row[4], history_row[5])
