@@ -56,6 +56,7 @@ from dataclasses import dataclass, fields
 
 from sitl.frames import wrap_pi
 from sitl.quadrotor import QuadrotorParams
+from sitl.shaper import sqrt_controller
 
 Vec3 = tuple[float, float, float]
 
@@ -186,6 +187,16 @@ def _clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+def _clamp_xy_z(x: float, y: float, z: float, xy_max: float, z_lo: float, z_hi: float) -> Vec3:
+    """(x, y) scaled down to a horizontal norm of at most ``xy_max`` (direction kept), z clamped."""
+    h = math.hypot(x, y)
+    if h > xy_max:
+        sc = xy_max / h
+        x *= sc
+        y *= sc
+    return (x, y, z_lo if z < z_lo else z_hi if z > z_hi else z)
+
+
 class TrackingController:
     """The SPEC §5 cascade for one vehicle; see the module docstring.
 
@@ -252,13 +263,7 @@ class TrackingController:
     def _clamp_acc_ff(self, a: Vec3) -> Vec3:
         """An acceleration feed-forward (m/s^2, ENU) within the acceleration limits."""
         p = self.params
-        ax, ay = a[0], a[1]
-        ah = math.hypot(ax, ay)
-        if ah > p.max_accel_xy_m_s2:
-            sc = p.max_accel_xy_m_s2 / ah
-            ax *= sc
-            ay *= sc
-        return (ax, ay, _clamp(a[2], -p.max_accel_down_m_s2, p.max_accel_up_m_s2))
+        return _clamp_xy_z(a[0], a[1], a[2], p.max_accel_xy_m_s2, -p.max_accel_down_m_s2, p.max_accel_up_m_s2)
 
     def _estimate_acc(self, vel: Vec3, horizon: float) -> tuple[Vec3 | None, float]:
         """Acceleration feed-forward from two successive velocity setpoints (m/s^2, ENU), and
@@ -432,20 +437,16 @@ class TrackingController:
         p = self.params
         f = g.brake_fraction
         exy = math.hypot(ex, ey)
-        vxy = _sqrt_controller(exy, kp, f * p.max_accel_xy_m_s2)
+        vxy = sqrt_controller(exy, kp, f * p.max_accel_xy_m_s2)
         sc = vxy / exy if exy > 0.0 else 0.0
         a_brake = p.max_accel_down_m_s2 if ez > 0.0 else p.max_accel_up_m_s2
-        vz = math.copysign(_sqrt_controller(abs(ez), kp, f * a_brake), ez)
+        vz = sqrt_controller(ez, kp, f * a_brake)
         return (ex * sc, ey * sc, vz)
 
     def _clamp_speed(self, vx: float, vy: float, vz: float) -> Vec3:
+        """A velocity (m/s, ENU) within the horizontal speed, climb and descent limits."""
         p = self.params
-        vh = math.hypot(vx, vy)
-        if vh > p.max_speed_xy_m_s:
-            sc = p.max_speed_xy_m_s / vh
-            vx *= sc
-            vy *= sc
-        return (vx, vy, _clamp(vz, -p.max_descent_m_s, p.max_climb_m_s))
+        return _clamp_xy_z(vx, vy, vz, p.max_speed_xy_m_s, -p.max_descent_m_s, p.max_climb_m_s)
 
     def _yaw_rate_ref(self, s: Sequence[float], sp: Setpoint | None) -> float:
         """Yaw level: the rate reference psidot_d(n+1) in rad/s (SPEC §5 step 4 with k_yaw)."""
@@ -561,14 +562,3 @@ class TrackingController:
         self._rdp, self._rdt, self._rdy = rdp, rdt, ryd
         self.phi_ref_rad, self.theta_ref_rad = phr, thr
         return (u, tp, tt, ts)
-
-
-def _sqrt_controller(e: float, k: float, a: float) -> float:
-    """Speed toward a target at distance ``e >= 0`` (m): ``k e`` near it, ``sqrt(2 a (e - e_lin/2))``
-    beyond ``e_lin = a / k^2``, so that braking never needs more than ``a`` (m/s^2). C1 at e_lin."""
-    if a == math.inf:
-        return k * e
-    e_lin = a / (k * k)
-    if e <= e_lin:
-        return k * e
-    return math.sqrt(2.0 * a * (e - 0.5 * e_lin))
