@@ -194,7 +194,7 @@ def _clamp_xy_z(x: float, y: float, z: float, xy_max: float, z_lo: float, z_hi: 
         sc = xy_max / h
         x *= sc
         y *= sc
-    return (x, y, z_lo if z < z_lo else z_hi if z > z_hi else z)
+    return (x, y, _clamp(z, z_lo, z_hi))
 
 
 class TrackingController:
