@@ -21,12 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import MIN_COS_THETA, MIN_SIDE_M, MIN_SIN_BETA, TWO_PI, Frame
+from .geometry import MIN_COS_THETA, MIN_SIDE_M, MIN_SIN_BETA, Frame, wrap_scalar
 from .priority import DLS_EPS, DLS_LAMBDA_MAX, saturate, solve_tasks
 from .state import formation_state
 from .tasks import CentroidTask, ShapeOrientationTask
-
-_PI = math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,14 +46,6 @@ class ControlOutput:
     degenerate: bool
     saturated: bool
     damped: bool = False
-
-
-def _wrap(a: float) -> float:
-    """geometry.wrap_angle for one float, without the type dispatch."""
-    if -_PI < a <= _PI:
-        return a
-    r = _PI - (_PI - a) % TWO_PI
-    return r + TWO_PI if r <= -_PI else r
 
 
 def _vector9(v, name: str) -> list[float]:
@@ -175,7 +165,7 @@ class NullSpaceController:
 
         # Errors (SPEC §0) and task velocities v = qdot_d + L q~.
         e = [qd[0] - pfx, qd[1] - pfy, qd[2] - pfz, qd[3] - d1, qd[4] - d2, qd[5] - beta,
-             _wrap(qd[6] - phi), _wrap(qd[7] - theta), _wrap(qd[8] - psi)]  # fmt: skip
+             wrap_scalar(qd[6] - phi), wrap_scalar(qd[7] - theta), wrap_scalar(qd[8] - psi)]  # fmt: skip
         l1, l2 = self._l1, self._l2
         vcx, vcy, vcz = qdd[0] + l2[0] * e[0], qdd[1] + l2[1] * e[1], qdd[2] + l2[2] * e[2]
         vd1, vd2, vb = qdd[3] + l1[0] * e[3], qdd[4] + l1[1] * e[4], qdd[5] + l1[2] * e[5]

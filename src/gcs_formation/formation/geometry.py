@@ -25,6 +25,15 @@ MIN_COS_THETA = 1e-2
 """|cos theta| below this: gimbal lock, phi and psi individually undefined (E_b singular)."""
 
 
+def wrap_scalar(a: float) -> float:
+    """`wrap_angle` for one float (rad), without the type dispatch (the controller's fast path)."""
+    if -math.pi < a <= math.pi:
+        return a
+    r = math.pi - (math.pi - a) % TWO_PI
+    # Floating-point mod can return exactly 2 pi for a tiny negative argument; keep (-pi, pi].
+    return r + TWO_PI if r <= -math.pi else r
+
+
 def wrap_angle(a):
     """Wrap an angle or an array of angles (rad) into (-pi, pi]: pi - mod(pi - a, 2 pi) (SPEC §0).
 
@@ -32,11 +41,7 @@ def wrap_angle(a):
     ulp(pi) ~ 4e-16 (wrap(1e-10) would be off by 8e-8 relative).
     """
     if isinstance(a, (float, int)):
-        if -math.pi < a <= math.pi:
-            return float(a)
-        r = math.pi - (math.pi - a) % TWO_PI
-        # Floating-point mod can return exactly 2 pi for a tiny negative argument; keep (-pi, pi].
-        return r + TWO_PI if r <= -math.pi else r
+        return wrap_scalar(float(a))
     arr = np.asarray(a, dtype=float)
     r = np.pi - np.mod(np.pi - arr, TWO_PI)
     r = np.where(r <= -np.pi, r + TWO_PI, r)
