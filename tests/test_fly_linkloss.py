@@ -1,0 +1,134 @@
+"""Link loss mid-mission: a UDP relay between the station and R2 drops R2's telemetry.
+
+Lost for good: the others hold position (checked on the vehicles' own telemetry), mission time
+stops, after 3 s more every vehicle lands (R2 still hears the station: its uplink is intact) and
+the flight ends with FlightAborted (exit 3). Back within the window: the mission resumes and ends
+landed on the final formation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import time
+
+import numpy as np
+import pytest
+from test_fly_helpers import (
+    ORIGIN,
+    PAPER,
+    SPEC6_FINAL_XY,
+    Relay,
+    SitlProcess,
+    Watcher,
+    enu_of,
+    free_out_base,
+    paper_homes,
+    speed_xy,
+)
+
+from gcs_formation.errors import FlightAborted
+from gcs_formation.mavlink import parse_connection_string
+from gcs_formation.mission import load_mission
+from gcs_formation.station import EXIT_ABORTED, FlightConfig, Station, fly
+from gcs_formation.status import StatusLine
+
+CUT_AT_S = 6.0  # mission time at which R2's telemetry stops reaching the station
+
+
+async def _wait(pred, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.005)
+
+
+def _flight(sitl: SitlProcess, relay: Relay, tmp_path, status: io.StringIO) -> Station:
+    mission = load_mission(PAPER)
+    eps = [
+        parse_connection_string(s) for s in (sitl.udpout(0), f"udpout:127.0.0.1:{relay.port}", sitl.udpout(2))
+    ]
+    return Station(mission, eps, tmp_path, FlightConfig(origin=ORIGIN), StatusLine(status, tty=False))
+
+
+@pytest.mark.timeout(90)
+def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
+    q = free_out_base()
+    status = io.StringIO()
+    with (
+        SitlProcess(homes=paper_homes(), out_base=q) as sitl,
+        Watcher(q) as watcher,
+        Relay(sitl.ports[1]) as relay,
+    ):
+        station = _flight(sitl, relay, tmp_path, status)
+        marks: dict[str, float] = {}
+
+        def sim_now() -> float:  # R1's clock, from the independent listener
+            return watcher.views[1].history[-1][0]
+
+        async def scenario() -> BaseException:
+            task = asyncio.ensure_future(fly(station, plots=False))
+            await _wait(
+                lambda: station.report.mission_time_s >= CUT_AT_S or task.done(), 60, "mission t = 6 s"
+            )
+            relay.drop_down = True
+            await _wait(lambda: station.clock.paused or task.done(), 10, "the hold")
+            marks["hold"] = sim_now()
+            await _wait(lambda: station._stage == "emergency landing" or task.done(), 10, "the landing")
+            marks["land"] = sim_now()
+            try:
+                await task
+            except BaseException as e:  # the test inspects it
+                return e
+            raise AssertionError("the flight ended normally although R2 stayed lost")
+
+        err = asyncio.run(scenario())
+        watcher.wait_all_landed(timeout_s=15)
+        hist = {i: list(watcher.views[i].history) for i in (1, 3)}
+
+    assert isinstance(err, FlightAborted) and err.exit_code == EXIT_ABORTED, repr(err)
+    assert "link lost" in str(err) and "R2" in str(err)
+    r = station.report
+    assert r.outcome == "aborted" and r.holds == 1
+    assert CUT_AT_S <= r.mission_time_s < CUT_AT_S + 1.5  # mission time stopped while holding
+    # Hold after ~1 s of silence, land 3 s later (simulated time, within a few ticks).
+    assert 2.7 <= marks["land"] - marks["hold"] <= 3.6, marks
+    # The others held position: after 1 s of braking they stood still until the landing.
+    for i in (1, 3):
+        held = [row for row in hist[i] if marks["hold"] + 1.0 <= row[0] <= marks["land"]]
+        assert len(held) > 20
+        assert max(speed_xy(row) for row in held) < 0.25, f"R{i} moved while holding"
+        drift = np.linalg.norm(enu_of(held[-1])[:2] - enu_of(held[0])[:2])
+        assert drift < 0.2, f"R{i} drifted {drift:.2f} m while holding"
+    assert "link lost" in status.getvalue() and "hold position" in status.getvalue()
+
+
+@pytest.mark.timeout(90)
+def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
+    q = free_out_base()
+    with (
+        SitlProcess(homes=paper_homes(), out_base=q) as sitl,
+        Watcher(q) as watcher,
+        Relay(sitl.ports[1]) as relay,
+    ):
+        station = _flight(sitl, relay, tmp_path, io.StringIO())
+
+        async def scenario():
+            task = asyncio.ensure_future(fly(station, plots=False))
+            await _wait(
+                lambda: station.report.mission_time_s >= CUT_AT_S or task.done(), 60, "mission t = 6 s"
+            )
+            relay.drop_down = True
+            await _wait(lambda: station.clock.paused or task.done(), 10, "the hold")
+            await asyncio.sleep(station.clock.wall_s(1.0))  # lost for ~2 s in all, under 1 + 3 s
+            relay.drop_down = False
+            return await task
+
+        report = asyncio.run(scenario())
+        watcher.wait_all_landed(timeout_s=15)
+        final = np.array([enu_of(watcher.views[i].history[-1]) for i in (1, 2, 3)])
+
+    assert report.outcome == "landed" and report.holds == 1
+    assert report.mission_time_s > 19.9
+    assert np.all(np.linalg.norm(final[:, :2] - SPEC6_FINAL_XY, axis=1) <= 0.15)
