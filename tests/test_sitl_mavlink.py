@@ -8,7 +8,10 @@ timestamps, and every wait is an awaited message with a wall-clock timeout.
 from __future__ import annotations
 
 import math
+import socket
 import struct
+import sys
+import time
 from itertools import pairwise
 
 import pytest
@@ -71,6 +74,64 @@ def test_default_streams_arrive_with_positions_at_25_hz(ardupilot):
     assert gps.fix_type == 3 and gps.satellites_visible > 0
     stamps = [c.wait_type("LOCAL_POSITION_NED").time_boot_ms for _ in range(6)]
     assert all(b - a == 40 for a, b in pairwise(stamps)), stamps
+
+
+def test_every_timestamp_on_the_wire_is_simulated_time_running_at_the_speed_up(ardupilot):
+    """--speedup S: the vehicle's clock runs S times the wall clock, and time_boot_ms, time_usec,
+    SYSTEM_TIME's UNIX time and the TIMESYNC answer all read that one simulated clock."""
+    _, c = ardupilot
+    t0_sim = c.wait_type("LOCAL_POSITION_NED").time_boot_ms / 1000
+    w0 = time.monotonic()
+    c.wait_sim(10.0)
+    rate = (c.t_sim_s - t0_sim) / (time.monotonic() - w0)
+    # Loose below (a loaded machine may run it slower than asked), firm above (it never runs ahead).
+    assert 0.5 * SPEED < rate < 1.3 * SPEED, rate
+    s0 = c.wait_type("SYSTEM_TIME")
+    c.wait_sim(2.0)
+    s1 = c.wait_type("SYSTEM_TIME")
+    dt_boot_us = (s1.time_boot_ms - s0.time_boot_ms) * 1000
+    assert dt_boot_us >= 1_900_000
+    # UNIX time moves with simulated time (1 ms resolution of time_boot_ms), not with the wall clock.
+    assert abs((s1.time_unix_usec - s0.time_unix_usec) - dt_boot_us) <= 1000
+    for mtype in ("GPS_RAW_INT", "HOME_POSITION"):
+        m = c.wait_type(mtype)
+        assert abs(m.time_usec / 1e6 - c.t_sim_s) <= 0.05, mtype  # t_sim_s: the last time_boot_ms seen
+    c.mav.timesync_send(0, 123456789)
+    ts = c.wait_type("TIMESYNC", lambda m: m.ts1 == 123456789)
+    assert abs(ts.tc1 / 1e9 - c.t_sim_s) <= 0.05
+
+
+# socket.IP_RECVERR is Python >= 3.12; the value is Linux's <linux/in.h>.
+IP_RECVERR = getattr(socket, "IP_RECVERR", 11 if sys.platform.startswith("linux") else None)
+
+
+@pytest.mark.skipif(IP_RECVERR is None, reason="needs Linux IP_RECVERR")
+def test_icmp_port_unreachable_at_the_out_address_is_counted_and_harmless():
+    """Nobody listens at the out address. Linux keeps ICMP "port unreachable" from an unconnected
+    UDP socket unless IP_RECVERR is set (Windows always reports it); with it set, every error
+    reaches the vehicle's socket, which must count it and carry on serving its clients."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        nobody = s.getsockname()[1]
+    with SitlThread(1, "ardupilot", SPEED, extra_args=["--out-base", str(nobody)]) as sitl:
+        ep, ap = sitl.endpoints[0], sitl.autopilots[0]
+        ep.out_link.transport.get_extra_info("socket").setsockopt(socket.IPPROTO_IP, IP_RECVERR, 1)
+        with Client(sitl.listen_ports[0]) as c:
+            c.wait_type("HEARTBEAT")
+            tx0 = sitl.call(lambda: ap.counters.tx_datagrams)
+            for _ in range(20):
+                c.wait_sim(0.5)
+                if sitl.call(lambda: ap.counters.tx_errors) >= 3:
+                    break
+            errors = sitl.call(lambda: ap.counters.tx_errors)
+            assert errors >= 3, errors
+            c.wait_sim(1.0)
+            assert sitl.call(lambda: ap.counters.tx_datagrams) > tx0 + 20
+            assert not sitl.call(ep.out_link.transport.is_closing)  # the out socket is still open
+            assert sitl.call(lambda: ap.counters.tx_errors) > errors  # and still sending to nobody
+            assert c.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
+            c.wait_type("AUTOPILOT_VERSION")
+            assert c.set_mode(4).result == M.MAV_RESULT_ACCEPTED
 
 
 # --- arming and take-off refusals -----------------------------------------------------------------
@@ -191,6 +252,37 @@ def test_px4_parameters_are_bytewise_and_include_mis_takeoff_alt(px4):
     assert c.wait_type("PARAM_VALUE", lambda p: p.param_id == "MIS_TAKEOFF_ALT").param_value == 4.0
     c.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
     assert c.wait_type("PARAM_VALUE").param_value == 1.0
+
+
+@pytest.mark.parametrize(
+    ("flavour", "param", "value", "alt_m"),
+    [("ardupilot", b"PILOT_TKOFF_ALT", 350.0, 3.5), ("px4", b"MIS_TAKEOFF_ALT", 4.0, 4.0)],
+)
+def test_take_off_without_an_altitude_climbs_to_the_parameter(flavour, param, value, alt_m):
+    """NAV_TAKEOFF with a NaN altitude uses PILOT_TKOFF_ALT (cm) / MIS_TAKEOFF_ALT (m), as set."""
+    with SitlThread(1, flavour, SPEED) as sitl, Client(sitl.listen_ports[0]) as c:
+        c.mav.param_set_send(1, 1, param, value, M.MAV_PARAM_TYPE_REAL32)
+        assert c.wait_type("PARAM_VALUE", lambda p: p.param_id == param.decode()).param_value == value
+        if flavour == "ardupilot":
+            assert c.set_mode(4).result == M.MAV_RESULT_ACCEPTED
+        c.wait_armable()
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+        nan = math.nan
+        assert c.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan).result == M.MAV_RESULT_ACCEPTED
+        c.wait_alt(alt_m, 0.05, timeout_s=10.0)
+        c.wait_sim(2.0)
+        assert abs(c.alt_m() - alt_m) < 0.05  # it stays there: the parameter, not the default 2.5 m
+
+
+def test_speed_parameter_limits_what_is_flown(ardupilot):
+    """WPNAV_SPEED (cm/s) set over MAVLink caps a faster velocity target."""
+    _, c = ardupilot
+    c.mav.param_set_send(1, 1, b"WPNAV_SPEED", 150.0, M.MAV_PARAM_TYPE_REAL32)
+    assert c.wait_type("PARAM_VALUE", lambda p: p.param_id == "WPNAV_SPEED").param_value == 150.0
+    c.takeoff_ardupilot(2.0, SPEED)
+    _fly_velocity(c, 4.0, 0.0, 0.0, 3.0)
+    lp = c.wait_type("LOCAL_POSITION_NED")
+    assert lp.vx == pytest.approx(1.5, abs=0.05) and abs(lp.vy) < 0.05
 
 
 def test_request_message_and_capabilities(ardupilot):
