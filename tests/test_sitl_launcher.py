@@ -60,8 +60,8 @@ def _start(*args: str, entry: tuple[str, ...] = ("-m", "sitl")) -> tuple[subproc
         raise
 
 
-def _stop(proc: subprocess.Popen) -> tuple[int, str]:
-    proc.send_signal(signal.SIGTERM)
+def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, str]:
+    proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=10.0)
     except subprocess.TimeoutExpired:
@@ -109,7 +109,7 @@ def test_launcher_prints_vehicles_serves_them_and_exits_0_on_sigterm(entry):
     assert len(sent) == 2 and min(sent) > 10  # it kept sending to nobody, and that was fine
 
 
-def test_vehicle_sends_to_the_out_base_and_answers_there():
+def test_vehicle_sends_to_the_out_base_and_answers_there_and_ctrl_c_exits_0():
     with Client(0, device="udpin:127.0.0.1:0") as gcs:
         port = gcs.conn.port.getsockname()[1]
         proc, vehicles = _start(
@@ -124,8 +124,9 @@ def test_vehicle_sends_to_the_out_base_and_answers_there():
             assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
             gcs.wait_type("AUTOPILOT_VERSION")
         finally:
-            code, err = _stop(proc)
+            code, err = _stop(proc, signal.SIGINT)  # Ctrl-C
         assert code == 0, err
+        assert "Traceback" not in err and "sitl: vehicle 1: rx" in err
 
 
 def test_gcs_option_sends_every_vehicle_to_one_address_with_explicit_homes():
