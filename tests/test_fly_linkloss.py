@@ -88,7 +88,9 @@ def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
         hist = {i: list(watcher.views[i].history) for i in (1, 3)}
 
     assert isinstance(err, FlightAborted) and err.exit_code == EXIT_ABORTED, repr(err)
-    assert "link lost" in str(err) and "R2" in str(err)
+    assert (
+        "link lost" in str(err) and "R2" in str(err) and "R1 landed" in str(err) and "R3 landed" in str(err)
+    )
     r = station.report
     assert r.outcome == "aborted" and r.holds == 1
     assert CUT_AT_S <= r.mission_time_s < CUT_AT_S + 1.5  # mission time stopped while holding

@@ -223,6 +223,7 @@ class Station:
         self._unsubscribe: list = []
         self._restore: list[tuple[Vehicle, str, float]] = []
         self._landing_summary = "the vehicles were told to land"
+        self._lost: set[Vehicle] = set()  # not heard from: LAND is sent, no BRAKE first
 
     # ---- top level ---------------------------------------------------------------------------
     async def run(self) -> FlightReport:
@@ -569,6 +570,7 @@ class Station:
             silences = [clock.silence_s(i, now) for i in range(3)]
             decision = policy.update(elapsed, silences)
             if decision.action is LinkAction.LAND:
+                self._lost = {vehicles[i] for i in decision.lost}
                 lost = ", ".join(str(vehicles[i]) for i in decision.lost)
                 raise _Abort(f"link lost: {lost} silent for {max(silences):.1f} s")
             t = clock.mission_time(now)
@@ -713,7 +715,7 @@ class Station:
         async def one(v: Vehicle) -> str:
             if v.heartbeat.value is None or not v.armed:
                 return f"{v.name} not armed"
-            if hold_first:
+            if hold_first and v not in self._lost:
                 with contextlib.suppress(VehicleError):
                     await v.hold()
             try:
@@ -724,7 +726,7 @@ class Station:
                     with contextlib.suppress(VehicleError):
                         await v.disarm()
                         return f"{v.name} disarmed on the ground"
-                return f"{v.name}: LAND failed ({e})"
+                return f"{v.name}: LAND not confirmed ({e})"
             try:
                 await v.wait_disarmed(timeout=wait_s)
                 return f"{v.name} landed"

@@ -1,0 +1,64 @@
+"""`gcs-formation demo`: the README's first command flies the paper mission against bundled SITL
+vehicles it starts and stops itself, writes logs and plots, and reports the final errors."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+
+import pytest
+from test_fly_helpers import ROOT
+
+from gcs_formation.demo import homes_for
+from gcs_formation.frames import LocalTangentPlane
+from gcs_formation.mission import load_mission
+
+
+@pytest.mark.timeout(120)
+def test_demo_flies_writes_outputs_reports_spec_errors_and_stops_its_vehicles(tmp_path):
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs_formation.cli", "demo", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=100,
+    )
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr
+    assert wall < 40  # "well under a minute" on a loaded CI machine (about 5 s here)
+    for name in ("flight.tlog", "formation.csv", "errors.png", "formation3d.png", "summary.json", "sitl.log"):
+        assert (out / name).exists(), name
+    errors = [float(x) for x in re.findall(r"final x-y error ([0-9.]+) m against SPEC §6", r.stdout)]
+    assert len(errors) == 3 and max(errors) <= 0.15, r.stdout
+    assert "phase C end" in r.stdout and f"outputs in {out}/" in r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "landed" and summary["speedup"] == pytest.approx(10, rel=0.05)
+    # The SITL was stopped: it printed its counters on the way out (SIGTERM -> clean exit).
+    assert "sitl: vehicle 3: rx" in (out / "sitl.log").read_text()
+
+
+def test_demo_homes_put_the_vehicles_at_the_missions_initial_positions():
+    m = load_mission(ROOT / "configs" / "paper.toml")
+    origin = (47.0, 8.0, 400.0)
+    homes, given = homes_for(m, origin)
+    assert given
+    plane = LocalTangentPlane(*origin)
+    for (lat, lon, alt), p in zip(homes, m.initial_positions_enu, strict=True):
+        assert plane.to_enu(lat, lon, alt) == pytest.approx(p, abs=1e-6)
+
+
+def test_demo_refuses_a_bad_speedup_before_starting_anything(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs_formation.cli", "demo", "--speedup", "0", "--out", str(tmp_path / "d")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert r.returncode == 2 and "--speedup must be between" in r.stderr
+    assert not (tmp_path / "d").exists()
