@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import sys
 
 import pytest
 from test_link_peer import PymavlinkPeer, async_test, mav2
@@ -250,6 +251,33 @@ async def test_station_heartbeat_is_1_hz_on_the_peers_clock():
     assert 2.7 < span < 3.3, f"3 heartbeat periods took {span:.3f} s on the peer's clock"
     hb = next(r.msg for r in rs if r.msg.get_type() == "HEARTBEAT")
     assert (hb.get_srcSystem(), hb.type, hb.autopilot) == (255, mav2.MAV_TYPE_GCS, mav2.MAV_AUTOPILOT_INVALID)
+
+
+# socket.IP_RECVERR is Python >= 3.12; the value is Linux's <linux/in.h>.
+IP_RECVERR = getattr(socket, "IP_RECVERR", 11 if sys.platform.startswith("linux") else None)
+
+
+@pytest.mark.skipif(IP_RECVERR is None, reason="needs Linux IP_RECVERR")
+@async_test
+async def test_icmp_port_unreachable_is_counted_and_the_link_reaches_a_vehicle_that_comes_later():
+    """Nobody listens yet at a udpout target. With IP_RECVERR the ICMP "port unreachable" errors
+    reach the socket (as they always do on Windows); they are counted, and once a vehicle
+    listens there it hears the station."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    async with Link(f"udpout:127.0.0.1:{port}", heartbeat_hz=50) as link:
+        link._transport._transport.get_extra_info("socket").setsockopt(socket.IPPROTO_IP, IP_RECVERR, 1)
+
+        async def errors_counted() -> None:
+            while link.counters.tx_errors < 3:
+                await asyncio.sleep(0.02)
+
+        await asyncio.wait_for(errors_counted(), 5.0)
+        assert link.is_open
+        with PymavlinkPeer(f"udpin:127.0.0.1:{port}", system_id=1, heartbeat_hz=0) as peer:
+            await asyncio.to_thread(peer.wait, lambda rs: len(rs) >= 2)
+            assert peer.of_type("HEARTBEAT", src_system=255)
 
 
 @async_test
