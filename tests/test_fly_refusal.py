@@ -1,0 +1,45 @@
+"""A refused command aborts cleanly before the formation moves: R3 (its own SITL process, GPS fix
+after 30 s, ready to arm after 60 s of its time) keeps refusing to arm ("PreArm: Need Position
+Estimate") past the station's 8 s readiness timeout; R1 and R2, armed and climbing by then, land
+and disarm; the formation never starts; exit 3."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+
+import pytest
+from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, free_out_base, paper_homes
+
+from gcs_formation.errors import FlightAborted
+from gcs_formation.mavlink import parse_connection_string
+from gcs_formation.mission import load_mission
+from gcs_formation.station import FlightConfig, Station, fly
+from gcs_formation.status import StatusLine
+
+
+@pytest.mark.timeout(90)
+def test_a_vehicle_that_refuses_to_arm_aborts_before_the_formation_moves(tmp_path):
+    homes = paper_homes().split(";")
+    qa, qb = free_out_base(), free_out_base()
+    with (
+        SitlProcess(count=2, homes=";".join(homes[:2]), out_base=qa) as ready,
+        SitlProcess(count=1, homes=homes[2], out_base=qb, extra=("--ready-delay", "60")) as never,
+        Watcher(qa, count=2) as wa,
+        Watcher(qb, count=1) as wb,
+    ):
+        eps = [parse_connection_string(s) for s in (ready.udpout(0), ready.udpout(1), never.udpout(0))]
+        cfg = FlightConfig(origin=ORIGIN, readiness_timeout_s=8.0)  # simulated s
+        station = Station(load_mission(PAPER), eps, tmp_path, cfg, StatusLine(io.StringIO()))
+        with pytest.raises(FlightAborted) as info:
+            asyncio.run(fly(station))
+        wa.wait_all_landed(timeout_s=15, sysids=(1, 2))
+        flew = [wa.views[i].armed_ever for i in (1, 2)]
+        r3_armed = wb.views[1].armed_ever
+    msg = str(info.value)
+    assert info.value.exit_code == 3
+    assert msg.startswith("before the formation moved: vehicle R3")
+    assert "not ready to arm" in msg and "PreArm: Need Position Estimate" in msg
+    assert "R1 landed" in msg and "R2 landed" in msg and "R3 not armed" in msg
+    assert all(flew) and not r3_armed
+    assert station.report.ticks == 0 and not (tmp_path / "formation.csv").exists()
