@@ -545,11 +545,11 @@ class Station:
         if v.flavour.name == "ardupilot":
             await v.set_mode("GUIDED")  # ArduCopter takes off (NAV_TAKEOFF) in GUIDED only
         self._armed_any = True
-        await v.arm(
-            readiness_timeout_s=clock.wall_s(cfg.readiness_timeout_s) + 1.0, retry_s=clock.wall_s(1.0)
-        )
+        # Wall-clock budgets from simulated ones (rounded: they appear in error messages).
+        ready_s = round(clock.wall_s(cfg.readiness_timeout_s) + 1.0, 1)
+        await v.arm(readiness_timeout_s=ready_s, retry_s=clock.wall_s(1.0))
         climb = cfg.takeoff_timeout_s if cfg.takeoff_timeout_s is not None else 20.0 + 5.0 * alt
-        await v.takeoff(alt, timeout_s=clock.wall_s(climb) + 1.0)
+        await v.takeoff(alt, timeout_s=round(clock.wall_s(climb) + 1.0, 1))
         await v.wait_mode(OFFBOARD_MODE[v.flavour.name], timeout=clock.wall_s(5.0) + 1.0)
 
     # ---- the mission -------------------------------------------------------------------------
