@@ -31,6 +31,15 @@ def feed(clock: MissionClock, t0_wall: float, t1_wall: float, *, rng, boots=(0.0
     return events[-1][0]
 
 
+def started(seed: int) -> tuple[MissionClock, random.Random, float]:
+    """A clock fed 2 s of wall time, started then; (clock, rng, wall time of the start)."""
+    rng = random.Random(seed)
+    c = MissionClock(3)
+    t = feed(c, 0.0, 2.0, rng=rng)
+    c.start(t)
+    return c, rng, t
+
+
 def test_the_speedup_and_the_current_vehicle_time_are_measured_despite_delays():
     rng = random.Random(1)
     c = MissionClock(3)
@@ -54,20 +63,14 @@ def test_a_late_datagram_does_not_pull_the_time_back():
 
 
 def test_mission_time_is_the_same_for_vehicles_that_booted_at_different_times():
-    rng = random.Random(2)
-    c = MissionClock(3)
-    last = feed(c, 0.0, 2.0, rng=rng)
-    c.start(last)
+    c, rng, last = started(2)
     last = feed(c, 2.0, 3.0, rng=rng)
     assert c.elapsed(last) == pytest.approx(B * 1.0, abs=0.05)
     assert c.mission_time(last) == c.elapsed(last)
 
 
 def test_a_silent_vehicle_neither_stops_nor_moves_mission_time():
-    rng = random.Random(3)
-    c = MissionClock(3)
-    t = feed(c, 0.0, 2.0, rng=rng)
-    c.start(t)
+    c, rng, t = started(3)
     t = feed(c, 2.0, 2.5, rng=rng, skip={1})  # R2 silent
     assert c.elapsed(t) == pytest.approx(B * 0.5, abs=0.05)
     assert c.silence_s(1, t) == pytest.approx(B * 0.5, abs=0.1)
@@ -77,10 +80,7 @@ def test_a_silent_vehicle_neither_stops_nor_moves_mission_time():
 
 
 def test_a_rebooted_vehicle_is_reanchored_and_the_median_holds():
-    rng = random.Random(4)
-    c = MissionClock(3)
-    t = feed(c, 0.0, 2.0, rng=rng)
-    c.start(t)
+    c, rng, t = started(4)
     t = feed(c, 2.0, 2.5, rng=rng)
     e = c.elapsed(t)
     c.observe(2, 0.5, t + 0.001)  # R3's clock restarts near zero
@@ -89,10 +89,7 @@ def test_a_rebooted_vehicle_is_reanchored_and_the_median_holds():
 
 
 def test_pause_freezes_mission_time_and_resume_continues_from_there():
-    rng = random.Random(5)
-    c = MissionClock(3)
-    t = feed(c, 0.0, 2.0, rng=rng)
-    c.start(t)
+    c, rng, t = started(5)
     t = feed(c, 2.0, 2.3, rng=rng)
     c.pause(t)
     frozen = c.mission_time(t)
