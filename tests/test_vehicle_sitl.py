@@ -20,8 +20,6 @@ from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import CommandDenied, Link, NotReady
 from gcs_formation.vehicle import Vehicle, positions_enu
 
-pytest.importorskip("sitl.launcher")
-
 SPEEDUP = 10.0
 ROOT = Path(__file__).resolve().parents[1]
 NOT_READY_TEXT = {
