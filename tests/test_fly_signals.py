@@ -63,3 +63,28 @@ def test_a_signal_mid_mission_lands_every_vehicle_and_exits_non_zero(signum, cod
     log = read_formation_csv(tmp_path / "formation.csv")
     assert 3.0 < log.t[-1] < 15.0  # stopped mid-mission
     assert "logs: " in out
+
+
+@pytest.mark.timeout(30)
+def test_ctrl_c_before_anything_armed_exits_130_at_once(tmp_path):
+    fly = subprocess.Popen(
+        [sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles",
+         "udpin:127.0.0.1:0,udpin:127.0.0.1:0,udpin:127.0.0.1:0", "--mission", str(PAPER),
+         "--log", str(tmp_path), "--connect-timeout", "60"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        for line in fly.stderr:
+            if "waiting for heartbeats" in line:
+                break
+        t0 = time.monotonic()
+        fly.send_signal(signal.SIGINT)
+        _, err = fly.communicate(timeout=10)
+    finally:
+        if fly.poll() is None:
+            fly.kill()
+            fly.communicate()
+    assert fly.returncode == 130
+    assert time.monotonic() - t0 < 3
+    assert "Ctrl-C (SIGINT) during preflight: waiting for heartbeats: nothing was armed" in err
+    assert "Traceback" not in err

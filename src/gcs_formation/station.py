@@ -287,6 +287,7 @@ class Station:
             if isinstance(exc, (UserError, FlightAborted)):
                 raise exc
             if isinstance(exc, VehicleError) and not self._armed_any:
+                await self._restore_params()
                 raise self._fail(str(exc)) from None
             if isinstance(exc, (_Abort, VehicleError)):
                 await self._emergency_land(str(exc), hold_first=True)
@@ -299,9 +300,11 @@ class Station:
         name = "Ctrl-C (SIGINT)" if signum == signal.SIGINT else "SIGTERM"
         stage = self._stage
         if not self._armed_any:
+            await self._restore_params()
             raise Interrupted(f"{name} during {stage}: nothing was armed", signum)
         self._signal_event.clear()
-        await self._emergency_land(name, hold_first=True)
+        # Already landing: LAND again, without a BRAKE that would stop the descent first.
+        await self._emergency_land(name, hold_first=stage != "landing")
         raise Interrupted(f"{name} during {stage}; {self._landing_summary}", signum)
 
     async def _flight(self) -> None:
