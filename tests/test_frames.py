@@ -50,7 +50,8 @@ def test_yaw_conversion_north_east_and_wrap():
     assert yaw_enu_to_ned(math.pi / 2) == pytest.approx(0.0)
     assert yaw_enu_to_ned(math.pi) == pytest.approx(-math.pi / 2)
     assert abs(wrap_pi(yaw_ned_to_enu(yaw_enu_to_ned(3.0)) - 3.0)) < 1e-12
-    assert -math.pi <= float(wrap_pi(7 * math.pi)) < math.pi
+    assert -math.pi < float(wrap_pi(7 * math.pi)) <= math.pi  # (-pi, pi], SPEC §0
+    assert float(wrap_pi(-math.pi)) == math.pi and yaw_enu_to_ned(-math.pi / 2) == pytest.approx(math.pi)
 
 
 # ---- geodetic <-> ECEF ---------------------------------------------------------------------

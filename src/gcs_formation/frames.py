@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gcs_formation.formation.geometry import wrap_angle
+
 # WGS-84 ellipsoid.
 WGS84_A_M = 6378137.0
 WGS84_F = 1.0 / 298.257223563
@@ -54,9 +56,8 @@ def swap_enu_ned(x: float, y: float, z: float) -> tuple[float, float, float]:
 
 
 def wrap_pi(angle_rad: ArrayLike) -> Float:
-    """Wrap angle(s) to [-pi, pi), rad."""
-    a = np.asarray(angle_rad, dtype=float)
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    """Wrap angle(s) into (-pi, pi], rad: the formation's SPEC §0 wrap, one convention everywhere."""
+    return wrap_angle(angle_rad)
 
 
 def yaw_enu_to_ned(yaw_enu_rad: ArrayLike) -> Float:
