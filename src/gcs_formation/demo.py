@@ -233,5 +233,6 @@ def _print_outcome(mission: Mission, station: Station | None, out_dir: Path, wal
                 f"landed z {z:.3f} m"
             )
     print(f"outputs in {out_dir}/:")
-    for f in report.files:
+    extra = [out_dir / "summary.json", out_dir / "sitl.log"]
+    for f in [*report.files, *(str(p) for p in extra if p.exists())]:
         print(f"  {f}")
