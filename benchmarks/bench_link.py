@@ -22,7 +22,7 @@ import time
 
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import Link, mavlink2
-from gcs_formation.vehicle import Vehicle, positions_enu
+from gcs_formation.vehicles.vehicle import Vehicle, positions_enu
 
 LAT, LON, ALT = -35.363262, 149.165237, 584.0
 

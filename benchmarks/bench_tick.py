@@ -131,8 +131,8 @@ async def station_side(rounds: int, rate_hz: float) -> None:
     from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
     from gcs_formation.mavlink import TlogWriter, parse_connection_string
     from gcs_formation.mission import load_mission
-    from gcs_formation.station import FlightConfig, Station
-    from gcs_formation.status import StatusLine
+    from gcs_formation.station.flight import FlightConfig, Station
+    from gcs_formation.station.status import StatusLine
 
     mission = load_mission(ROOT / "configs" / "paper.toml")
     tmp = Path(tempfile.mkdtemp(prefix="bench-tick-"))

@@ -12,9 +12,9 @@ import time
 import pytest
 from test_fly_helpers import ROOT
 
-from gcs_formation.demo import homes_for
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mission import load_mission
+from gcs_formation.station.demo import homes_for
 
 
 @pytest.mark.timeout(120)

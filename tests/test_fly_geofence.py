@@ -14,8 +14,8 @@ from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, enu_of, free_o
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
-from gcs_formation.station import FlightConfig, Station, fly
-from gcs_formation.status import StatusLine
+from gcs_formation.station.flight import FlightConfig, Station, fly
+from gcs_formation.station.status import StatusLine
 
 
 @pytest.mark.timeout(90)

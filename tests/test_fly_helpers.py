@@ -34,8 +34,8 @@ SPEEDUP = 10.0
 
 def paper_homes() -> str:
     """--homes value putting the vehicles at paper.toml's initial positions around ORIGIN."""
-    from gcs_formation.demo import homes_for
     from gcs_formation.mission import load_mission
+    from gcs_formation.station.demo import homes_for
 
     homes, _ = homes_for(load_mission(PAPER), ORIGIN)
     return ";".join(f"{a:.9f},{b:.9f},{c:.3f}" for a, b, c in homes)

@@ -30,8 +30,8 @@ from test_fly_helpers import (
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
-from gcs_formation.station import EXIT_ABORTED, FlightConfig, Station, fly
-from gcs_formation.status import StatusLine
+from gcs_formation.station.flight import EXIT_ABORTED, FlightConfig, Station, fly
+from gcs_formation.station.status import StatusLine
 
 CUT_AT_S = 6.0  # mission time at which R2's telemetry stops reaching the station
 

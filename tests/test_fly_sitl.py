@@ -41,8 +41,8 @@ from test_fly_helpers import (
 from gcs_formation.logs import read_formation_csv
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
-from gcs_formation.station import FlightConfig, Station, fly
-from gcs_formation.status import StatusLine
+from gcs_formation.station.flight import FlightConfig, Station, fly
+from gcs_formation.station.status import StatusLine
 
 TOLERANCES = {  # phase: (|[d1, d2, beta]|, |[phi, theta, psi]| rad, |[x, y, z]| m) at its end
     "A": (1.0, 0.15, 0.8),

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from gcs_formation.safety import LinkAction, LinkLossPolicy, geofence_breaches, limit_speed, too_close
+from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, limit_speed, too_close
 
 
 def test_limit_speed_scales_each_vehicle_to_the_limit_keeping_its_direction():

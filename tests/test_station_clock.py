@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from gcs_formation.mission_clock import MissionClock, VehicleClock
+from gcs_formation.station.clock import MissionClock, VehicleClock
 
 B = 10.0  # simulated seconds per wall second
 PERIOD_SIM = 0.04  # telemetry every 40 ms of vehicle time

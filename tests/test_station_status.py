@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from gcs_formation.status import LinkHealth, StatusLine, error_norms, format_status
+from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
 
 ERR = [0.03, 0.04, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.2]
 

@@ -11,8 +11,8 @@ from test_fly_helpers import PAPER
 from gcs_formation.errors import UserError
 from gcs_formation.formation import NullSpaceController, direct, inverse, wrap_angle
 from gcs_formation.mission import load_mission
-from gcs_formation.station import FLIGHT_SPEED_CAP_M_S, check_rate, flight_speed_limit
-from gcs_formation.tick import FormationTick
+from gcs_formation.station.flight import FLIGHT_SPEED_CAP_M_S, check_rate, flight_speed_limit
+from gcs_formation.station.tick import FormationTick
 
 MISSION = load_mission(PAPER)
 

@@ -13,7 +13,7 @@ from test_link_peer import PymavlinkPeer, async_test, default_script, mav2, refu
 
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import CommandDenied, CommandTimeout, Link, LinkError, NotReady, VehicleTimeout
-from gcs_formation.vehicle import (
+from gcs_formation.vehicles.vehicle import (
     MASK_VELOCITY,
     MASK_VELOCITY_ACCEL,
     Vehicle,

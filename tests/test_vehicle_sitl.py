@@ -18,7 +18,7 @@ from test_link_peer import async_test
 
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import CommandDenied, Link, NotReady
-from gcs_formation.vehicle import Vehicle, positions_enu
+from gcs_formation.vehicles.vehicle import Vehicle, positions_enu
 
 SPEEDUP = 10.0
 ROOT = Path(__file__).resolve().parents[1]

@@ -34,13 +34,13 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from gcs_formation.station import run_fly_cli
+    from gcs_formation.station.flight import run_fly_cli
 
     return run_fly_cli(args)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from gcs_formation.demo import run_demo_cli
+    from gcs_formation.station.demo import run_demo_cli
 
     return run_demo_cli(args)
 

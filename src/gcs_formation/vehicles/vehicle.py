@@ -28,14 +28,14 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gcs_formation.flavours import GENERIC, Flavour, flavour_for
 from gcs_formation.frames import LocalTangentPlane, ned_origin_in_enu, swap_enu_ned
 from gcs_formation.mavlink.codec import MAVLinkMessage, mavlink2
 from gcs_formation.mavlink.endpoints import Endpoint
 from gcs_formation.mavlink.errors import CommandDenied, CommandTimeout, NotReady, VehicleError, VehicleTimeout
 from gcs_formation.mavlink.link import Link
 from gcs_formation.mavlink.tlog import TlogWriter
-from gcs_formation.vehicle_state import (
+from gcs_formation.vehicles.flavours import GENERIC, Flavour, flavour_for
+from gcs_formation.vehicles.state import (
     GlobalPosition,
     Heartbeat,
     Home,

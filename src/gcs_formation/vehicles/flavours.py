@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from gcs_formation.mavlink.errors import CommandDenied
 
 if TYPE_CHECKING:
-    from gcs_formation.vehicle import Vehicle
+    from gcs_formation.vehicles.vehicle import Vehicle
 
 _CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 

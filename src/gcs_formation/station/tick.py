@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from gcs_formation.formation import ControlOutput, NullSpaceController, direct, wrap_angle
 from gcs_formation.mission import Mission, Reference
-from gcs_formation.safety import limit_speed
+from gcs_formation.station.safety import limit_speed
 
 
 @dataclass(frozen=True, slots=True, eq=False)

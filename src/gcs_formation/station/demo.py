@@ -25,7 +25,14 @@ from gcs_formation.errors import UserError
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import Mission, load_mission
-from gcs_formation.station import VEHICLE_NAMES, FlightConfig, FlightReport, Station, fly, summary_lines
+from gcs_formation.station.flight import (
+    VEHICLE_NAMES,
+    FlightConfig,
+    FlightReport,
+    Station,
+    fly,
+    summary_lines,
+)
 
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), deg, deg, m AMSL
 DEFAULT_START_ENU = ((0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0, 3.0, 0.0))  # when the mission has none

@@ -14,7 +14,7 @@ all land, 3; back in time: resume. Ctrl-C / SIGTERM: all brake and land, wait (b
 143 (``Interrupted``); a second Ctrl-C stops waiting for the landing.
 
 The station composes: maths in ``tick`` (and ``formation``), rules in ``safety``, mission time
-in ``mission_clock``, bytes in ``mavlink`` and ``vehicle``. docs/notes-station.md has the why.
+in ``station.clock``, bytes in ``mavlink`` and ``vehicles``. docs/notes-station.md has the why.
 """
 
 from __future__ import annotations
@@ -39,11 +39,11 @@ from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
 from gcs_formation.mission import Mission, load_mission
-from gcs_formation.mission_clock import MissionClock
-from gcs_formation.safety import LinkAction, LinkLossPolicy, geofence_breaches, too_close
-from gcs_formation.status import LinkHealth, StatusLine, error_norms, format_status
-from gcs_formation.tick import FormationTick, TickOutput
-from gcs_formation.vehicle import Vehicle, VehicleError
+from gcs_formation.station.clock import MissionClock
+from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, too_close
+from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
+from gcs_formation.station.tick import FormationTick, TickOutput
+from gcs_formation.vehicles.vehicle import Vehicle, VehicleError
 
 VEHICLE_NAMES = ("R1", "R2", "R3")
 TLOG_NAME = "flight.tlog"

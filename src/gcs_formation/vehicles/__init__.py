@@ -1,0 +1,1 @@
+"""One remote autopilot: awaited state, acknowledged commands, ArduPilot / PX4 flavours."""
