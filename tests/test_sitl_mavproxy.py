@@ -38,7 +38,7 @@ MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 # there so MAVProxy tries MAVFTP for the parameters first and falls back on the SITL's NAK.
 MODULES = "ftp,param,mode,arm,cmdlong,misc"
 GUIDED, LAND = 4, 9  # ArduCopter custom_mode
-FTP_ACK, FTP_NAK, FTP_OPEN_FILE_RO = 128, 129, 4  # MAVFTP opcodes (payload byte 3; byte 5 = request)
+FTP_NAK, FTP_OPEN_FILE_RO = 129, 4  # MAVFTP opcodes (payload byte 3; byte 5: the request's)
 TAKEOFF_ALT_M = 3.0
 PREARM_HEALTHY = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 
@@ -289,17 +289,16 @@ def test_mavproxy_fetches_params_arms_takes_off_flies_body_velocity_and_lands(tm
     # MAVProxy's log: it tried MAVFTP, the vehicle NAK'd the open, then it asked for the list;
     # the velocity went out as BODY_NED.
     assert mp.exit_code is not None, "MAVProxy did not exit on EOF"
-    kinds = [
-        (m.get_srcSystem(), m.get_type(), m.payload[3] if m.get_type() == "FILE_TRANSFER_PROTOCOL" else None)
-        for m in tlog
-    ]
-    nak = next(
+    kinds = [(m.get_srcSystem(), m.get_type()) for m in tlog]
+    naks = [
         i for i, m in enumerate(tlog)
         if m.get_type() == "FILE_TRANSFER_PROTOCOL" and m.get_srcSystem() == 1
         and m.payload[3] == FTP_NAK and m.payload[5] == FTP_OPEN_FILE_RO
-    )  # fmt: skip
-    assert (255, "PARAM_REQUEST_LIST", None) in kinds[nak:]
-    assert (255, "PARAM_REQUEST_LIST", None) not in kinds[:nak]
+    ]  # fmt: skip
+    assert naks, "no MAVFTP NAK of the parameter file's open in MAVProxy's tlog"
+    assert (255, "FILE_TRANSFER_PROTOCOL") in kinds[: naks[0]]  # MAVProxy asked by FTP first
+    assert (255, "PARAM_REQUEST_LIST") in kinds[naks[0] :]
+    assert (255, "PARAM_REQUEST_LIST") not in kinds[: naks[0]]
     sp = [m for m in tlog if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert len(sp) == 1 and sp[0].coordinate_frame == mavlink2.MAV_FRAME_BODY_NED
     assert (sp[0].vx, sp[0].vy, sp[0].vz) == (1.0, 0.0, 0.0)
