@@ -211,7 +211,8 @@ class Watcher:
 
 class Relay:
     """UDP relay station <-> vehicle: the station talks to ``port``; ``drop_down`` drops what the
-    vehicle sends, ``drop_up`` what the station sends (a radio link going bad)."""
+    vehicle sends, ``drop_up`` what the station sends (a radio link going bad), ``drop_up_ids``
+    the station's datagrams that start with a MAVLink 2 message of one of these ids."""
 
     def __init__(self, vehicle_port: int) -> None:
         self.vehicle = ("127.0.0.1", vehicle_port)
@@ -223,6 +224,7 @@ class Relay:
         self.station: tuple[str, int] | None = None
         self.drop_down = False
         self.drop_up = False
+        self.drop_up_ids: frozenset[int] = frozenset()
         self.dropped = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -244,7 +246,7 @@ class Relay:
                 data, addr = s.recvfrom(65536)
                 if s is self.a:
                     self.station = addr
-                    if self.drop_up:
+                    if self.drop_up or _msgid(data) in self.drop_up_ids:
                         self.dropped += 1
                     else:
                         self.b.sendto(data, self.vehicle)
@@ -253,6 +255,13 @@ class Relay:
                         self.dropped += 1
                     else:
                         self.a.sendto(data, self.station)
+
+
+def _msgid(datagram: bytes) -> int | None:
+    """The message id of a MAVLink 2 frame at the start of ``datagram`` (bytes 7-9, LE)."""
+    if len(datagram) < 10 or datagram[0] != 0xFD:
+        return None
+    return int.from_bytes(datagram[7:10], "little")
 
 
 def phase_end_errors(csv_path: Path, boundaries=(5.0, 15.0, 20.0)) -> list[tuple[float, np.ndarray]]:
@@ -284,3 +293,105 @@ def enu_of(history_row, origin=ORIGIN) -> np.ndarray:
 
 def speed_xy(history_row) -> float:
     return math.hypot(history_row[4], history_row[5])
+
+
+@dataclass
+class Px4Launch:
+    """One vehicle's launch as a .tlog records it, in file order (indices into the log): what
+    the station sent (src 255, to ``system_id``) and what the vehicle said back."""
+
+    first_setpoint: int | None = None  # first SET_POSITION_TARGET_LOCAL_NED to it
+    setpoints_before_offboard: int = 0
+    offboard_command: int | None = None  # DO_SET_MODE OFFBOARD (param2 6)
+    offboard_ack: int | None = None  # its COMMAND_ACK ACCEPTED
+    offboard_heartbeat: int | None = None  # first HEARTBEAT showing OFFBOARD
+    arm_command: int | None = None  # COMPONENT_ARM_DISARM(1)
+    climb_start: int | None = None  # first trajectory point (3072) after arming
+    climb_points_ned_m: list[tuple[float, float, float]] = field(default_factory=list)  # 3072s
+    # the position hold (3576) at the climb's end, if the station had not taken over by then
+    hold_target_ned_m: tuple[float, float, float] | None = None
+    at_altitude: int | None = None  # first GLOBAL_POSITION_INT >= 95 % of the take-off altitude
+    nav_takeoff_sent: bool = False
+    modes: set[str] = field(default_factory=set)  # every mode its HEARTBEATs showed
+    climb_modes: set[str] = field(default_factory=set)  # HEARTBEAT modes from arming to at_altitude
+    climb: list[tuple[float, float]] = field(default_factory=list)  # (relative alt m, vz up m/s)
+    # from arming to the first formation setpoint (3079 after the climb) or the log's end
+
+
+def px4_launch(tlog_path: Path, system_id: int, altitude_m: float = 2.0) -> Px4Launch:
+    """Read one PX4 vehicle's launch from a .tlog (the order the station saw and sent it)."""
+    from pymavlink import mavutil
+
+    from gcs_formation.vehicles.flavours import PX4
+
+    r = Px4Launch()
+    log = mavutil.mavlink_connection(str(tlog_path))
+    i = -1
+    formation = False
+    while (m := log.recv_match()) is not None:
+        i += 1
+        t, src = m.get_type(), m.get_srcSystem()
+        if src == 255 and getattr(m, "target_system", None) == system_id:
+            if t == "SET_POSITION_TARGET_LOCAL_NED":
+                if r.first_setpoint is None:
+                    r.first_setpoint = i
+                if r.offboard_command is None:
+                    r.setpoints_before_offboard += 1
+                armed = r.arm_command is not None
+                formation |= r.climb_start is not None and m.type_mask == 3079
+                if armed and not formation and m.type_mask == 3072:
+                    r.climb_start = i if r.climb_start is None else r.climb_start
+                    r.climb_points_ned_m.append((m.x, m.y, m.z))
+                if armed and not formation and m.type_mask == 3576 and r.hold_target_ned_m is None:
+                    r.hold_target_ned_m = (m.x, m.y, m.z)
+            elif t == "COMMAND_LONG":
+                if (
+                    m.command == mavlink2.MAV_CMD_DO_SET_MODE
+                    and int(m.param2) == 6
+                    and r.offboard_command is None
+                ):
+                    r.offboard_command = i
+                elif (
+                    m.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+                    and m.param1 == 1
+                    and r.arm_command is None
+                ):
+                    r.arm_command = i
+                r.nav_takeoff_sent |= m.command == mavlink2.MAV_CMD_NAV_TAKEOFF
+        elif src == system_id and m.get_srcComponent() == 1:
+            if t == "HEARTBEAT":
+                mode = PX4.mode_name(m.custom_mode)
+                r.modes.add(mode)
+                if mode == "OFFBOARD" and r.offboard_heartbeat is None:
+                    r.offboard_heartbeat = i
+                if r.arm_command is not None and r.at_altitude is None:
+                    r.climb_modes.add(mode)
+            elif t == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_DO_SET_MODE and r.offboard_ack is None:
+                if r.offboard_command is not None and m.result == mavlink2.MAV_RESULT_ACCEPTED:
+                    r.offboard_ack = i
+            elif t == "GLOBAL_POSITION_INT" and r.arm_command is not None and not formation:
+                h = m.relative_alt * 1e-3
+                r.climb.append((h, -m.vz * 0.01))
+                if h >= 0.95 * altitude_m and r.at_altitude is None:
+                    r.at_altitude = i
+    return r
+
+
+def assert_px4_offboard_launch(r: Px4Launch, altitude_m: float = 2.0) -> None:
+    """The classic offboard launch: setpoints streaming, then OFFBOARD (acknowledged and seen),
+    then arm, then a climb in OFFBOARD (trajectory points, then a position hold at the altitude;
+    never NAV_TAKEOFF / AUTO.TAKEOFF)."""
+    assert r.first_setpoint is not None and r.offboard_command is not None, r
+    assert r.first_setpoint < r.offboard_command and r.setpoints_before_offboard >= 3, r
+    assert r.offboard_command < r.offboard_ack < r.offboard_heartbeat < r.arm_command, r
+    assert r.arm_command < r.climb_start < r.at_altitude, r
+    xy = {(round(x, 3), round(y, 3)) for x, y, _ in r.climb_points_ned_m}
+    assert len(xy) == 1, xy  # straight up
+    z = [p[2] for p in r.climb_points_ned_m]
+    assert z == sorted(z, reverse=True) and z[-1] >= -altitude_m - 0.01, z  # only up, never past
+    if r.hold_target_ned_m is not None:
+        assert r.hold_target_ned_m[:2] == r.climb_points_ned_m[0][:2]
+        assert abs(r.hold_target_ned_m[2] + altitude_m) < 0.05, r.hold_target_ned_m  # above home
+    assert not r.nav_takeoff_sent
+    assert "AUTO.TAKEOFF" not in r.modes, r.modes
+    assert r.climb_modes == {"OFFBOARD"}, r.climb_modes

@@ -1,7 +1,8 @@
 """A refused command aborts cleanly before the formation moves: R3 (its own SITL process, GPS fix
 after 30 s, ready to arm after 60 s of its time) keeps refusing to arm ("PreArm: Need Position
 Estimate") past the station's 8 s readiness timeout; R1 and R2, armed and climbing by then, land
-and disarm; the formation never starts; exit 3."""
+and disarm; the formation never starts; exit 3. The same for a PX4 R3 whose setpoints never
+reach it (a relay drops them): it refuses OFFBOARD, and is never armed."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import asyncio
 import io
 
 import pytest
-from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, free_out_base, paper_homes
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from test_fly_helpers import ORIGIN, PAPER, Relay, SitlProcess, Watcher, free_out_base, paper_homes
 
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import parse_connection_string
@@ -42,4 +44,32 @@ def test_a_vehicle_that_refuses_to_arm_aborts_before_the_formation_moves(tmp_pat
     assert "not ready to arm" in msg and "PreArm: Need Position Estimate" in msg
     assert "R1 landed" in msg and "R2 landed" in msg and "R3 not armed" in msg
     assert all(flew) and not r3_armed
+    assert station.report.ticks == 0 and not (tmp_path / "formation.csv").exists()
+
+
+@pytest.mark.timeout(90)
+def test_px4_refusing_offboard_because_no_setpoint_arrives_aborts_before_anything_moves(tmp_path):
+    q = free_out_base()
+    with SitlProcess("px4", homes=paper_homes(), out_base=q) as sitl, Watcher(q) as watcher:
+        with Relay(sitl.ports[2]) as relay:
+            relay.drop_up_ids = frozenset({mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED})
+            eps = [
+                parse_connection_string(s)
+                for s in (sitl.udpout(0), sitl.udpout(1), f"udpout:127.0.0.1:{relay.port}")
+            ]
+            station = Station(
+                load_mission(PAPER), eps, tmp_path, FlightConfig(origin=ORIGIN), StatusLine(io.StringIO())
+            )
+            with pytest.raises(FlightAborted) as info:
+                asyncio.run(fly(station))
+            dropped = relay.dropped
+        watcher.wait_all_landed(timeout_s=15, sysids=(1, 2))
+        flew = [watcher.views[i].armed_ever for i in (1, 2, 3)]
+    msg = str(info.value)
+    assert info.value.exit_code == 3
+    assert msg.startswith("before the formation moved: DO_SET_MODE refused by vehicle R3 (system id 3, ")
+    assert "TEMPORARILY_REJECTED: Switching to Offboard is currently not available" in msg
+    assert "PX4 enters OFFBOARD only while setpoints arrive" in msg
+    assert "R1 landed" in msg and "R2 landed" in msg and "R3 not armed" in msg
+    assert flew == [True, True, False] and dropped >= 5
     assert station.report.ticks == 0 and not (tmp_path / "formation.csv").exists()

@@ -15,6 +15,9 @@ Tolerances (docs/notes-station.md; measured over 8 flights at 10x: the worst see
   <= 0.08 m [0.023]: 5 s of positioning at <= 3 m/s, settled.
 * landed within 0.15 m (x-y) of SPEC §6's final formation [0.043], on the ground: z within
   0.05 m of the world frame's 0 (the homes' altitude) and disarmed.
+
+PX4 also launches the offboard way (read back from the .tlog): setpoints before OFFBOARD, OFFBOARD
+before arming, the climb in OFFBOARD (never NAV_TAKEOFF / AUTO.TAKEOFF), no overshoot.
 """
 
 from __future__ import annotations
@@ -31,11 +34,13 @@ from test_fly_helpers import (
     SPEC6_FINAL_XY,
     SitlProcess,
     Watcher,
+    assert_px4_offboard_launch,
     enu_of,
     free_out_base,
     norms,
     paper_homes,
     phase_end_errors,
+    px4_launch,
 )
 
 from gcs_formation.logs import read_formation_csv
@@ -101,6 +106,11 @@ def test_paper_mission_ends_each_phase_in_tolerance_and_lands_on_the_spec_format
         assert seen.get(("GLOBAL_POSITION_INT", sid), 0) > 300
     assert seen.get(("SET_POSITION_TARGET_LOCAL_NED", 255), 0) >= 3 * len(log.t)
     assert seen.get(("COMMAND_LONG", 255), 0) >= 9  # mode, arm, take-off, land ... per vehicle
+    if flavour == "px4":  # setpoints -> OFFBOARD -> arm -> the climb in OFFBOARD, each vehicle
+        for sid in (1, 2, 3):
+            launch = px4_launch(tmp_path / "flight.tlog", sid, mission.takeoff_altitude_m)
+            assert_px4_offboard_launch(launch, mission.takeoff_altitude_m)
+            assert max(h for h, _ in launch.climb) <= mission.takeoff_altitude_m + 0.03
     assert (tmp_path / "errors.png").stat().st_size > 10_000
     assert (tmp_path / "formation3d.png").stat().st_size > 10_000
     assert "phase B" in status.getvalue()  # the status line showed up

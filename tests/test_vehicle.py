@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import socket
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -323,6 +324,88 @@ async def test_px4_offboard_start_streams_setpoints_before_the_mode_change():
         assert kinds[:first_mode].count("SET_POSITION_TARGET_LOCAL_NED") >= 3
         cmd = commands_received(peer, mav2.MAV_CMD_DO_SET_MODE)[0]
         assert (cmd.param1, cmd.param2, cmd.param3) == (1, 6, 0)
+
+
+def px4_offboard_rules(peer: PymavlinkPeer, m: object) -> tuple[int, str | None]:
+    """PX4's rules that matter here: OFFBOARD only while setpoints arrive (within 1 s, as
+    COM_OF_LOSS_T); LOCAL_POSITION_NED on REQUEST_MESSAGE (north 1.5, east -2.5, down -0.1 m)."""
+    if m.command == mav2.MAV_CMD_DO_SET_MODE and int(m.param2) == 6:
+        recent = [r for r in peer.of_type("SET_POSITION_TARGET_LOCAL_NED") if time.monotonic() - r.t_s < 1.0]
+        if not recent:
+            return mav2.MAV_RESULT_TEMPORARILY_REJECTED, "Switching to Offboard is currently not available"
+    if m.command == mav2.MAV_CMD_REQUEST_MESSAGE and int(m.param1) == mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        peer.send(peer.conn.mav.local_position_ned_encode(peer.time_boot_ms(), 1.5, -2.5, -0.1, 0, 0, 0))
+    return default_script(peer, m)
+
+
+def _kinds(peer: PymavlinkPeer) -> list[tuple[str, object]]:
+    """What the peer received, in order, as (kind, message): "sp" setpoints, command names."""
+    out = []
+    with peer._cond:
+        for r in peer.received:
+            t = r.msg.get_type()
+            if t == "SET_POSITION_TARGET_LOCAL_NED":
+                out.append(("sp", r.msg))
+            elif t == "COMMAND_LONG":
+                out.append((mav2.enums["MAV_CMD"][r.msg.command].name, r.msg))
+    return out
+
+
+@async_test
+async def test_px4_launch_order_at_the_vehicle_setpoints_offboard_arm_then_a_climb_setpoint():
+    px4 = {"autopilot": mav2.MAV_AUTOPILOT_PX4, "position_hz": 50, "script": px4_offboard_rules}
+    async with vehicle_with_peer(1, **px4) as (v, peer):
+        await v.wait_position(5)
+        await v.start_offboard()
+        assert v.mode == "OFFBOARD"
+        await v.arm(readiness_timeout_s=2, retry_s=0.1)
+        climb = asyncio.ensure_future(v.takeoff(2.0, timeout_s=10))
+
+        def climbing(rs) -> bool:
+            return any(getattr(r.msg, "type_mask", None) == 3072 for r in rs)
+
+        await asyncio.to_thread(peer.wait, climbing)
+        peer.state.relative_alt_mm = 2000  # "there": takeoff() returns, the stream goes on
+        await climb
+        v.send_velocity_ned(0.5, 0.0, 0.0)  # the caller's own setpoint ends the climb stream
+        n_before = len(_setpoints(peer, 1))
+        later = (await asyncio.to_thread(_setpoints, peer, n_before + 3))[n_before:]
+        v.stop_setpoint_keepalive()
+
+    kinds = _kinds(peer)
+    names = [k for k, _ in kinds]
+    offboard = next(i for i, (k, m) in enumerate(kinds) if k == "MAV_CMD_DO_SET_MODE" and m.param2 == 6)
+    arm = next(i for i, (k, m) in enumerate(kinds) if k == "MAV_CMD_COMPONENT_ARM_DISARM" and m.param1 == 1)
+    first_climb = next(i for i, (k, m) in enumerate(kinds) if k == "sp" and m.type_mask == 3072)
+    assert names[:offboard].count("sp") >= 3 and names.index("sp") < offboard  # streaming first
+    assert offboard < arm < first_climb
+    assert names[offboard + 1 : arm].count("MAV_CMD_DO_SET_MODE") == 0
+    assert "MAV_CMD_NAV_TAKEOFF" not in names
+    # The climb: straight above the vehicle's own LOCAL_NED x, y, starting at its z, upward.
+    points = [m for k, m in kinds[first_climb:] if k == "sp" and m.type_mask == 3072]
+    assert all((m.x, m.y, m.vx, m.vy) == pytest.approx((1.5, -2.5, 0.0, 0.0)) for m in points)
+    assert -0.1 - 0.2 < points[0].z <= -0.1 and all(m.vz <= 0 for m in points)
+    assert [m.z for m in points] == sorted((m.z for m in points), reverse=True)  # only up
+    assert all(m.type_mask == MASK_VELOCITY and (m.vx, m.vy, m.vz) == (0, 0, 0) for m in later[1:])
+
+
+@async_test
+async def test_px4_offboard_refused_says_which_vehicle_and_that_setpoints_must_arrive():
+    always_refused = refusing(
+        mav2.MAV_CMD_DO_SET_MODE,
+        mav2.MAV_RESULT_TEMPORARILY_REJECTED,
+        "Switching to Offboard is currently not available",
+    )
+    async with vehicle_with_peer(4, autopilot=mav2.MAV_AUTOPILOT_PX4, script=always_refused) as (v, peer):
+        with pytest.raises(CommandDenied) as e:
+            await v.start_offboard()
+        v.stop_setpoint_keepalive()
+    msg = str(e.value)
+    assert msg.startswith("DO_SET_MODE refused by vehicle R1 (system id 4, udpin:127.0.0.1:")
+    assert "TEMPORARILY_REJECTED: Switching to Offboard is currently not available" in msg
+    assert "PX4 enters OFFBOARD only while setpoints arrive" in msg and "are they reaching it?" in msg
+    assert e.value.result == "TEMPORARILY_REJECTED" and not v.armed
+    assert not commands_received(peer, mav2.MAV_CMD_COMPONENT_ARM_DISARM)
 
 
 @async_test

@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_fly_helpers import assert_px4_offboard_launch, px4_launch
 from test_link_peer import async_test
 
 from gcs_formation.frames import LocalTangentPlane
-from gcs_formation.mavlink import CommandDenied, Link, NotReady
+from gcs_formation.mavlink import CommandDenied, Link, NotReady, TlogWriter, VehicleError
 from gcs_formation.vehicles.vehicle import Vehicle, positions_enu
 
 SPEEDUP = 10.0
@@ -56,10 +57,12 @@ async def sitl(flavour: str, count: int = 3, *, ready_delay_s: float = 2.0, extr
 
 
 @contextlib.asynccontextmanager
-async def flying_fleet(flavour: str, count: int = 3, *, positions: bool = True, **kw):
+async def flying_fleet(
+    flavour: str, count: int = 3, *, positions: bool = True, tlog: TlogWriter | None = None, **kw
+):
     """SITL vehicles behind one udpout link each (we talk first), heartbeats (and positions) in."""
     async with sitl(flavour, count, **kw) as lines:
-        links = [await Link(f"udpout:{ln['listen']}", heartbeat_hz=SPEEDUP).open() for ln in lines]
+        links = [await Link(f"udpout:{ln['listen']}", heartbeat_hz=SPEEDUP, tlog=tlog).open() for ln in lines]
         try:
             vs = [
                 Vehicle(link, name=f"R{i + 1}", command_retry_s=0.3, setpoint_keepalive_hz=10.0)
@@ -68,6 +71,13 @@ async def flying_fleet(flavour: str, count: int = 3, *, positions: bool = True, 
             await asyncio.gather(*(v.wait_heartbeat(10) for v in vs))
             if positions:
                 await asyncio.gather(*(v.wait_position(10) for v in vs))
+                # The keep-alive runs at 10 Hz of vehicle time once the clock rate is measured
+                # (>= 0.5 s of positions); before that, 10 Hz of wall time is 1 Hz at x10,
+                # PX4's COM_OF_LOSS_T, and OFFBOARD would be left again (as the station does,
+                # in its preflight).
+                await asyncio.gather(
+                    *(v.global_position.wait_for(lambda _g, v=v: v.sim_rate > 0.8 * SPEEDUP, 5) for v in vs)
+                )
             yield vs
         finally:
             for link in links:
@@ -132,11 +142,44 @@ async def test_arm_takeoff_velocity_land_on_three_sitl_vehicles(flavour):
         assert all(v.link.counters.bad == 0 for v in vs)
 
 
+@async_test
+async def test_px4_launches_the_offboard_way_and_climbs_in_offboard_without_overshoot(tmp_path):
+    # Setpoints streaming before DO_SET_MODE OFFBOARD (the emulator, like PX4, refuses OFFBOARD
+    # otherwise), OFFBOARD acknowledged and in the HEARTBEAT before arming, then the climb in
+    # OFFBOARD to a position target above the vehicle's own x, y: never NAV_TAKEOFF or
+    # AUTO.TAKEOFF. Read back from the .tlog of the link, in the order it was sent and heard.
+    with TlogWriter(tmp_path / "launch.tlog") as tlog:
+        async with flying_fleet("px4", 1, tlog=tlog) as (v,):
+            await v.start_offboard()
+            assert v.mode == "OFFBOARD" and not v.armed
+            await v.arm(readiness_timeout_s=30, retry_s=0.1)
+            n0, e0, _ = v.local_position.value.position_ned_m
+            g = await v.takeoff(2.0)
+            assert g.relative_alt_m >= 1.95 and v.mode == "OFFBOARD"
+            # Held there by the keep-alive (repeating the climb target) for 3 vehicle seconds.
+            t_end = v.vehicle_time_s() + 3.0
+            alts = [(await v.global_position.next()).relative_alt_m]
+            while v.vehicle_time_s() < t_end:
+                alts.append((await v.global_position.next()).relative_alt_m)
+            n1, e1, _ = v.local_position.value.position_ned_m
+            assert v.mode == "OFFBOARD" and v.armed
+            await v.land()
+            await v.wait_disarmed(30)
+    r = px4_launch(tmp_path / "launch.tlog", 1)
+    assert_px4_offboard_launch(r)
+    assert r.hold_target_ned_m[:2] == pytest.approx((n0, e0), abs=0.01)  # straight up, held
+    climb = [h for h, _ in r.climb]
+    assert max(climb) <= 2.03, max(climb)  # no overshoot of the 2 m target
+    assert abs(alts[-1] - 2.0) <= 0.02, alts[-1]  # settled on it
+    assert np.hypot(n1 - n0, e1 - e0) <= 0.05  # x, y kept
+
+
 @pytest.mark.parametrize("flavour", FLAVOURS)
 @async_test
 async def test_arm_waits_through_the_pre_arm_refusals(flavour):
-    # Ready 10 vehicle-seconds after boot (1 s of wall time at x10): the first tries are refused.
-    async with flying_fleet(flavour, 1, ready_delay_s=10.0) as (v,):
+    # Ready 30 vehicle-seconds after boot (3 s of wall time at x10); positions from 15 s, the
+    # clock rate measured by about 20 s: the first tries are refused.
+    async with flying_fleet(flavour, 1, ready_delay_s=30.0) as (v,):
         await v.start_offboard()
         await v.arm(readiness_timeout_s=30, retry_s=0.1)
         texts = [s.text for s in v.statustexts]
@@ -158,18 +201,24 @@ async def test_arm_never_ready_gives_a_clear_error(flavour):
         assert not v.armed
 
 
-@pytest.mark.parametrize(
-    ("flavour", "reason"),
-    [("ardupilot", "Takeoff: vehicle not armed"), ("px4", "Takeoff denied: disarmed")],
-)
 @async_test
-async def test_takeoff_while_disarmed_is_refused_with_the_reason(flavour, reason):
-    async with flying_fleet(flavour, 1) as (v,):
+async def test_ardupilot_takeoff_while_disarmed_is_refused_with_the_reason():
+    async with flying_fleet("ardupilot", 1) as (v,):
         await v.start_offboard()
         with pytest.raises(CommandDenied) as e:
             await v.takeoff(2.0)
-        assert e.value.command == "NAV_TAKEOFF" and reason in e.value.reason
-        assert e.value.result == {"ardupilot": "FAILED", "px4": "TEMPORARILY_REJECTED"}[flavour]
+        assert e.value.command == "NAV_TAKEOFF" and "Takeoff: vehicle not armed" in e.value.reason
+        assert e.value.result == "FAILED"
+
+
+@async_test
+async def test_px4_takeoff_while_disarmed_is_an_error_and_sends_no_climb_target():
+    # PX4 climbs on a setpoint (no NAV_TAKEOFF to refuse): the proxy refuses it itself.
+    async with flying_fleet("px4", 1) as (v,):
+        await v.start_offboard()
+        with pytest.raises(VehicleError, match=r"vehicle R1 \(system id 1, .*cannot take off while disarmed"):
+            await v.takeoff(2.0)
+        assert v._keepalive_stream is None and v.mode == "OFFBOARD" and not v.armed
 
 
 @async_test

@@ -2,9 +2,10 @@
 
     mission validated -> --vehicles parsed -> links opened -> HEARTBEATs -> flavours -> streams
     -> common ENU frame (mission origin, else R1's home) -> positions, geofence, spacing
-    -> vehicle clock rate measured -> flight parameters -> per vehicle: (GUIDED) arm (waiting for
-    readiness) -> take-off -> offboard mode -> ticks at --rate Hz of mission (simulated) time
-    -> LAND all -> disarmed -> parameters restored -> exit 0
+    -> vehicle clock rate measured -> flight parameters -> per vehicle: offboard mode (ArduPilot
+    GUIDED; PX4 setpoints streaming, then OFFBOARD) -> arm (waiting for readiness) -> take-off
+    (ArduPilot NAV_TAKEOFF; PX4 climbs in OFFBOARD) -> ticks at --rate Hz of mission (simulated)
+    time -> LAND all -> disarmed -> parameters restored -> exit 0
 
 Failures and their exit codes: bad input 2 (``UserError``); anything before arming 4
 (``PreflightFailed``, nothing armed); a refusal or fault once something armed 3
@@ -55,7 +56,6 @@ EXIT_PREFLIGHT = 4
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
-OFFBOARD_MODE = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}  # where each follows SET_POSITION_TARGET_*
 FLIGHT_SPEED_CAP_M_S = 3.0  # default flight speed limit (see FlightConfig.max_speed_m_s)
 # Set before arming, restored after landing. ArduCopter shapes GUIDED velocity targets with a
 # time constant WPNAV_ACCEL / PSC_JERK_XY: 2.5 / 5 = 0.5 s by default, 0.125 s at 20 (MAVLINK.md).
@@ -398,7 +398,7 @@ class Station:
         self._stage_is("preflight: waiting for heartbeats")
         await self._all(lambda v: v.wait_heartbeat(timeout=cfg.connect_timeout_s))
         for v in self.vehicles:
-            if v.flavour.name not in OFFBOARD_MODE:
+            if v.flavour.offboard_mode is None:
                 hb = v.heartbeat.value
                 autopilot = hb.autopilot if hb is not None else "?"
                 raise self._fail(f"{v}: autopilot type {autopilot} is neither ArduPilot (3) nor PX4 (12)")
@@ -541,19 +541,20 @@ class Station:
         self.status.message(f"fly: all at the take-off altitude ({self.mission.takeoff_altitude_m:g} m)")
 
     async def _launch_one(self, v: Vehicle) -> None:
-        """Mode, arm (retried while pre-arm checks refuse), take off, back in the offboard mode.
-        Each vehicle climbs as soon as it is armed (an armed vehicle left on the ground disarms)."""
+        """Offboard mode, arm (retried while pre-arm checks refuse), take off; the flavour says
+        how (vehicles/flavours.py). Each vehicle climbs as soon as it is armed (an armed vehicle
+        left on the ground disarms itself)."""
         cfg, clock = self.config, self.clock
         alt = self.mission.takeoff_altitude_m
-        if v.flavour.name == "ardupilot":
-            await v.set_mode("GUIDED")  # ArduCopter takes off (NAV_TAKEOFF) in GUIDED only
-        self._armed_any = True
         # Wall-clock budgets from simulated ones (rounded: they appear in error messages).
+        mode_s = round(clock.wall_s(5.0) + 1.0, 1)
+        await v.start_offboard(timeout_s=mode_s)  # ArduPilot GUIDED; PX4 setpoints, then OFFBOARD
+        self._armed_any = True
         ready_s = round(clock.wall_s(cfg.readiness_timeout_s) + 1.0, 1)
         await v.arm(readiness_timeout_s=ready_s, retry_s=clock.wall_s(1.0))
         climb = cfg.takeoff_timeout_s if cfg.takeoff_timeout_s is not None else 20.0 + 5.0 * alt
         await v.takeoff(alt, timeout_s=round(clock.wall_s(climb) + 1.0, 1))
-        await v.wait_mode(OFFBOARD_MODE[v.flavour.name], timeout=clock.wall_s(5.0) + 1.0)
+        await v.wait_mode(v.flavour.offboard_mode, timeout=mode_s)
 
     # ---- the mission -------------------------------------------------------------------------
     async def _mission(self) -> None:
@@ -617,7 +618,7 @@ class Station:
         eq. 21 on the positions, three setpoints out, one formation-log row. No awaiting."""
         vehicles = self.vehicles
         for v in vehicles:
-            want = OFFBOARD_MODE[v.flavour.name]
+            want = v.flavour.offboard_mode
             if v.mode != want or not v.armed:
                 state = "armed" if v.armed else "disarmed"
                 raise _Abort(f"{v} left {want} (now {v.mode}, {state}): a pilot or a failsafe took over")
@@ -648,7 +649,7 @@ class Station:
     async def _resume(self, now: float) -> None:
         """Every lost vehicle is back: put any that left its offboard mode back into it (PX4 leaves
         OFFBOARD after COM_OF_LOSS_T without setpoints), then the mission goes on."""
-        back = [(v, OFFBOARD_MODE[v.flavour.name]) for v in self.vehicles if v.armed]
+        back = [(v, v.flavour.offboard_mode) for v in self.vehicles if v.armed]
         for v, want in back:
             if v.mode == want:
                 continue

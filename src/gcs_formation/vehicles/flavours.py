@@ -4,6 +4,16 @@ A flavour knows its mode numbers and names, how parameters are encoded, and the 
 sequences for "accept velocity setpoints", take-off, hold and land. The sequences call the
 ``Vehicle``'s acknowledged commands; see ``../shared/MAVLINK.md`` for what real autopilots and
 clients do. Chosen from ``HEARTBEAT.autopilot``: 3 ARDUPILOTMEGA, 12 PX4.
+
+The launch is the same three calls for every flavour (``Vehicle.start_offboard``, ``arm``,
+``takeoff``); what each does differs:
+
+* ArduPilot: GUIDED -> arm -> NAV_TAKEOFF (param7 above home; ArduCopter's own climb, with no
+  setpoint sent: a velocity target would interrupt it).
+* PX4 (the classic offboard launch): zero-velocity setpoints streaming -> OFFBOARD (seen in the
+  HEARTBEAT) -> arm -> climb in OFFBOARD: trajectory points along a smooth vertical profile,
+  then a position hold at the take-off altitude above the vehicle's own x, y (streamed by the
+  keep-alive; PX4 never enters AUTO.TAKEOFF).
 """
 
 from __future__ import annotations
@@ -14,7 +24,8 @@ from typing import TYPE_CHECKING, ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from gcs_formation.mavlink.errors import CommandDenied
+from gcs_formation.mavlink.errors import CommandDenied, VehicleError
+from gcs_formation.vehicles.setpoints import OffboardClimb
 
 if TYPE_CHECKING:
     from gcs_formation.vehicles.vehicle import Vehicle
@@ -49,6 +60,7 @@ class Flavour:
 
     name = "other"
     autopilot = mavlink2.MAV_AUTOPILOT_GENERIC
+    offboard_mode: str | None = None  # the mode in which it follows SET_POSITION_TARGET_*
 
     def mode_name(self, custom_mode: int) -> str:
         return f"MODE({custom_mode})"
@@ -65,15 +77,14 @@ class Flavour:
         return float(value)
 
     async def start_offboard(self, v: Vehicle) -> None:
-        """Put the vehicle where it follows SET_POSITION_TARGET_LOCAL_NED."""
+        """Before arming: put the vehicle in ``offboard_mode`` (acknowledged; the caller waits
+        for the HEARTBEAT to show it)."""
         raise NotImplementedError(f"{self.name}: no offboard sequence")
 
     async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
-        """Command a climb to ``altitude_m`` above home (does not wait for it)."""
+        """Armed, on the ground, in ``offboard_mode``: start the climb to ``altitude_m`` above
+        home (does not wait for it). Whatever the keep-alive repeats meanwhile is set here."""
         raise NotImplementedError(f"{self.name}: no take-off sequence")
-
-    async def after_takeoff(self, v: Vehicle) -> None:
-        """Once at altitude: back to following setpoints (if take-off left that mode)."""
 
     async def hold(self, v: Vehicle) -> None:
         raise NotImplementedError(f"{self.name}: no hold sequence")
@@ -87,6 +98,7 @@ class ArduPilotFlavour(Flavour):
 
     name = "ardupilot"
     autopilot = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    offboard_mode = "GUIDED"
     _names: ClassVar[dict[int, str]] = {n: k for k, n in COPTER_MODES.items()}
 
     def mode_name(self, custom_mode: int) -> str:
@@ -101,7 +113,10 @@ class ArduPilotFlavour(Flavour):
         await v.set_mode("GUIDED")
 
     async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
-        # ArduCopter takes off only in GUIDED (an idempotent mode change costs one ack).
+        # No setpoint during the climb: ArduCopter's GUIDED take-off gives way to any velocity
+        # target (the first version stalled on the ground that way). Takes off only in GUIDED
+        # (an idempotent mode change costs one ack).
+        v.stop_setpoint_keepalive()
         await v.set_mode("GUIDED")
         await v.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, altitude_m)
 
@@ -118,10 +133,13 @@ class ArduPilotFlavour(Flavour):
 
 
 class PX4Flavour(Flavour):
-    """PX4: OFFBOARD needs setpoints already streaming; NAV_TAKEOFF param7 is AMSL; hold = AUTO.LOITER."""
+    """PX4: OFFBOARD needs setpoints already streaming; arms in it and climbs in it on setpoints;
+    hold = AUTO.LOITER."""
 
     name = "px4"
     autopilot = mavlink2.MAV_AUTOPILOT_PX4
+    offboard_mode = "OFFBOARD"
+    prime_count = 5  # zero-velocity setpoints before DO_SET_MODE OFFBOARD (keep-alive rate)
     _names: ClassVar[dict[int, str]] = {(m << 16) | (s << 24): n for n, (m, s) in PX4_MODES.items()}
 
     def mode_name(self, custom_mode: int) -> str:
@@ -152,27 +170,32 @@ class PX4Flavour(Flavour):
         return struct.unpack("<f", raw)[0]
 
     async def start_offboard(self, v: Vehicle) -> None:
-        # PX4 refuses OFFBOARD unless setpoints arrived in the last ~0.5-1 s: stream first.
-        await v.prime_setpoints()
-        await v.set_mode("OFFBOARD")
+        # PX4 refuses OFFBOARD unless setpoints arrived in the last ~0.5-1 s: stream first, and
+        # keep streaming (the keep-alive) or it leaves OFFBOARD after COM_OF_LOSS_T.
+        await v.prime_setpoints(self.prime_count)
+        try:
+            await v.set_mode("OFFBOARD")
+        except CommandDenied as e:
+            raise CommandDenied(
+                f"{e} (PX4 enters OFFBOARD only while setpoints arrive: {self.prime_count} "
+                "zero-velocity setpoints were sent first and are still streaming; are they reaching it?)",
+                command=e.command,
+                result=e.result,
+                reason=e.reason,
+            ) from None
 
     async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
-        # PX4 reads NAV_TAKEOFF param7 as AMSL; lat/lon NaN = here. It switches to AUTO.TAKEOFF.
-        home = await v.wait_home()
-        await v.command_long(
-            mavlink2.MAV_CMD_NAV_TAKEOFF,
-            math.nan,
-            0,
-            0,
-            math.nan,
-            math.nan,
-            math.nan,
-            home.alt_amsl_m + altitude_m,
+        # The offboard take-off: PX4 lifts off in OFFBOARD (never AUTO.TAKEOFF) on an upward
+        # setpoint. A smooth trajectory straight up, then a position hold at the altitude
+        # above where it stood (setpoints.OffboardClimb: no overshoot, x, y kept), streamed by
+        # the keep-alive until the station's own setpoints, so it holds there while it waits.
+        if not v.armed:  # no NAV_TAKEOFF for PX4 to refuse: say it here
+            raise VehicleError(f"{v}: cannot take off while disarmed (arm it in OFFBOARD first)")
+        here, height_m = await v.here_ned()
+        climb = OffboardClimb(
+            here, altitude_m - height_m, v.vehicle_time_s(), lead_s=0.5 / v.setpoint_keepalive_hz
         )
-
-    async def after_takeoff(self, v: Vehicle) -> None:
-        # AUTO.TAKEOFF ends in AUTO.LOITER; the formation needs OFFBOARD again.
-        await self.start_offboard(v)
+        v.stream_setpoints(climb.setpoint)
 
     async def hold(self, v: Vehicle) -> None:
         await v.set_mode("AUTO.LOITER")

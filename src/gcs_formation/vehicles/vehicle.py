@@ -4,7 +4,7 @@
     await v.wait_heartbeat(timeout=10)               # -> Heartbeat (mode, armed, flavour)
     v.set_frame(LocalTangentPlane(lat0, lon0, alt0)) # the formation's common ENU frame
     await v.wait_position(timeout=10)
-    await v.start_offboard()                         # ArduPilot GUIDED / PX4 setpoints + OFFBOARD
+    await v.start_offboard()                         # ArduPilot GUIDED / PX4 setpoints, then OFFBOARD
     await v.arm(readiness_timeout_s=60)              # retries while pre-arm checks refuse
     await v.takeoff(2.0)                             # returns at altitude, following setpoints
     v.send_velocity_ned(1.0, 0.0, 0.0)               # fire-and-forget, no await
@@ -23,7 +23,7 @@ import contextlib
 import math
 import time
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -35,6 +35,15 @@ from gcs_formation.mavlink.errors import CommandDenied, CommandTimeout, NotReady
 from gcs_formation.mavlink.link import Link
 from gcs_formation.mavlink.tlog import TlogWriter
 from gcs_formation.vehicles.flavours import GENERIC, Flavour, flavour_for
+from gcs_formation.vehicles.setpoints import (
+    IGNORE_YAW,
+    MASK_POSITION,
+    MASK_POSITION_VELOCITY,
+    MASK_VELOCITY,
+    MASK_VELOCITY_ACCEL,
+    ZERO_VELOCITY,
+    Setpoint,
+)
 from gcs_formation.vehicles.state import (
     GlobalPosition,
     Heartbeat,
@@ -46,6 +55,10 @@ from gcs_formation.vehicles.state import (
 )
 
 __all__ = [
+    "MASK_POSITION",
+    "MASK_POSITION_VELOCITY",
+    "MASK_VELOCITY",
+    "MASK_VELOCITY_ACCEL",
     "CommandDenied",
     "CommandTimeout",
     "NotReady",
@@ -57,15 +70,6 @@ __all__ = [
     "positions_enu",
 ]
 
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK): set = ignore.
-_IGNORE_POS = 0b111
-_IGNORE_VEL = 0b111 << 3
-_IGNORE_ACC = 0b111 << 6
-_IGNORE_YAW = 1024
-_IGNORE_YAW_RATE = 2048
-MASK_VELOCITY = _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3527
-MASK_VELOCITY_ACCEL = _IGNORE_POS | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3079
-MASK_POSITION_VELOCITY = _IGNORE_ACC | _IGNORE_YAW | _IGNORE_YAW_RATE  # 3520
 
 _ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -145,6 +149,9 @@ class Vehicle:
         self._t0 = time.monotonic()
         self._last_setpoint_s = -math.inf
         self._keepalive_task: asyncio.Task[None] | None = None
+        # What the keep-alive sends instead of zero velocity, as a function of the vehicle's
+        # time (s): set by ``stream_setpoints``, cleared by any setpoint the caller sends.
+        self._keepalive_stream: Callable[[float], Setpoint] | None = None
         self._dispatch = {
             "HEARTBEAT": self._on_heartbeat,
             "GLOBAL_POSITION_INT": self._on_global_position,
@@ -500,11 +507,13 @@ class Vehicle:
     async def disarm(self, *, force: bool = False) -> None:
         await self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, _FORCE_ARM_MAGIC if force else 0)
 
-    async def start_offboard(self) -> None:
-        """Make the vehicle follow setpoints: ArduPilot GUIDED; PX4 zero-velocity setpoints
-        streamed first, then OFFBOARD, and the keep-alive left running (PX4 leaves OFFBOARD
-        when the stream stops)."""
+    async def start_offboard(self, *, timeout_s: float = 5.0) -> None:
+        """Before arming, make the vehicle follow setpoints: ArduPilot GUIDED; PX4 zero-velocity
+        setpoints streamed first, then OFFBOARD, and the keep-alive left running (PX4 leaves
+        OFFBOARD when the stream stops). Returns once the mode change is acknowledged and the
+        HEARTBEAT shows it (within ``timeout_s``); ``CommandDenied`` names the vehicle and why."""
         await self.flavour.start_offboard(self)
+        await self.wait_mode(self.flavour.offboard_mode, timeout=timeout_s)
 
     async def takeoff(
         self,
@@ -516,19 +525,29 @@ class Vehicle:
     ) -> GlobalPosition:
         """Climb to ``altitude_m`` above home; return once the vehicle is near it and settling
         (relative altitude >= ``fraction`` x target and vertical speed <= ``settle_speed_mps``,
-        or within 5 cm of the target), then following setpoints again (PX4: back in OFFBOARD)
-        with the keep-alive on. Arm first.
+        or within 5 cm of the target), still in the offboard mode, with the keep-alive on.
+        ``start_offboard`` and ``arm`` first. Raises ``VehicleError`` at once if the vehicle
+        leaves the offboard mode or disarms during the climb.
 
-        Send no setpoints during the climb: ArduCopter's GUIDED take-off gives way to any
-        velocity target, so the keep-alive is paused until the climb ends. Waiting for the
-        climb to settle keeps the first velocity setpoints from overshooting the altitude.
-        Real ArduCopter may settle a little low (1.8 m for 2 m, MAVLINK.md), hence ``fraction``.
+        ArduPilot: NAV_TAKEOFF and no setpoints during the climb (ArduCopter's GUIDED take-off
+        gives way to any velocity target: the keep-alive is paused until it ends). PX4: no
+        command; trajectory points straight up, then a position hold at the altitude
+        (``setpoints.OffboardClimb``), streamed by the keep-alive until the caller sends its own
+        setpoints. Waiting for the climb to settle keeps the first velocity
+        setpoints from overshooting the altitude. Real ArduCopter may settle a little low (1.8 m
+        for 2 m, MAVLINK.md), hence ``fraction``.
         """
-        self._require_bound("NAV_TAKEOFF")
-        self.stop_setpoint_keepalive()
+        self._require_bound("take-off")
+        mode = self.flavour.offboard_mode
         await self.flavour.takeoff(self, altitude_m)
+        left: Heartbeat | None = None
 
         def arrived(g: GlobalPosition) -> bool:
+            nonlocal left
+            hb = self.heartbeat.value
+            if hb is not None and (hb.mode != mode or not hb.armed):
+                left = hb
+                return True
             h = g.relative_alt_m
             return h >= altitude_m - 0.05 or (
                 h >= fraction * altitude_m and abs(g.velocity_ned_mps[2]) <= settle_speed_mps
@@ -540,9 +559,23 @@ class Vehicle:
             timeout_s if timeout_s is not None else 20 + 5 * altitude_m,
             arrived,
         )
-        await self.flavour.after_takeoff(self)
+        if left is not None:
+            what = f"left {mode} (now {left.mode})" if left.mode != mode else "disarmed"
+            raise VehicleError(
+                f"{self}: {what} during the take-off climb, at {g.relative_alt_m:.2f} m of {altitude_m:g} m"
+            )
         self.start_setpoint_keepalive()
         return g
+
+    async def here_ned(self, *, timeout_s: float = 5.0) -> tuple[tuple[float, float, float], float]:
+        """Where the vehicle is: the latest LOCAL_POSITION_NED position (own LOCAL_NED, m; asked
+        for once if none has arrived) and the latest GLOBAL_POSITION_INT height above home, m."""
+        if self.local_position.value is None:
+            with contextlib.suppress(CommandDenied, CommandTimeout):
+                await self.request_message(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+        loc = await self.wait_local_position(timeout=timeout_s)
+        g = await self.wait_position(timeout=timeout_s)
+        return loc.position_ned_m, g.relative_alt_m
 
     async def hold(self) -> None:
         """Stop and hold position: ArduPilot BRAKE, PX4 AUTO.LOITER. Stops the keep-alive."""
@@ -637,7 +670,22 @@ class Vehicle:
 
         Positions are in the vehicle's own LOCAL_NED (see ``local_origin_enu``); yaw from north,
         clockwise. Returns False if dropped (no peer yet). Raises before the first HEARTBEAT.
+        The caller's setpoint ends any ``stream_setpoints``: the keep-alive sends zero velocity.
         """
+        self._keepalive_stream = None
+        return self._send_setpoint(
+            type_mask, position_ned_m, velocity_ned_mps, accel_ned_mps2, yaw_rad, yaw_rate_rad_s
+        )
+
+    def _send_setpoint(
+        self,
+        type_mask: int,
+        position_ned_m: Sequence[float],
+        velocity_ned_mps: Sequence[float],
+        accel_ned_mps2: Sequence[float],
+        yaw_rad: float,
+        yaw_rate_rad_s: float,
+    ) -> bool:
         sid = self.system_id
         if sid is None:
             raise VehicleError(f"{self}: cannot send setpoints before the vehicle's first HEARTBEAT")
@@ -663,7 +711,7 @@ class Vehicle:
 
     def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw: float | None = None) -> bool:
         """Velocity setpoint, m/s NED (type_mask 3527; 2503 with ``yaw``, rad from north)."""
-        mask = MASK_VELOCITY if yaw is None else MASK_VELOCITY & ~_IGNORE_YAW
+        mask = MASK_VELOCITY if yaw is None else MASK_VELOCITY & ~IGNORE_YAW
         return self.send_setpoint_ned(mask, velocity_ned_mps=(vn, ve, vd), yaw_rad=yaw or 0.0)
 
     def send_velocity_accel_ned(
@@ -673,7 +721,7 @@ class Vehicle:
 
         With ArduCopter the acceleration target leaves its GUIDED shaper nothing to correct,
         which removed the ~0.6 s velocity lag (MAVLINK.md)."""
-        mask = MASK_VELOCITY_ACCEL if yaw is None else MASK_VELOCITY_ACCEL & ~_IGNORE_YAW
+        mask = MASK_VELOCITY_ACCEL if yaw is None else MASK_VELOCITY_ACCEL & ~IGNORE_YAW
         return self.send_setpoint_ned(
             mask, velocity_ned_mps=velocity_ned_mps, accel_ned_mps2=accel_ned_mps2, yaw_rad=yaw or 0.0
         )
@@ -703,26 +751,45 @@ class Vehicle:
         self.start_setpoint_keepalive()
 
     def start_setpoint_keepalive(self) -> None:
-        """While running, send a zero-velocity setpoint whenever no setpoint went out for one
-        keep-alive period (``setpoint_keepalive_hz`` in vehicle time, i.e. x ``sim_rate``): PX4
-        leaves OFFBOARD and ArduCopter drops its target when the stream stops, and a silent
-        station should mean "stop", not "carry on"."""
+        """While running, send a zero-velocity setpoint (or the ``stream_setpoints`` one)
+        whenever no setpoint went out for one keep-alive period (``setpoint_keepalive_hz`` in
+        vehicle time, i.e. x ``sim_rate``): PX4 leaves OFFBOARD and ArduCopter drops its target
+        when the stream stops, and a silent station should mean "stop", not "carry on"."""
         if self._keepalive_task is None or self._keepalive_task.done():
             self._keepalive_task = asyncio.get_running_loop().create_task(
                 self._keepalive(), name=f"setpoint keep-alive {self}"
             )
 
+    def stream_setpoints(self, setpoint: Callable[[float], Setpoint]) -> bool:
+        """Send ``setpoint(t)`` now and have the keep-alive send it (t: the vehicle's clock, s,
+        ``vehicle_time_s``) instead of zero velocity, until a setpoint goes out through any of
+        the ``send_*`` methods (e.g. PX4's offboard climb, ``setpoints.OffboardClimb``, held at
+        its end while the other vehicles climb)."""
+        self._keepalive_stream = setpoint
+        sent = self._send_keepalive()
+        self.start_setpoint_keepalive()
+        return sent
+
     def stop_setpoint_keepalive(self) -> None:
+        """Stop the keep-alive (and forget any ``stream_setpoints``)."""
+        self._keepalive_stream = None
         if self._keepalive_task is not None:
             self._keepalive_task.cancel()
             self._keepalive_task = None
+
+    def _send_keepalive(self) -> bool:
+        stream, t = self._keepalive_stream, self.vehicle_time_s()
+        sp = stream(t) if stream is not None and t is not None else ZERO_VELOCITY
+        return self._send_setpoint(
+            sp.type_mask, sp.position_ned_m, sp.velocity_ned_mps, sp.accel_ned_mps2, 0.0, 0.0
+        )
 
     async def _keepalive(self) -> None:
         while True:
             period = self._keepalive_period_s()
             await asyncio.sleep(period)
             if time.monotonic() - self._last_setpoint_s >= period:
-                self.send_velocity_ned(0.0, 0.0, 0.0)
+                self._send_keepalive()
 
     def close(self) -> None:
         """Stop the keep-alive and stop listening (the link stays open)."""
