@@ -48,6 +48,8 @@ def test_paper_mission_schedule_gains_and_initial_positions(paper: Mission):
     np.testing.assert_array_equal(paper.initial_positions_enu, [[0, 0, 0], [3, 0, 0], [0, 3, 0]])
     assert paper.phases[2].centroid_feedforward is False
     assert paper.takeoff_altitude_m == 2.0 and paper.min_altitude_m == 1.0
+    # The flight's speed limit is [flight]'s 3 m/s; [limits]' 10 m/s is the simulation's.
+    assert paper.flight_max_speed_m_s == 3.0 < paper.max_speed_m_s == 10.0
 
 
 @pytest.mark.parametrize("t", [0.0, 1.3, 4.999, 5.0, 7.25, 12.0, 14.999, 15.0, 17.5, 20.0])
@@ -156,6 +158,7 @@ def test_optional_sections_default(tmp_path: Path):
     p.write_text(text, encoding="utf-8")
     m = load_mission(p)
     assert m.max_speed_m_s is None and m.initial_positions_enu is None and m.geofence is None
+    assert m.flight_max_speed_m_s is None
     assert m.origin is None and m.takeoff_altitude_m == 2.0 and m.min_altitude_m == 1.0
 
 

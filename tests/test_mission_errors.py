@@ -30,6 +30,7 @@ r3_enu_m = [0.0, 3.0, 0.0]
 [flight]
 takeoff_altitude_m = 2.0
 min_altitude_m = 1.0
+max_speed_m_s = 3.0
 
 [geofence]
 max_horizontal_m = 15.0
@@ -139,6 +140,15 @@ CASES = [
     ("nan-position", "r1_enu_m = [0.0, 0.0, 0.0]", "r1_enu_m = [0.0, nan, 0.0]",
      "initial_positions.r1_enu_m[1]", "nan"),
     ("inf-angle", "psi_deg = 45.0", "psi_deg = inf", "phases[1].orientation.psi_deg", "inf"),
+    ("flight-speed-zero", "max_speed_m_s = 3.0", "max_speed_m_s = 0", "flight.max_speed_m_s", "0"),
+    ("flight-speed-negative", "max_speed_m_s = 3.0", "max_speed_m_s = -3.0", "flight.max_speed_m_s", "-3.0"),
+    ("flight-speed-string", "max_speed_m_s = 3.0", 'max_speed_m_s = "3 m/s"', "flight.max_speed_m_s",
+     "'3 m/s'"),
+    ("flight-speed-bool", "max_speed_m_s = 3.0", "max_speed_m_s = true", "flight.max_speed_m_s", "True"),
+    ("flight-speed-nan", "max_speed_m_s = 3.0", "max_speed_m_s = nan", "flight.max_speed_m_s", "nan"),
+    ("flight-speed-inf", "max_speed_m_s = 3.0", "max_speed_m_s = inf", "flight.max_speed_m_s", "inf"),
+    ("flight-speed-typo", "max_speed_m_s = 3.0", "max_speed_ms = 3.0", "flight.max_speed_ms",
+     "did you mean 'max_speed_m_s'"),
     ("floor-above-takeoff", "min_altitude_m = 1.0", "min_altitude_m = 3.0", "flight.min_altitude_m", "3"),
     ("takeoff-zero", "takeoff_altitude_m = 2.0", "takeoff_altitude_m = 0", "flight.takeoff_altitude_m", "0"),
     ("fence-below-takeoff", "max_altitude_m = 10.0", "max_altitude_m = 1.5", "geofence.max_altitude_m",

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,11 +84,60 @@ def test_phase_c_is_floored_at_min_altitude_with_no_feedforward():
     assert FormationTick(MISSION, accel_feedforward=False).command(7.3, on_reference(7.3)).accel_enu is None
 
 
-def test_flight_speed_limit_is_the_missions_capped():
-    assert MISSION.max_speed_m_s == 10.0
-    assert flight_speed_limit(MISSION, FLIGHT_SPEED_CAP_M_S) == 3.0
-    assert flight_speed_limit(MISSION, 20.0) == 10.0
-    assert flight_speed_limit(MISSION, None) == 10.0
+def _with_speeds(tmp_path, limits: str | None, flight: str | None):
+    """paper.toml with its [limits] / [flight] max_speed_m_s replaced (None: removed)."""
+    text = PAPER.read_text(encoding="utf-8")
+    for old, new in (("max_speed_m_s = 10.0", limits), ("max_speed_m_s = 3.0", flight)):
+        assert text.count(old) == 1
+        text = text.replace(old, f"max_speed_m_s = {new}" if new is not None else "")
+    path = tmp_path / "speeds.toml"
+    path.write_text(text, encoding="utf-8")
+    return load_mission(path)
+
+
+def test_flight_speed_limit_comes_from_the_mission_flight_table_capped_by_limits(tmp_path):
+    assert (MISSION.max_speed_m_s, MISSION.flight_max_speed_m_s) == (10.0, 3.0)  # paper.toml
+    assert flight_speed_limit(MISSION) == (3.0, "mission [flight] max_speed_m_s")
+    faster = _with_speeds(tmp_path, "10.0", "4.5")
+    assert flight_speed_limit(faster) == (4.5, "mission [flight] max_speed_m_s")
+    capped = _with_speeds(tmp_path, "2.0", "4.5")  # [limits] below [flight]: the smaller
+    assert flight_speed_limit(capped) == (2.0, "mission [limits] max_speed_m_s")
+    uncapped = _with_speeds(tmp_path, None, "12")
+    assert flight_speed_limit(uncapped) == (12.0, "mission [flight] max_speed_m_s")
+
+
+def test_without_a_flight_speed_the_station_default_3_m_s_stays_the_fallback(tmp_path):
+    plain = _with_speeds(tmp_path, "10.0", None)
+    assert plain.flight_max_speed_m_s is None
+    assert FLIGHT_SPEED_CAP_M_S == 3.0
+    assert flight_speed_limit(plain) == (3.0, "the station's default")
+    slow = _with_speeds(tmp_path, "1.5", None)
+    assert flight_speed_limit(slow) == (1.5, "mission [limits] max_speed_m_s")
+    assert flight_speed_limit(_with_speeds(tmp_path, None, None)) == (3.0, "the station's default")
+
+
+@pytest.mark.parametrize("override", [1.0, 3.5, 20.0])
+def test_max_speed_on_the_command_line_overrides_both(tmp_path, override):
+    assert flight_speed_limit(MISSION, override) == (override, "--max-speed")
+    assert flight_speed_limit(_with_speeds(tmp_path, "2.0", "4.5"), override) == (override, "--max-speed")
+
+
+def test_fly_options_resolve_to_the_flight_speed_limit():
+    from types import SimpleNamespace
+
+    from gcs_formation.mavlink import parse_connection_string
+    from gcs_formation.station.flight import Station, config_from_args
+    from gcs_formation.station.status import StatusLine
+
+    def limit(max_speed):
+        args = SimpleNamespace(rate=20.0, max_speed=max_speed, connect_timeout=None)
+        eps = [parse_connection_string(f"udpin:127.0.0.1:{p}") for p in (1, 2, 3)]
+        station = Station(MISSION, eps, Path("unused"), config_from_args(args), StatusLine(io.StringIO()))
+        # Built, not run: nothing is opened or written until Station.run().
+        return station.speed_limit_m_s, station.tick.max_speed_m_s, station.report.speed_limit_source
+
+    assert limit(None) == (3.0, 3.0, "mission [flight] max_speed_m_s")
+    assert limit(7.0) == (7.0, 7.0, "--max-speed")
 
 
 @pytest.mark.parametrize("rate", [0.0, -5.0, math.nan, math.inf, 2.5, 250.0])

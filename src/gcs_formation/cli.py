@@ -81,7 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log", default=None, help="log directory (default runs/fly-<time>)")
     s.add_argument(
         "--max-speed", type=float, default=None, dest="max_speed",
-        help="flight speed limit, m/s (default: the mission's, at most 3)",
+        help="flight speed limit, m/s, overriding the mission's (default: the mission's [flight] "
+        "max_speed_m_s, else 3, at most its [limits] max_speed_m_s)",
     )  # fmt: skip
     s.add_argument(
         "--connect-timeout", type=float, default=15.0, dest="connect_timeout",

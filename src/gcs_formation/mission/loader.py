@@ -72,10 +72,11 @@ def load_mission(path: Path | str) -> Mission:
     init = root.table("initial_positions", ("r1_enu_m", "r2_enu_m", "r3_enu_m"), required=False)
     initial = np.stack([init.vector(f"r{i}_enu_m", 3) for i in (1, 2, 3)]) if init else None
 
-    flight = root.table("flight", ("takeoff_altitude_m", "min_altitude_m"), required=False)
+    flight = root.table("flight", ("takeoff_altitude_m", "min_altitude_m", "max_speed_m_s"), required=False)
     flight = flight or Table(path, "flight", {}, ())
     takeoff = flight.number("takeoff_altitude_m", 2.0, positive=True)
     floor = flight.number("min_altitude_m", 1.0, nonnegative=True)
+    flight_speed = flight.number("max_speed_m_s", None, positive=True)
     if floor > takeoff:
         raise flight.fail(
             "min_altitude_m", f"must not exceed flight.takeoff_altitude_m = {takeoff:g}, got {floor:g}"
@@ -93,6 +94,7 @@ def load_mission(path: Path | str) -> Mission:
         lambda1=lambda1,
         lambda2=lambda2,
         max_speed_m_s=max_speed,
+        flight_max_speed_m_s=flight_speed,
         initial_positions_enu=initial,
         takeoff_altitude_m=takeoff,
         min_altitude_m=floor,

@@ -160,6 +160,10 @@ class Mission:
     lambda2: np.ndarray
     """Task-2 gains (3,), 1/s, for [xf, yf, zf]."""
     max_speed_m_s: float | None
+    """``[limits]``: the controller's whole-vector speed limit, m/s (None: none), e.g. for
+    ``simulate``; a flight uses at most ``flight_max_speed_m_s`` too."""
+    flight_max_speed_m_s: float | None
+    """``[flight] max_speed_m_s``: a flight's speed limit, m/s (None: the station's default)."""
     initial_positions_enu: np.ndarray | None
     """(3, 3): rows are R1, R2, R3 in world ENU m (simulation only); None if the file gives none."""
     takeoff_altitude_m: float

@@ -56,7 +56,7 @@ EXIT_PREFLIGHT = 4
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
-FLIGHT_SPEED_CAP_M_S = 3.0  # default flight speed limit (see FlightConfig.max_speed_m_s)
+FLIGHT_SPEED_CAP_M_S = 3.0  # flight speed limit when the mission's [flight] gives none (flight_speed_limit)
 # Set before arming, restored after landing. ArduCopter shapes GUIDED velocity targets with a
 # time constant WPNAV_ACCEL / PSC_JERK_XY: 2.5 / 5 = 0.5 s by default, 0.125 s at 20 (MAVLINK.md).
 DEFAULT_VEHICLE_PARAMS: dict[str, dict[str, float]] = {"ardupilot": {"PSC_JERK_XY": 20.0}, "px4": {}}
@@ -87,10 +87,9 @@ class FlightConfig:
 
     rate_hz: float = 20.0  # control ticks per second of mission (sim) time
     connect_timeout_s: float = 15.0  # wall: every HEARTBEAT, then every first position
-    # The flight's speed limit is min(mission's max_speed_m_s, this), m/s; None: the mission's.
-    # 3 m/s: the figure-eight needs 2.24; faster transients overshoot on vehicles that brake at
-    # 2.5-3 m/s^2 (docs/notes-station.md, measured).
-    max_speed_m_s: float | None = FLIGHT_SPEED_CAP_M_S
+    # The flight's speed limit, m/s, overriding the mission's (--max-speed); None: the mission's
+    # (see flight_speed_limit).
+    max_speed_m_s: float | None = None
     lookahead_s: float = 0.1  # sim: each command is computed for t + this (vehicles trail ~0.1 s)
     lead_s: float = 0.0  # sim: MAVLINK.md's simpler variant, v + lead * a (0: use lookahead_s)
     accel_feedforward: bool = True  # type_mask 3079 with the mission's centroid acceleration
@@ -106,10 +105,25 @@ class FlightConfig:
     vehicle_params: dict[str, dict[str, float]] = field(default_factory=lambda: dict(DEFAULT_VEHICLE_PARAMS))
 
 
-def flight_speed_limit(mission: Mission, cap_m_s: float | None) -> float | None:
-    """The speed limit the flight uses, m/s: the mission's, capped at ``cap_m_s``."""
-    limits = [v for v in (mission.max_speed_m_s, cap_m_s) if v is not None]
-    return min(limits) if limits else None
+def flight_speed_limit(mission: Mission, override_m_s: float | None = None) -> tuple[float, str]:
+    """The speed limit a flight uses, m/s, and where it comes from: ``override_m_s``
+    (--max-speed) when given; else the mission's ``[flight] max_speed_m_s``, or without one
+    FLIGHT_SPEED_CAP_M_S, either capped at its ``[limits] max_speed_m_s``.
+
+    3 m/s by default: the figure-eight needs 2.24 m/s, and vehicles that brake at 2.5-3 m/s^2
+    overshoot by metres after the reference steps at 5-10 m/s (docs/notes-station.md, measured);
+    ``[limits]`` is the kinematic simulation's limit (paper.toml: 10 m/s)."""
+    if override_m_s is not None:
+        return override_m_s, "--max-speed"
+    flight = mission.flight_max_speed_m_s
+    value, source = (
+        (flight, "mission [flight] max_speed_m_s")
+        if flight is not None
+        else (FLIGHT_SPEED_CAP_M_S, "the station's default")
+    )
+    if mission.max_speed_m_s is not None and mission.max_speed_m_s < value:
+        return mission.max_speed_m_s, "mission [limits] max_speed_m_s"
+    return value, source
 
 
 @dataclass
@@ -136,6 +150,7 @@ class FlightReport:
     origin: list[float] | None = None
     speedup: float | None = None
     speed_limit_m_s: float | None = None
+    speed_limit_source: str = ""  # "--max-speed", "mission [flight] max_speed_m_s", ...
     ticks: int = 0
     late_ticks: int = 0
     holds: int = 0
@@ -199,8 +214,9 @@ class Station:
         self.config = cfg = config or FlightConfig()
         self.status = status or StatusLine()
         self.report = FlightReport(log_dir=str(self.log_dir))
-        self.speed_limit_m_s = flight_speed_limit(mission, cfg.max_speed_m_s)
+        self.speed_limit_m_s, self.speed_limit_source = flight_speed_limit(mission, cfg.max_speed_m_s)
         self.report.speed_limit_m_s = self.speed_limit_m_s
+        self.report.speed_limit_source = self.speed_limit_source
         self.tick = FormationTick(
             mission,
             lead_s=cfg.lead_s,
@@ -381,7 +397,7 @@ class Station:
             link.set_heartbeat_rate(s)  # 1 Hz of the vehicles' time
         self.status.message(
             f"fly: vehicle clocks run at {s:.3g} x wall time; {cfg.rate_hz:g} ticks per vehicle second; "
-            f"speed limit {self.speed_limit_m_s} m/s"
+            f"speed limit {self.speed_limit_m_s:g} m/s ({self.speed_limit_source})"
         )
         await self._all(self._tune)
 
@@ -845,7 +861,7 @@ def config_from_args(args, **overrides) -> FlightConfig:
     _positive("--connect-timeout", timeout)
     return FlightConfig(
         rate_hz=float(args.rate),
-        max_speed_m_s=max_speed if max_speed is not None else FLIGHT_SPEED_CAP_M_S,
+        max_speed_m_s=max_speed,
         connect_timeout_s=timeout if timeout is not None else FlightConfig.connect_timeout_s,
         **overrides,
     )
