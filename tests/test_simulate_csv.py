@@ -50,6 +50,22 @@ def test_streaming_writer_rows_are_on_disk_before_close(tmp_path: Path):
     w.close()
 
 
+def test_streaming_writer_with_a_flush_interval_writes_rows_out_once_it_has_passed(tmp_path: Path):
+    t, x, q, qd = _rows(4)
+    now = [100.0]
+    w = FormationCsvWriter(tmp_path / "f.csv", flush_every_s=1.0, clock=lambda: now[0])
+    w.write_row(t[0], x[0], q[0], qd[0])  # the first row goes out at once
+    now[0] += 0.5
+    w.write_row(t[1], x[1], q[1], qd[1])
+    assert len(read_formation_csv(tmp_path / "f.csv").t) == 1  # held back: within the interval
+    now[0] += 0.5
+    w.write_row(t[2], x[2], q[2], qd[2])
+    assert len(read_formation_csv(tmp_path / "f.csv").t) == 3
+    w.write_row(t[3], x[3], q[3], qd[3])
+    w.close()
+    assert len(read_formation_csv(tmp_path / "f.csv").t) == 4
+
+
 def test_writer_rejects_a_row_of_the_wrong_size(tmp_path: Path):
     with FormationCsvWriter(tmp_path / "f.csv") as w, pytest.raises(ValueError):
         w.write_row(0.0, np.zeros(6), np.zeros(9), np.zeros(9))

@@ -6,6 +6,8 @@ formation variables `xf..psi` (m, rad; SPEC §0 order) and their references with
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,23 +50,32 @@ def _format_row(t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequenc
 
 
 class FormationCsvWriter:
-    """Streams rows to a formation CSV (header first). Each row is flushed, so a crash loses at most one.
+    """Streams rows to a formation CSV (header first). Rows are flushed to the file at most every
+    ``flush_every_s`` (wall s; 0: every row), so a crash loses at most that much. A flight uses
+    1 s: each flush is a write() that ext4 can block for 10+ ms, a stalled control tick
+    (docs/notes-station.md, tick stalls).
 
     Use as a context manager: ``with FormationCsvWriter(path) as w: w.write_row(t, x, q, q_d)``.
     """
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, *, flush_every_s: float = 0.0, clock=time.monotonic) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: IO[str] = self.path.open("w", encoding="utf-8", newline="")
+        self._f: IO[str] = self.path.open("w", encoding="utf-8", newline="", buffering=1 << 20)
         self._f.write(",".join(FORMATION_CSV_COLUMNS) + "\n")
         self.rows = 0
+        self.flush_every_s = flush_every_s
+        self._clock = clock
+        self._flushed_at = -math.inf
 
     def write_row(self, t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequence[float]) -> None:
         """One tick: mission time t_s (s), x (9,) world ENU m, measured q (9,) and reference q_d (9,)."""
         self._f.write(_format_row(t_s, x, q, q_d))
-        self._f.flush()
         self.rows += 1
+        now = self._clock()
+        if now - self._flushed_at >= self.flush_every_s:
+            self._f.flush()
+            self._flushed_at = now
 
     def close(self) -> None:
         self._f.close()

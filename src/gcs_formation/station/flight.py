@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import signal
@@ -400,6 +401,7 @@ class Station:
             f"speed limit {self.speed_limit_m_s:g} m/s ({self.speed_limit_source})"
         )
         await self._all(self._tune)
+        gc.collect()  # the full collection (~25 ms here) now, on the ground (see _mission)
 
     async def connect(self) -> None:
         """Open the three links (tlog'd when ``self.tlog`` is set) and wait for every autopilot
@@ -574,10 +576,21 @@ class Station:
 
     # ---- the mission -------------------------------------------------------------------------
     async def _mission(self) -> None:
+        # A full (generation 2) collection walks every object the process holds: 11-50 ms here,
+        # 0.1-0.5 s of mission time at 10x without a tick, and the flight's allocations bring one
+        # due right around the end of the mission. Frozen objects are skipped, so one in flight
+        # walks only what the mission itself allocated (docs/notes-station.md, tick stalls).
+        gc.freeze()
+        try:
+            await self._mission_ticks()
+        finally:
+            gc.unfreeze()
+
+    async def _mission_ticks(self) -> None:
         cfg, clock, mission, vehicles = self.config, self.clock, self.mission, self.vehicles
         self._stage = "mission"
         self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
-        self.csv = FormationCsvWriter(self.log_dir / FORMATION_CSV_NAME)
+        self.csv = FormationCsvWriter(self.log_dir / FORMATION_CSV_NAME, flush_every_s=1.0)
         policy = LinkLossPolicy(cfg.lost_after_s, cfg.land_after_s)
         period = 1.0 / cfg.rate_hz
         mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
