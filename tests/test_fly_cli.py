@@ -100,7 +100,8 @@ def test_an_unreachable_vehicle_fails_preflight_within_the_timeout_and_nothing_a
     try:
         with SitlProcess(count=2, out_base=q) as sitl, Watcher(q, count=2) as watcher:
             r, wall = _fly_process(f"{sitl.udpout(0)},{sitl.udpout(1)},{dead}", tmp_path, 1.5)
-            time.sleep(0.3)  # a few more heartbeats from the two live vehicles
+            # 2 more simulated s (2 HEARTBEATs each at 1 Hz): an arming would show by then.
+            watcher.wait_sim_time(watcher.sim_time_s((1, 2)) + 2.0, 10, "2 s more telemetry", (1, 2))
             views = dict(watcher.views)
     finally:
         silent.close()

@@ -196,6 +196,19 @@ class Watcher:
                     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}: {self.views}")
                 self._cv.wait(left)
 
+    def sim_time_s(self, sysids=(1, 2, 3)) -> float:
+        """The vehicles' clock (time_boot, simulated s) as last heard: the least over ``sysids``
+        (-inf before every one has sent a position)."""
+        with self._cv:
+            return min((self.views[i].history[-1][0] if self.views[i].history else -math.inf) for i in sysids)
+
+    def wait_sim_time(self, t_s: float, timeout_s: float, what: str, sysids=(1, 2, 3)) -> None:
+        """Until every vehicle in ``sysids`` has reported a clock (simulated s) of at least ``t_s``."""
+        assert math.isfinite(t_s), f"no telemetry heard yet to count {what} from"
+        self.wait(
+            lambda v: all(v[i].history and v[i].history[-1][0] >= t_s for i in sysids), timeout_s, what
+        )
+
     def all_landed_disarmed(self, sysids=(1, 2, 3)) -> bool:
         return all(
             self.views[i].armed is False

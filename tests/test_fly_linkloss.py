@@ -123,7 +123,12 @@ def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
             )
             relay.drop_down = True
             await _wait(lambda: station.clock.paused or task.done(), 10, "the hold")
-            await asyncio.sleep(station.clock.wall_s(1.0))  # lost for ~2 s in all, under 1 + 3 s
+            # Lost for 2 simulated s in all (held for 1 of them), under the 1 + 3 s that lands all.
+            await _wait(
+                lambda: station.clock.silence_s(1, time.monotonic()) >= 2.0 or task.done(),
+                10,
+                "2 s of silence",
+            )
             relay.drop_down = False
             return await task
 

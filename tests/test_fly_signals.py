@@ -41,7 +41,8 @@ def test_a_signal_mid_mission_lands_every_vehicle_and_exits_non_zero(signum, cod
             deadline = time.monotonic() + 40
             while "fly: flying" not in lines.get(timeout=max(0.01, deadline - time.monotonic())):
                 pass
-            time.sleep(0.5)  # ~5 s of mission time at 10x: the formation is moving
+            # 5 s of the vehicles' (simulated) time into the mission: the formation is moving.
+            watcher.wait_sim_time(watcher.sim_time_s() + 5.0, 20, "5 s of mission time")
             assert all(watcher.views[i].relative_alt_m > 1.0 for i in (1, 2, 3))
             fly.send_signal(signum)  # the process this test started, by its PID
             fly.wait(timeout=30)
