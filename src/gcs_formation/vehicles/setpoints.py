@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from gcs_formation.frames import swap_enu_ned
+
 Vec3 = tuple[float, float, float]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
@@ -70,7 +72,7 @@ class OffboardClimb:
     @property
     def target_ned_m(self) -> Vec3:
         n, e, d = self.start_ned_m
-        return (n, e, d - self.up_m)
+        return (n, e, d + swap_enu_ned(0.0, 0.0, self.up_m)[2])
 
     def profile(self, t_s: float) -> tuple[float, float, float]:
         """(height climbed m, climb speed m/s, climb acceleration m/s^2) at vehicle time ``t_s``."""
@@ -96,4 +98,10 @@ class OffboardClimb:
             return Setpoint(MASK_POSITION, position_ned_m=self.target_ned_m)
         h, v_up, a_up = self.profile(t)
         n, e, d = self.start_ned_m
-        return Setpoint(MASK_POSITION_VELOCITY_ACCEL, (n, e, d - h), (0.0, 0.0, -v_up), (0.0, 0.0, -a_up))
+        up = swap_enu_ned(0.0, 0.0, h)  # ENU "up" vectors in the vehicle's NED (z down)
+        return Setpoint(
+            MASK_POSITION_VELOCITY_ACCEL,
+            (n, e, d + up[2]),
+            swap_enu_ned(0.0, 0.0, v_up),
+            swap_enu_ned(0.0, 0.0, a_up),
+        )
