@@ -91,3 +91,18 @@ def test_tlog_record_format_is_big_endian_microseconds_then_the_packet(tmp_path)
     data = path.read_bytes()
     assert data[:8] == (1_700_000_000_123456).to_bytes(8, "big")
     assert data[8:] == packet
+
+
+def test_flush_if_due_writes_out_at_most_once_per_interval(tmp_path):
+    path = tmp_path / "two.tlog"
+    mav = mav2.MAVLink(None, 255, 190)
+    packet = mav.heartbeat_encode(6, 8, 0, 0, 4).pack(mav)
+    with TlogWriter(path) as w:
+        w.write(packet, t_s=1.0)
+        assert path.read_bytes() == b""  # buffered
+        assert w.flush_if_due(3600.0)  # never flushed yet: due
+        assert path.stat().st_size == 8 + len(packet)
+        w.write(packet, t_s=2.0)
+        assert not w.flush_if_due(3600.0)  # flushed just now: not due, still buffered
+        assert path.stat().st_size == 8 + len(packet)
+    assert path.stat().st_size == 2 * (8 + len(packet))  # close writes the rest

@@ -175,7 +175,7 @@ class Link:
             if hz > 0:
                 self.send_heartbeat()
                 if self.tlog is not None:
-                    self.tlog.flush()  # at most one heartbeat period of log is lost on a crash
+                    self.tlog.flush_if_due(1.0)  # a crash loses at most ~1 wall s of log
                 # Fixed schedule, so the rate does not drift with the loop's latency.
                 next_t = max(next_t + 1.0 / hz, loop.time())
                 timeout = next_t - loop.time()

@@ -19,9 +19,12 @@ class TlogWriter:
     def __init__(self, path: str | Path, *, clock=time.time) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")  # noqa: SIM115 - closed by close()/__exit__, lives for the flight
+        # A large buffer: each write() to the file can block the event loop (ext4 stalls of 10+ ms
+        # measured), so they happen at flush_if_due's pace, not every 8 KiB.
+        self._f = open(self.path, "wb", buffering=1 << 20)  # noqa: SIM115 - closed by close()/__exit__
         self._clock = clock
         self.records = 0
+        self._flushed_at = -float("inf")  # monotonic s
 
     def write(self, packet: bytes, t_s: float | None = None) -> None:
         """Record one packet stamped ``t_s`` (UNIX seconds; now when None)."""
@@ -34,6 +37,14 @@ class TlogWriter:
     def flush(self) -> None:
         if not self._f.closed:
             self._f.flush()
+            self._flushed_at = time.monotonic()
+
+    def flush_if_due(self, every_s: float = 1.0) -> bool:
+        """Flush when the last flush is ``every_s`` wall seconds old or more; True if it did."""
+        if time.monotonic() - self._flushed_at < every_s:
+            return False
+        self.flush()
+        return True
 
     def close(self) -> None:
         if not self._f.closed:
