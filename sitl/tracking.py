@@ -303,11 +303,6 @@ class TrackingController:
         if state is not None:
             self._initialise(state)
 
-    @property
-    def vel_ref_enu(self) -> Vec3:
-        """The velocity reference v_d of the last sample (m/s, ENU)."""
-        return (self._vdx, self._vdy, self._vdz)
-
     def _initialise(self, s: Sequence[float]) -> None:
         self._vdx, self._vdy, self._vdz = s[1], s[3], s[5]
         self._phr, self._thr = s[6], s[8]

@@ -71,10 +71,6 @@ class CentroidReference:
     y: AxisSignal
     z: AxisSignal
 
-    @property
-    def is_constant(self) -> bool:
-        return not (self.x.terms or self.y.terms or self.z.terms)
-
     def evaluate(self, t_s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position (m), velocity (m/s), acceleration (m/s²); each (3,) for scalar t, (3, N) for arrays."""
         ax = [s.evaluate(t_s) for s in (self.x, self.y, self.z)]

@@ -388,16 +388,6 @@ class Vehicle:
         """Wait for EXTENDED_SYS_STATE landed state ``state`` ("ON_GROUND", "IN_AIR", ...)."""
         return await self._wait(self.landed_state, f"landed state {state}", timeout, lambda s: s == state)
 
-    async def wait_altitude(self, relative_alt_m: float, timeout: float | None = 30.0, *, above: bool = True):
-        """Wait until GLOBAL_POSITION_INT.relative_alt is >= (or <=, ``above=False``) ``relative_alt_m``."""
-        pred = (
-            (lambda g: g.relative_alt_m >= relative_alt_m)
-            if above
-            else (lambda g: g.relative_alt_m <= relative_alt_m)
-        )
-        rel = ">=" if above else "<="
-        return await self._wait(self.global_position, f"altitude {rel} {relative_alt_m:g} m", timeout, pred)
-
     # ---- commands --------------------------------------------------------------------------
     def _require_bound(self, what: str) -> int:
         if self.system_id is None or self.heartbeat.value is None:
