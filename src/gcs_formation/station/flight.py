@@ -529,19 +529,24 @@ class Station:
             rows.append(s.position_enu_m)
         return np.array(rows, dtype=float)
 
-    def _predicted(self, now: float, ahead_s: float) -> np.ndarray:
-        """(3, 3) world ENU m: each latest position moved along its measured velocity from its
-        own timestamp (the vehicle's clock) to ``ahead_s`` simulated seconds after now."""
-        rows = []
+    def _predicted(self, now: float, ahead_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Two (3, 3) world ENU m: each latest position moved along its measured velocity from
+        its own timestamp (the vehicle's clock) to now, and to ``ahead_s`` simulated seconds
+        after now (the same array when ``ahead_s`` is 0)."""
+        rows_now, rows_ahead = [], []
         for v, vc in zip(self.vehicles, self.clock.vehicles, strict=True):
             s = v.snapshot()
             if s is None:
                 raise VehicleError(f"{v}: no position in the common frame yet")
             t_v = vc.now(now)
-            h = ahead_s + (max(0.0, t_v - s.time_boot_s) if t_v is not None else 0.0)
+            age = max(0.0, t_v - s.time_boot_s) if t_v is not None else 0.0
             (px, py, pz), (vx, vy, vz) = s.position_enu_m, s.velocity_enu_mps
-            rows.append((px + h * vx, py + h * vy, pz + h * vz))
-        return np.array(rows, dtype=float)
+            rows_now.append((px + age * vx, py + age * vy, pz + age * vz))
+            if ahead_s:
+                h = ahead_s + age
+                rows_ahead.append((px + h * vx, py + h * vy, pz + h * vz))
+        x_now = np.array(rows_now, dtype=float)
+        return x_now, (np.array(rows_ahead, dtype=float) if ahead_s else x_now)
 
     # ---- launch ------------------------------------------------------------------------------
     async def _launch(self) -> None:
@@ -651,15 +656,15 @@ class Station:
             if v.mode != want or not v.armed:
                 state = "armed" if v.armed else "disarmed"
                 raise _Abort(f"{v} left {want} (now {v.mode}, {state}): a pilot or a failsafe took over")
-        x_now = self._predicted(now, 0.0)  # every position as of now (ages <= one telemetry period)
+        h = self.config.lookahead_s
+        # Every position as of now (ages <= one telemetry period), and as of now + h for eq. 21.
+        x_now, x_cmd = self._predicted(now, h)
         fence = self.mission.geofence
         if fence is not None:
             breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
             if breaches:
                 what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
                 raise _Abort(f"geofence breach: {what}")
-        h = self.config.lookahead_s
-        x_cmd = self._predicted(now, h) if h else x_now
         cmd = self.tick.command(t, x_cmd.reshape(9), h)
         vel, acc = cmd.velocity_enu, cmd.accel_enu
         for i, v in enumerate(vehicles):
