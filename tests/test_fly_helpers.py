@@ -205,9 +205,7 @@ class Watcher:
     def wait_sim_time(self, t_s: float, timeout_s: float, what: str, sysids=(1, 2, 3)) -> None:
         """Until every vehicle in ``sysids`` has reported a clock (simulated s) of at least ``t_s``."""
         assert math.isfinite(t_s), f"no telemetry heard yet to count {what} from"
-        self.wait(
-            lambda v: all(v[i].history and v[i].history[-1][0] >= t_s for i in sysids), timeout_s, what
-        )
+        self.wait(lambda v: all(v[i].history and v[i].history[-1][0] >= t_s for i in sysids), timeout_s, what)
 
     def all_landed_disarmed(self, sysids=(1, 2, 3)) -> bool:
         return all(
