@@ -185,17 +185,18 @@ class VehicleEndpoint:
         self.out_link = Link("out", self, out_addr) if out_addr is not None else None
         self.out_reply_link = Link("out-reply", self, None)
         self.listen_link = Link("listen", self, None)
+        self._links = tuple(
+            link for link in (self.out_link, self.listen_link, self.out_reply_link) if link is not None
+        )
         self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
         self._cache: dict[int, object] = {}
         self._next_due = 0.0  # earliest stream due on any active link, simulated s
         self._error_reported = False
 
     @property
-    def links(self) -> list[Link]:
-        links = [self.listen_link, self.out_reply_link]
-        if self.out_link is not None:
-            links.insert(0, self.out_link)
-        return links
+    def links(self) -> tuple[Link, ...]:
+        """Every link of this vehicle, the sending one (if any) first; fixed at construction."""
+        return self._links
 
     async def start(self) -> None:
         """Bind the sockets (port 0 = ephemeral; the actual ports are then in listen_addr etc.)."""
