@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs_formation.formation import wrap_angle
 from gcs_formation.logs import FormationLog, formation_csv_path, read_formation_csv
 
 ERRORS_PNG = "errors.png"
@@ -23,16 +24,10 @@ _CENTROID_JUMP_M = 0.25  # a centroid reference move larger than this in one sam
 _CENTROID_JUMP_FACTOR = 20.0  # ...and larger than this times the median move per sample
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    from gcs_formation.formation import wrap_angle
-
-    return np.asarray(wrap_angle(a))
-
-
 def task_errors(log: FormationLog) -> np.ndarray:
     """q_d - q (N, 9), phi/theta/psi wrapped into (-pi, pi]."""
     e = log.q_d - log.q
-    e[:, 6:9] = _wrap(e[:, 6:9])
+    e[:, 6:9] = np.asarray(wrap_angle(e[:, 6:9]))
     return e
 
 
@@ -41,7 +36,7 @@ def reference_changes(log: FormationLog) -> np.ndarray:
     if len(log.t) < 2:
         return np.empty(0)
     dq = np.diff(log.q_d, axis=0)
-    dq[:, 6:9] = _wrap(dq[:, 6:9])
+    dq[:, 6:9] = np.asarray(wrap_angle(dq[:, 6:9]))
     with np.errstate(invalid="ignore"):
         step = (np.abs(dq[:, 3:9]) > _SHAPE_TOL).any(axis=1)
         move = np.linalg.norm(dq[:, 0:3], axis=1)
