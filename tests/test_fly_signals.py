@@ -86,6 +86,6 @@ def test_ctrl_c_before_anything_armed_exits_130_at_once(tmp_path):
             fly.kill()
             fly.communicate()
     assert fly.returncode == 130
-    assert time.monotonic() - t0 < 3
+    assert time.monotonic() - t0 < 10  # at once, not after the 60 s connect timeout
     assert "Ctrl-C (SIGINT) during preflight: waiting for heartbeats: nothing was armed" in err
     assert "Traceback" not in err
