@@ -92,13 +92,21 @@ class PymavlinkPeer:
 
     # ---- sending (peer thread or test thread; pymavlink's send is not re-entrant, so lock) ----
     _send_lock = threading.Lock()
+    _statustext_id = 0
 
     def send(self, msg: object) -> None:
         with self._send_lock:
             self.conn.mav.send(msg)
 
     def statustext(self, text: str, severity: int = mav2.MAV_SEVERITY_CRITICAL) -> None:
-        self.send(self.conn.mav.statustext_encode(severity, text.encode()))
+        """One STATUSTEXT, or, over 50 characters, MAVLink 2 chunks sharing a fresh ``id``."""
+        raw = text.encode()
+        if len(raw) <= 50:
+            self.send(self.conn.mav.statustext_encode(severity, raw))
+            return
+        self._statustext_id += 1
+        for seq, i in enumerate(range(0, len(raw), 50)):
+            self.send(self.conn.mav.statustext_encode(severity, raw[i : i + 50], self._statustext_id, seq))
 
     def time_boot_ms(self) -> int:
         return int((time.monotonic() - self.boot_s) * 1000 * self.clock_rate)

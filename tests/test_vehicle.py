@@ -174,6 +174,17 @@ async def test_denied_command_carries_the_result_and_statustext_reason():
 
 
 @async_test
+async def test_a_long_reason_sent_in_statustext_chunks_arrives_whole():
+    reason = "PreArm: Battery voltage 9.8V is below minimum threshold 10.5V set by BATT_ARM_VOLT"
+    script = refusing(mav2.MAV_CMD_COMPONENT_ARM_DISARM, mav2.MAV_RESULT_FAILED, reason)
+    async with vehicle_with_peer(2, script=script) as (v, _):
+        with pytest.raises(CommandDenied) as e:
+            await v.command_long(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert e.value.reason == reason  # two chunks on the wire (id 1, chunk_seq 0 and 1), one text
+        assert [s.text for s in v.statustexts] == [reason]
+
+
+@async_test
 async def test_arm_waits_for_readiness_then_arms():
     script = refusing(
         mav2.MAV_CMD_COMPONENT_ARM_DISARM, mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate", times=3

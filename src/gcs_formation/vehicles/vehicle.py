@@ -53,6 +53,7 @@ from gcs_formation.vehicles.state import (
     Snapshot,
     StatusText,
 )
+from gcs_formation.vehicles.statustext import StatusTextJoiner
 
 __all__ = [
     "MASK_POSITION",
@@ -132,6 +133,7 @@ class Vehicle:
         self.home: Latest[Home] = Latest("HOME_POSITION")
         self.statustext: Latest[StatusText] = Latest("STATUSTEXT")
         self.statustexts: deque[StatusText] = deque(maxlen=64)
+        self._statustext_joiner = StatusTextJoiner()  # long texts come in 50-character chunks
         self.params: dict[str, float] = {}
         self.time_boot_ms: int | None = None  # vehicle clock of the latest timed telemetry
         # Vehicle seconds per monotonic second (an emulator's speed-up), measured from
@@ -270,9 +272,11 @@ class Vehicle:
         )
 
     def _on_statustext(self, m: MAVLinkMessage) -> None:
-        s = StatusText(received_s=time.monotonic(), severity=m.severity, text=m.text)
-        self.statustexts.append(s)
-        self.statustext.set(s)
+        now = time.monotonic()
+        for severity, text in self._statustext_joiner.add(m.severity, m.text, m.id, m.chunk_seq, now):
+            s = StatusText(received_s=now, severity=severity, text=text)
+            self.statustexts.append(s)
+            self.statustext.set(s)
 
     def _on_command_ack(self, m: MAVLinkMessage) -> None:
         if m.target_system not in (0, self.link.mav.srcSystem):
