@@ -103,6 +103,9 @@ def main() -> None:
         return general._general_step(x.tolist(), q_d.tolist(), qdot_d.tolist())
 
     print(summary("general N-task solver (same eq.)", time_steps(general_step, states[::10], 1)))
+    if np.all(np.asarray(lam1)[3:] == np.asarray(lam1)[3]):
+        rotation = NullSpaceController(lam1, lam2, max_speed_m_s=vmax, orientation_error="rotation")
+        print(summary("rotation-error task 1 (§3.4)", time_steps(rotation.step, states[::10], 1)))
 
     try:
         from gcs_formation.mission import load_mission

@@ -95,7 +95,10 @@ def run_simulation(
         )
     check_step(mission, dt_s)
     ctrl = NullSpaceController(
-        lambda1=mission.lambda1, lambda2=mission.lambda2, max_speed_m_s=mission.max_speed_m_s
+        lambda1=mission.lambda1,
+        lambda2=mission.lambda2,
+        max_speed_m_s=mission.max_speed_m_s,
+        orientation_error=mission.orientation_error,
     )
     t = time_grid(mission.end_s, dt_s)
     n = len(t)

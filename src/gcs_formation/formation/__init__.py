@@ -8,7 +8,7 @@ from .geometry import Frame, direct, formation_frame, inverse, rot_zyx, wrap_ang
 from .jacobian import jacobian
 from .priority import dls_inverse, saturate, solve_priority, solve_tasks
 from .state import FormationState, formation_state
-from .tasks import CentroidTask, ShapeOrientationTask, Task
+from .tasks import CentroidTask, ShapeOrientationTask, ShapeRotationTask, Task
 
 __all__ = [
     "CentroidTask",
@@ -17,6 +17,7 @@ __all__ = [
     "Frame",
     "NullSpaceController",
     "ShapeOrientationTask",
+    "ShapeRotationTask",
     "Task",
     "direct",
     "dls_inverse",

@@ -21,10 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import MIN_COS_THETA, MIN_SIDE_M, MIN_SIN_BETA, Frame, wrap_scalar
+from .geometry import MIN_COS_THETA, MIN_SIDE_M, MIN_SIN_BETA, Frame, wrap_angle, wrap_scalar
 from .priority import DLS_EPS, DLS_LAMBDA_MAX, saturate, solve_tasks
 from .state import formation_state
-from .tasks import CentroidTask, ShapeOrientationTask
+from .tasks import CentroidTask, ShapeOrientationTask, ShapeRotationTask
+
+ORIENTATION_ERRORS = ("euler", "rotation")
+"""Task 1's orientation error: wrapped ZYX Euler angles (eq. 21 as printed, SPEC §4) or the rotation
+vector vee(log(R_d R_f^T)) with the angular velocity Jacobian (SPEC §3 item 4, no gimbal lock)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +63,8 @@ def _vector9(v, name: str) -> list[float]:
 class NullSpaceController:
     """Eq. 21 with gains lambda1 (6,) for [d1, d2, beta, phi, theta, psi] and lambda2 (3,) for the
     centroid, in 1/s, and an optional speed limit max_speed_m_s for the fastest vehicle (m/s).
+    orientation_error "rotation" runs task 1 on the rotation error instead (SPEC §3 item 4; its
+    three orientation gains must be equal), always through the general solver.
 
     The object keeps the last valid formation frame, held while the triangle is degenerate (SPEC §3
     item 3). eps and lambda_max are the variable-damping parameters of SPEC §3 item 2.
@@ -71,8 +77,14 @@ class NullSpaceController:
         max_speed_m_s: float | None = None,
         eps: float = DLS_EPS,
         lambda_max: float = DLS_LAMBDA_MAX,
+        orientation_error: str = "euler",
     ) -> None:
-        self.task1 = ShapeOrientationTask(lambda1)
+        if orientation_error not in ORIENTATION_ERRORS:
+            raise ValueError(
+                f"orientation_error must be one of {ORIENTATION_ERRORS}, got {orientation_error!r}"
+            )
+        self.orientation_error = orientation_error
+        self.task1 = (ShapeRotationTask if orientation_error == "rotation" else ShapeOrientationTask)(lambda1)
         self.task2 = CentroidTask(lambda2)
         if max_speed_m_s is not None and not (max_speed_m_s > 0 and math.isfinite(max_speed_m_s)):
             raise ValueError(f"max_speed_m_s must be a positive number of m/s, got {max_speed_m_s!r}")
@@ -118,7 +130,7 @@ class NullSpaceController:
         qdd = _vector9(qdot_d, "qdot_d")
         if not math.isfinite(sum(x) + sum(qd) + sum(qdd)):
             raise ValueError(f"non-finite input: x_enu={x}, q_d={qd}, qdot_d={qdd}")
-        out = self._fast_step(x, qd, qdd)
+        out = self._fast_step(x, qd, qdd) if self.orientation_error == "euler" else None
         return out if out is not None else self._general_step(x, qd, qdd)
 
     def _general_step(self, x: list[float], qd: list[float], qdd: list[float]) -> ControlOutput:
@@ -131,7 +143,8 @@ class NullSpaceController:
         self.task2.set_target(qd[0:3], qdd[0:3])
         xdot, damped = solve_tasks([self.task1, self.task2], state, self._eps, self._lambda_max)
         xdot, saturated = saturate(xdot, self.max_speed_m_s)
-        error = np.concatenate([self.task2.error(state), self.task1.error(state)])
+        error = np.array(qd) - state.q  # reported in q order whichever orientation error drives task 1
+        error[6:9] = wrap_angle(error[6:9])
         return ControlOutput(xdot, state.q, error, state.degenerate, saturated, damped)
 
     def _fast_step(self, x: list[float], qd: list[float], qdd: list[float]) -> ControlOutput | None:

@@ -10,7 +10,8 @@ from typing import Protocol
 
 import numpy as np
 
-from .geometry import wrap_angle
+from .geometry import rot_zyx, wrap_angle
+from .rotation import angular_velocity_jacobian, rotation_vector, world_angular_velocity
 from .state import FormationState
 
 
@@ -84,3 +85,48 @@ class CentroidTask(FormationTask):
     rows = slice(0, 3)
     angle_mask = (False, False, False)
     name = "centroid task"
+
+
+class ShapeRotationTask(FormationTask):
+    """Task 1 with the orientation as a rotation error (SPEC §3 item 4), no gimbal lock.
+
+    Rows: [d1, d2, beta] of J(x), then the frame's world angular velocity Jacobian J_w (3x9).
+    Error: [d1_d - d1, d2_d - d2, beta_d - beta, vee(log(R_d R_f^T))] (m, m, rad, world rad);
+    command: [shape rates + L e_shape, omega_d + lambda e_R]. Targets are given as for
+    ShapeOrientationTask (Euler angles and rates, rad, rad/s). The rotation gain is one number
+    (the last three gains must be equal): a rotation error has no Euler components to weight.
+    """
+
+    rows = slice(3, 9)
+    angle_mask = (False, False, False, True, True, True)
+    name = "shape/rotation task"
+
+    def __init__(self, gain) -> None:
+        super().__init__(gain)
+        if not np.all(self.gain[3:] == self.gain[3]):
+            raise ValueError(
+                f"{self.name}: the orientation gains must be equal (one rotation gain, 1/s), "
+                f"got {self.gain[3:].tolist()}"
+            )
+        self._R_d = np.eye(3)
+        self._omega_d = np.zeros(3)
+
+    def set_target(self, q_d, qdot_d=None) -> None:
+        """[d1, d2, beta, phi, theta, psi] (m, rad) and their rates (m/s, rad/s; default 0)."""
+        super().set_target(q_d, qdot_d)
+        self._R_d = rot_zyx(*self.q_d[3:6])
+        self._omega_d = world_angular_velocity(self.q_d[3:6], self.qdot_d[3:6])
+
+    def error(self, state: FormationState) -> np.ndarray:
+        """[shape error (m, m, rad), rotation vector of R_d R_f^T (world, rad)]."""
+        e_shape = self.q_d[0:3] - state.q[3:6]
+        return np.concatenate((e_shape, rotation_vector(self._R_d @ state.frame.R.T)))
+
+    def jacobian(self, state: FormationState) -> np.ndarray:
+        """[J rows d1, d2, beta; J_w] (6x9)."""
+        return np.vstack((state.J[3:6], angular_velocity_jacobian(state.x, state.frame)))
+
+    def command(self, state: FormationState) -> np.ndarray:
+        """[shape rates, omega_d] + L * error (1/s)."""
+        rates = np.concatenate((self.qdot_d[0:3], self._omega_d))
+        return rates + self.gain * self.error(state)

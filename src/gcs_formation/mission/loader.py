@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs_formation.formation import wrap_angle
+from gcs_formation.formation.controller import ORIENTATION_ERRORS
 from gcs_formation.mission.errors import MissionError
 from gcs_formation.mission.model import (
     AxisSignal,
@@ -62,9 +63,16 @@ def load_mission(path: Path | str) -> Mission:
     name = head.string("name", default=path.stem)
     end_s = head.number("end_s", positive=True)
 
-    gains = root.table("gains", ("lambda1", "lambda2"))
+    gains = root.table("gains", ("lambda1", "lambda2", "orientation_error"))
     lambda1 = gains.scalar_or_vector("lambda1", 6, positive=True)
     lambda2 = gains.scalar_or_vector("lambda2", 3, positive=True)
+    orientation_error = gains.string("orientation_error", "euler", choices=ORIENTATION_ERRORS)
+    if orientation_error == "rotation" and not np.all(lambda1[3:] == lambda1[3]):
+        raise gains.fail(
+            "lambda1",
+            "with orientation_error = 'rotation' the orientation gains (entries 4-6) must be equal, "
+            f"got {lambda1[3:].tolist()}",
+        )
 
     limits = root.table("limits", ("max_speed_m_s",), required=False)
     max_speed = limits.number("max_speed_m_s", None, positive=True) if limits else None
@@ -100,6 +108,7 @@ def load_mission(path: Path | str) -> Mission:
         min_altitude_m=floor,
         geofence=geofence,
         origin=origin,
+        orientation_error=orientation_error,
     )
     if geofence is not None:
         _check_centroid_inside_fence(mission)

@@ -166,6 +166,9 @@ class Mission:
     min_altitude_m: float
     geofence: Geofence | None
     origin: Origin | None
+    orientation_error: str = "euler"
+    """``[gains] orientation_error``: task 1's orientation error, "euler" (eq. 21) or "rotation"
+    (SPEC §3 item 4), see ``formation.controller.ORIENTATION_ERRORS``."""
     _starts: tuple[float, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:

@@ -72,7 +72,10 @@ class FormationTick:
         self.accel_feedforward = accel_feedforward
         self.max_speed_m_s = max_speed_m_s if max_speed_m_s is not None else mission.max_speed_m_s
         self.controller = NullSpaceController(
-            lambda1=mission.lambda1, lambda2=mission.lambda2, max_speed_m_s=self.max_speed_m_s
+            lambda1=mission.lambda1,
+            lambda2=mission.lambda2,
+            max_speed_m_s=self.max_speed_m_s,
+            orientation_error=mission.orientation_error,
         )
         self._floor = mission.min_altitude_m
 
