@@ -119,6 +119,22 @@ async def test_vehicle_clock_rate_is_measured_for_a_sped_up_vehicle():
 
 
 @async_test
+async def test_vehicle_time_never_runs_backwards_when_the_rate_estimate_is_high():
+    async with vehicle_with_peer(1, position_hz=50, clock_rate=5.0) as (v, _):
+        await v.wait_position(timeout=5)
+        seen, drops_without_clamp = [], 0
+        for _ in range(30):  # ~0.3 s: 15 new positions, each 20 ms x (40 - 5) = 0.7 s "behind"
+            v.sim_rate = 40.0  # an over-estimate, as a sped-up clock measured early can give
+            g = v.global_position.value
+            raw = g.time_boot_ms * 1e-3 + (time.monotonic() - g.received_s) * v.sim_rate
+            drops_without_clamp += bool(seen) and raw < seen[-1]
+            seen.append(v.vehicle_time_s())
+            await asyncio.sleep(0.01)  # let positions arrive (pacing, not synchronisation)
+        assert drops_without_clamp > 0  # the extrapolation alone would step back
+        assert seen == sorted(seen)
+
+
+@async_test
 async def test_statustext_landed_state_and_home_are_tracked():
     async with vehicle_with_peer(1) as (v, peer):
         peer.send(peer.conn.mav.extended_sys_state_encode(0, mav2.MAV_LANDED_STATE_ON_GROUND))

@@ -139,6 +139,7 @@ class Vehicle:
         # Vehicle seconds per monotonic second (an emulator's speed-up), measured from
         # GLOBAL_POSITION_INT over windows of >= 0.5 s; 1.0 until measured.
         self.sim_rate = 1.0
+        self._vehicle_time_last_s = -math.inf  # vehicle_time_s never returns less (but for reboots)
         self._rate_anchor: tuple[int, float] | None = None
 
         self._snapshot: Snapshot | None = None
@@ -310,14 +311,23 @@ class Vehicle:
         hb = self.heartbeat.value
         return math.inf if hb is None else time.monotonic() - hb.received_s
 
-    def vehicle_time_s(self, now_s: float | None = None) -> float | None:
+    def vehicle_time_s(self) -> float | None:
         """The vehicle's clock now, s: the latest position's time_boot plus the time since, scaled
-        by ``sim_rate`` (so it follows simulated time when the vehicle runs sped up)."""
+        by ``sim_rate`` (so it follows simulated time when the vehicle runs sped up).
+
+        Never runs backwards: when ``sim_rate`` was estimated a little high, the next position
+        would pull the extrapolation back, and a profile sampled on it (the PX4 climb) would step
+        down. A fall of more than a second is taken as a reboot of the vehicle's clock, and followed.
+        """
         s = self.global_position.value
         if s is None:
             return None
-        now = time.monotonic() if now_s is None else now_s
-        return s.time_boot_ms * 1e-3 + (now - s.received_s) * self.sim_rate
+        t = s.time_boot_ms * 1e-3 + (time.monotonic() - s.received_s) * self.sim_rate
+        last = self._vehicle_time_last_s
+        if last - 1.0 < t < last:
+            t = last
+        self._vehicle_time_last_s = t
+        return t
 
     def set_frame(self, frame: LocalTangentPlane) -> None:
         """Use ``frame`` (shared by every vehicle of the formation) for ``snapshot()``."""
