@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import errno
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import pytest
 from test_link_peer import PymavlinkPeer, async_test, mav2, mavutil
 
+from gcs_formation.logs import FormationCsvWriter
 from gcs_formation.mavlink import Link, TlogWriter
 
 
@@ -106,3 +109,24 @@ def test_flush_if_due_writes_out_at_most_once_per_interval(tmp_path):
         assert not w.flush_if_due(3600.0)  # flushed just now: not due, still buffered
         assert path.stat().st_size == 8 + len(packet)
     assert path.stat().st_size == 2 * (8 + len(packet))  # close writes the rest
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+@pytest.mark.parametrize("kind", ["tlog", "csv"])
+def test_a_full_disk_gives_the_log_up_once_and_never_raises(tmp_path, kind):
+    path = tmp_path / "log"
+    path.symlink_to("/dev/full")
+    failures = []
+    if kind == "tlog":
+        w = TlogWriter(path, on_error=lambda p, e: failures.append((p, e.errno)))
+        for _ in range(100):
+            w.write(b"\xfd" + bytes(20))
+        w.flush()  # ENOSPC here
+        w.write(b"\xfd" + bytes(20))
+    else:
+        w = FormationCsvWriter(path, on_error=lambda p, e: failures.append((p, e.errno)))
+        for k in range(3):
+            w.write_row(k * 0.05, [0.0] * 9, [0.0] * 9, [0.0] * 9)  # flushes each row: ENOSPC
+    w.close()
+    assert failures == [(path, errno.ENOSPC)]
+    assert w.error is not None and w.error.errno == errno.ENOSPC and w.dropped >= 1

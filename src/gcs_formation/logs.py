@@ -6,6 +6,7 @@ formation variables `xf..psi` (m, rad; SPEC §0 order) and their references with
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -56,29 +57,56 @@ class FormationCsvWriter:
     (docs/notes-station.md, tick stalls).
 
     Use as a context manager: ``with FormationCsvWriter(path) as w: w.write_row(t, x, q, q_d)``.
+
+    A write that fails with OSError after opening (disk full, removed) gives the file up: the
+    error is kept in ``error`` (and given to ``on_error``), later rows are counted in ``dropped``,
+    and nothing raises, so a flight goes on without its log rather than stopping mid-air.
     """
 
-    def __init__(self, path: Path | str, *, flush_every_s: float = 0.0, clock=time.monotonic) -> None:
+    def __init__(
+        self, path: Path | str, *, flush_every_s: float = 0.0, clock=time.monotonic, on_error=None
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f: IO[str] = self.path.open("w", encoding="utf-8", newline="", buffering=1 << 20)
         self._f.write(",".join(FORMATION_CSV_COLUMNS) + "\n")
         self.rows = 0
+        self.dropped = 0
+        self.error: OSError | None = None
+        self._on_error = on_error
         self.flush_every_s = flush_every_s
         self._clock = clock
         self._flushed_at = -math.inf
 
     def write_row(self, t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequence[float]) -> None:
         """One tick: mission time t_s (s), x (9,) world ENU m, measured q (9,) and reference q_d (9,)."""
-        self._f.write(_format_row(t_s, x, q, q_d))
+        if self.error is not None:
+            self.dropped += 1
+            return
+        try:
+            self._f.write(_format_row(t_s, x, q, q_d))
+            now = self._clock()
+            if now - self._flushed_at >= self.flush_every_s:
+                self._f.flush()
+                self._flushed_at = now
+        except OSError as e:
+            self._give_up(e)
+            return
         self.rows += 1
-        now = self._clock()
-        if now - self._flushed_at >= self.flush_every_s:
-            self._f.flush()
-            self._flushed_at = now
 
     def close(self) -> None:
-        self._f.close()
+        if self.error is None:
+            try:
+                self._f.close()
+            except OSError as e:
+                self._give_up(e)
+
+    def _give_up(self, e: OSError) -> None:
+        self.error = e
+        with contextlib.suppress(OSError):  # closed even when its last flush fails: buffer lost
+            self._f.close()
+        if self._on_error is not None:
+            self._on_error(self.path, e)
 
     def __enter__(self) -> FormationCsvWriter:
         return self

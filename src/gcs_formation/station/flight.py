@@ -28,6 +28,7 @@ import math
 import signal
 import sys
 import time
+import traceback
 from collections.abc import Coroutine, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
@@ -163,6 +164,7 @@ class FlightReport:
     landed_positions_enu_m: list[list[float]] | None = None
     wall_s: dict[str, float] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
+    log_errors: list[str] = field(default_factory=list)  # a log file given up mid-flight (disk full...)
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
@@ -281,6 +283,12 @@ class Station:
             r.wall_s["total"] = round(time.monotonic() - t0, 3)
             self._finish_report()
 
+    def _log_failed(self, path: Path, e: OSError) -> None:
+        """A log file was given up (disk full, removed): say so once and fly on without it."""
+        text = f"{path}: {e.strerror or e}"
+        self.report.log_errors.append(text)
+        self.status.message(f"fly: warning: logging stopped: {text}; the flight goes on")
+
     def _on_signal(self, signum: int) -> None:
         if self._signal is None:
             self._signal = signum
@@ -301,15 +309,22 @@ class Station:
             exc = task.exception()
             if exc is None:
                 return
-            if isinstance(exc, (UserError, FlightAborted)):
+            if isinstance(exc, FlightAborted):
                 raise exc
-            if isinstance(exc, VehicleError) and not self._armed_any:
-                await self._restore_params()
-                raise self._fail(str(exc)) from None
+            if not self._armed_any:
+                if isinstance(exc, VehicleError):
+                    await self._restore_params()
+                    raise self._fail(str(exc)) from None
+                raise exc
             if isinstance(exc, (_Abort, VehicleError)):
                 await self._emergency_land(str(exc), hold_first=True)
                 raise FlightAborted(f"{exc}; {self._landing_summary}") from None
-            raise exc
+            # Anything else once a vehicle is armed (a bug, an OS error) still lands them first;
+            # the traceback goes to stderr for whoever has to fix it.
+            traceback.print_exception(exc, file=sys.stderr)
+            what = f"unexpected {type(exc).__name__} during {self._stage}: {exc}"
+            await self._emergency_land(what, hold_first=True)
+            raise FlightAborted(f"{what}; {self._landing_summary}") from None
         task.cancel()  # a signal came first
         with contextlib.suppress(BaseException):
             await task
@@ -345,8 +360,11 @@ class Station:
 
     async def _preflight(self) -> None:
         cfg = self.config
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.tlog = TlogWriter(self.log_dir / TLOG_NAME)
+        try:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            self.tlog = TlogWriter(self.log_dir / TLOG_NAME, on_error=self._log_failed)
+        except OSError as e:
+            raise self._fail(f"log directory {self.log_dir}: {e.strerror or e}") from None
         self.status.message(f"fly: {self.mission.name} from {self.mission.source}; logs in {self.log_dir}")
         await self.connect()
 
@@ -595,7 +613,12 @@ class Station:
         cfg, clock, mission, vehicles = self.config, self.clock, self.mission, self.vehicles
         self._stage = "mission"
         self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
-        self.csv = FormationCsvWriter(self.log_dir / FORMATION_CSV_NAME, flush_every_s=1.0)
+        try:
+            self.csv = FormationCsvWriter(
+                self.log_dir / FORMATION_CSV_NAME, flush_every_s=1.0, on_error=self._log_failed
+            )
+        except OSError as e:
+            self._log_failed(self.log_dir / FORMATION_CSV_NAME, e)  # fly on without it
         policy = LinkLossPolicy(cfg.lost_after_s, cfg.land_after_s)
         period = 1.0 / cfg.rate_hz
         mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
@@ -793,6 +816,7 @@ class Station:
 
     # ---- closing -----------------------------------------------------------------------------
     async def _close(self) -> None:
+        """Release everything; each step on its own, so one failure cannot skip the others."""
         for u in self._unsubscribe:
             u()
         for v in self.vehicles:
@@ -800,10 +824,9 @@ class Station:
         for link in self.links:
             with contextlib.suppress(Exception):
                 await link.close()
-        if self.csv is not None:
-            self.csv.close()
-        if self.tlog is not None:
-            self.tlog.close()
+        for writer in (self.csv, self.tlog):
+            if writer is not None:
+                writer.close()  # never raises: a failing disk is reported through _log_failed
 
     def _finish_report(self) -> None:
         r = self.report
