@@ -111,8 +111,9 @@ def test_simulate_command_with_plot_writes_three_files(tmp_path: Path):
 
 @pytest.mark.parametrize(
     ("dt", "fragment"),
-    [("0", "--dt"), ("-0.1", "--dt"), ("nan", "--dt"), ("0.5", "lambda*dt"), ("30", "longer")],
-)
+    [("0", "--dt"), ("-0.1", "--dt"), ("nan", "--dt"), ("0.5", "lambda*dt"), ("30", "longer"),
+     ("1e-9", "at most 1,000,000")],
+)  # fmt: skip
 def test_bad_step_exits_2_with_one_line(tmp_path: Path, dt: str, fragment: str):
     proc = subprocess.run(
         [
@@ -132,6 +133,16 @@ def test_bad_step_exits_2_with_one_line(tmp_path: Path, dt: str, fragment: str):
     )
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and fragment in proc.stderr, proc.stderr
+
+
+def test_an_out_dir_that_is_a_file_exits_2_naming_it(tmp_path: Path):
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    proc = _cli("simulate", str(PAPER), "--out", str(not_a_dir))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"gcs-formation: error: --out {not_a_dir}: cannot make the directory: File exists"
+    ]
 
 
 def test_mission_without_initial_positions_cannot_be_simulated(tmp_path: Path):

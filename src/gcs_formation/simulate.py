@@ -54,6 +54,10 @@ class SimulationResult:
         return e
 
 
+MAX_STEPS = 1_000_000
+"""Steps one simulation may take: its four (steps, 9) float arrays stay near 300 MB."""
+
+
 def time_grid(end_s: float, dt_s: float) -> np.ndarray:
     """0, dt, 2 dt, ... up to and including end_s (the last step is shorter if dt does not divide it)."""
     n = max(1, math.ceil(end_s / dt_s - 1e-9))
@@ -72,6 +76,12 @@ def check_step(mission: Mission, dt_s: float) -> None:
         raise UserError(f"--dt must be a positive number of seconds, got {dt_s!r}")
     if dt_s > mission.end_s:
         raise UserError(f"--dt {dt_s:g} s is longer than the mission ({mission.end_s:g} s)")
+    steps = mission.end_s / dt_s
+    if steps > MAX_STEPS:
+        raise UserError(
+            f"--dt {dt_s:g} s: {steps:.3g} steps for the {mission.end_s:g} s mission, at most "
+            f"{MAX_STEPS:,} (about {MAX_STEPS * 4 * 9 * 8 / 1e6:.0f} MB of arrays); use a larger --dt"
+        )
     lam = float(max(mission.lambda1.max(), mission.lambda2.max()))
     if lam * dt_s >= 1.0:
         raise UserError(
@@ -153,14 +163,23 @@ def run_simulation_cli(mission_path: Path, dt_s: float, out_dir: Path, plot: boo
     """`gcs-formation simulate`: load, simulate, write DIR/formation.csv (and the plots). Returns 0."""
     started = time.perf_counter()
     mission = load_mission(mission_path)
-    result = run_simulation(mission, dt_s, progress=Progress("simulate"))
+    check_step(mission, dt_s)
     csv_path = formation_csv_path(out_dir)
-    write_formation_csv(csv_path, result.t, result.x, result.q, result.q_d)
-    written = [csv_path]
-    if plot:
-        from gcs_formation.plots import plot_run_dir
+    try:  # before the run, so a bad --out costs no simulation
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--out {out_dir}: cannot make the directory: {e.strerror or e}") from None
+    result = run_simulation(mission, dt_s, progress=Progress("simulate"))
+    try:
+        write_formation_csv(csv_path, result.t, result.x, result.q, result.q_d)
+        written = [csv_path]
+        if plot:
+            from gcs_formation.plots import plot_run_dir
 
-        written += plot_run_dir(out_dir)
+            written += plot_run_dir(out_dir)
+    except OSError as e:
+        where = e.filename or csv_path
+        raise UserError(f"--out {out_dir}: cannot write {where}: {e.strerror or e}") from None
     print(f"{_summary(mission, result, dt_s)}; wall time {time.perf_counter() - started:.2f} s")
     for p in written:
         print(f"wrote {p}")

@@ -54,6 +54,11 @@ def read_toml(path: Path) -> dict:
         raise MissionError(path, None, f"not valid TOML: {e}") from None
 
 
+MAX_END_S = 86_400.0
+"""Longest mission, s: a day is far beyond any multirotor's endurance, and the preflight checks
+sample the whole reference."""
+
+
 def load_mission(path: Path | str) -> Mission:
     """Load and validate a mission file (TOML). Raises MissionError naming file, key path and value."""
     path = Path(path)
@@ -62,6 +67,8 @@ def load_mission(path: Path | str) -> Mission:
     head = root.table("mission", ("name", "end_s"))
     name = head.string("name", default=path.stem)
     end_s = head.number("end_s", positive=True)
+    if end_s > MAX_END_S:
+        raise head.bad("end_s", f"must be at most {MAX_END_S:g} s (24 h)", end_s)
 
     gains = root.table("gains", ("lambda1", "lambda2", "orientation_error"))
     lambda1 = gains.scalar_or_vector("lambda1", 6, positive=True)

@@ -108,7 +108,10 @@ class Table:
     ) -> float:
         if not is_number(value):
             raise self.wrong_type(key, "must be a number", value)
-        x = float(value)  # type: ignore[arg-type]
+        try:
+            x = float(value)  # type: ignore[arg-type]
+        except OverflowError:  # a TOML integer of hundreds of digits
+            raise self.bad(key, "must be a finite number", value) from None
         if not math.isfinite(x):
             raise self.bad(key, "must be a finite number", value)
         if positive and not x > 0.0:
