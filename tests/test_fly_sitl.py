@@ -2,7 +2,8 @@
 flavours); the errors at each phase end and the landed positions are checked, the landing by an
 independent pymavlink listener on the vehicles' own telemetry.
 
-Tolerances (docs/notes-station.md; measured over 8 flights at 10x: the worst seen in brackets):
+Tolerances (docs/notes-station.md; measured over 8 flights at 10x: the worst seen in brackets; the
+test flies at 5x):
 
 * phase A end (t = 5 s): |shape| <= 1.0 [0.61], |orientation| <= 0.15 rad [0.052], |centroid|
   <= 0.8 m [0.41]. The mission starts 3.2 m and 135 deg away from its reference; at the flight's
@@ -54,6 +55,9 @@ TOLERANCES = {  # phase: (|[d1, d2, beta]|, |[phi, theta, psi]| rad, |[x, y, z]|
     "B": (0.05, 0.03, 0.12),
     "C": (0.10, 0.05, 0.08),
 }
+# 5x, not the demo's 10x: the phase-A transient is what a stalled station (a 2-core CI VM not
+# scheduling it for tens of ms) hurts most, and at 5x a stall costs half the simulated time.
+SPEEDUP = 5.0
 FINAL_XY_TOL_M = 0.15
 LANDED_Z_TOL_M = 0.05
 
@@ -64,7 +68,10 @@ def test_paper_mission_ends_each_phase_in_tolerance_and_lands_on_the_spec_format
     mission = load_mission(PAPER)
     q = free_out_base()
     status = io.StringIO()
-    with SitlProcess(flavour, homes=paper_homes(), out_base=q) as sitl, Watcher(q) as watcher:
+    with (
+        SitlProcess(flavour, homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
+        Watcher(q) as watcher,
+    ):
         eps = [parse_connection_string(sitl.udpout(i)) for i in range(3)]
         station = Station(mission, eps, tmp_path, FlightConfig(origin=ORIGIN), StatusLine(status, tty=False))
         report = asyncio.run(fly(station))

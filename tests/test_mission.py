@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gcs_formation.formation import inverse
 from gcs_formation.mission import AxisSignal, Mission, Reference, SinusoidTerm, load_mission
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
@@ -113,6 +114,23 @@ def test_phase_without_centroid_or_shape_keeps_the_previous_ones(paper: Mission)
     a, b = paper.phases[0], paper.phases[1]
     assert b.centroid == a.centroid and b.shape == a.shape
     assert b.orientation != a.orientation
+
+
+def test_the_floor_keeps_the_lowest_robot_of_a_tilted_formation_above_it(tmp_path):
+    # Phase A of the paper mission rolled 60 deg and pitched 45 deg, its centroid at z = 0.
+    text = PAPER.read_text(encoding="utf-8").replace("z = 2.0", "z = 0.0", 1)
+    text = text.replace("phi_deg = 0.0", "phi_deg = 60.0", 1).replace(
+        "theta_deg = 0.0", "theta_deg = 45.0", 1
+    )
+    path = tmp_path / "tilted.toml"
+    path.write_text(text, encoding="utf-8")
+    m = load_mission(path)
+    depth = m.phases[0].depth_below_centroid_m
+    assert depth > 0.5  # a level floor on the centroid would put a robot into the ground
+    r = m.reference(1.0, min_altitude_m=1.0)
+    robots_z = inverse(np.array(r.q_d)).reshape(3, 3)[:, 2]
+    assert robots_z.min() == pytest.approx(1.0, abs=1e-9) and r.q_d[2] == pytest.approx(1.0 + depth)
+    assert r.qdot_d[2] == 0.0 and r.qddot_d[2] == 0.0
 
 
 def test_flight_floor_clamps_only_the_centroid_altitude(paper: Mission):

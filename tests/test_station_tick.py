@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 from pathlib import Path
@@ -37,6 +38,27 @@ def test_without_lookahead_the_command_is_eq21_saturated_plus_the_centroid_accel
     )
     assert np.allclose(out.q, ctrl.q) and np.allclose(out.error, ctrl.error)
     assert np.allclose(out.reference.q_d, ref.q_d)
+
+
+def test_a_saturated_command_scales_the_acceleration_feedforward_with_the_velocity():
+    tick = FormationTick(MISSION, max_speed_m_s=0.5)  # the figure-eight needs up to 2.2 m/s
+    x = on_reference(7.3)
+    out = tick.compute(7.3, x)
+    ref = MISSION.reference(7.3, min_altitude_m=1.0)
+    free = NullSpaceController(MISSION.lambda1, MISSION.lambda2).step(x, ref.q_d, ref.qdot_d)
+    k = 0.5 / max(np.linalg.norm(free.xdot_d.reshape(3, 3), axis=1))
+    assert out.command.control.saturated and out.command.control.speed_scale == pytest.approx(k)
+    assert np.allclose(out.command.accel_enu, k * np.array(ref.qddot_d[0:3]))
+
+
+def test_the_acceleration_feedforward_is_capped_at_the_missions_limit():
+    capped = dataclasses.replace(MISSION, flight_max_accel_m_s2=0.2)
+    a = FormationTick(capped, max_speed_m_s=3.0).compute(7.3, on_reference(7.3)).command.accel_enu
+    ref = MISSION.reference(7.3, min_altitude_m=1.0)
+    assert np.linalg.norm(ref.qddot_d[0:3]) > 0.2
+    assert np.linalg.norm(a) == pytest.approx(0.2) and np.allclose(
+        a / 0.2, ref.qddot_d[0:3] / np.linalg.norm(ref.qddot_d[0:3])
+    )
 
 
 def test_on_the_reference_every_vehicle_moves_with_the_centroid_in_phase_a():

@@ -42,6 +42,7 @@ class ControlOutput:
         so the last valid frame was held, or theta is within MIN_COS_THETA of +-pi/2 (gimbal lock).
     saturated: xdot_d was scaled down to the speed limit.
     damped: the damped least-squares inverse was active (sigma_min(J1) < eps).
+    speed_scale: the factor the saturation applied (1.0 when not saturated).
     """
 
     xdot_d: np.ndarray
@@ -50,6 +51,7 @@ class ControlOutput:
     degenerate: bool
     saturated: bool
     damped: bool = False
+    speed_scale: float = 1.0
 
 
 def _vector9(v, name: str) -> list[float]:
@@ -141,11 +143,12 @@ class NullSpaceController:
             self._held = (*f.R.T.reshape(9).tolist(), *f.a_hat.tolist(), *f.b_hat.tolist())
         self.task1.set_target(qd[3:9], qdd[3:9])
         self.task2.set_target(qd[0:3], qdd[0:3])
-        xdot, damped = solve_tasks([self.task1, self.task2], state, self._eps, self._lambda_max)
-        xdot, saturated = saturate(xdot, self.max_speed_m_s)
+        xdot_free, damped = solve_tasks([self.task1, self.task2], state, self._eps, self._lambda_max)
+        xdot, saturated = saturate(xdot_free, self.max_speed_m_s)
+        scale = float(np.linalg.norm(xdot) / np.linalg.norm(xdot_free)) if saturated else 1.0
         error = np.array(qd) - state.q  # reported in q order whichever orientation error drives task 1
         error[6:9] = wrap_angle(error[6:9])
-        return ControlOutput(xdot, state.q, error, state.degenerate, saturated, damped)
+        return ControlOutput(xdot, state.q, error, state.degenerate, saturated, damped, scale)
 
     def _fast_step(self, x: list[float], qd: list[float], qdd: list[float]) -> ControlOutput | None:
         """Eq. 21 in closed form (module docstring), or None when the general solver must decide."""
@@ -254,7 +257,7 @@ class NullSpaceController:
             Xy * u3x + Yy * u3y + Zy * u3z + vcy,
             Xz * u3x + Yz * u3y + Zz * u3z + vcz,
         ]
-        saturated = False
+        saturated, k = False, 1.0
         vmax = self.max_speed_m_s
         if vmax is not None:
             fastest2 = max(
@@ -266,4 +269,4 @@ class NullSpaceController:
                 k = vmax / math.sqrt(fastest2)
                 xdot = [k * c for c in xdot]
                 saturated = True
-        return ControlOutput(np.array(xdot), np.array(q), np.array(e), False, saturated, False)
+        return ControlOutput(np.array(xdot), np.array(q), np.array(e), False, saturated, False, k)

@@ -32,8 +32,11 @@ _PHASE_KEYS = ("name", "start_s", "centroid", "shape", "orientation", "centroid_
 _TERM_KEYS = ("amplitude_m", "omega_rad_s", "phase_deg", "phase_rad", "kind")
 _ORIENTATION_KEYS = ("phi_deg", "phi_rad", "theta_deg", "theta_rad", "psi_deg", "psi_rad")
 
-# Sampling step of the preflight geofence check of the centroid reference, s.
-_FENCE_CHECK_DT_S = 0.01
+_CHECK_DT_S = 0.01  # s, the preflight sampling of the centroid reference
+_CHECK_CHUNK = 100_000  # samples per evaluation (~7 MB of arrays)
+DEFAULT_MAX_ACCEL_M_S2 = 3.0
+"""[flight] max_accel_m_s2 when not given: about what a multirotor's position controller allows
+(ArduCopter's WPNAV_ACCEL is 2.5 m/s^2); the paper mission needs 1.0."""
 
 
 def read_toml(path: Path) -> dict:
@@ -87,11 +90,14 @@ def load_mission(path: Path | str) -> Mission:
     init = root.table("initial_positions", ("r1_enu_m", "r2_enu_m", "r3_enu_m"), required=False)
     initial = np.stack([init.vector(f"r{i}_enu_m", 3) for i in (1, 2, 3)]) if init else None
 
-    flight = root.table("flight", ("takeoff_altitude_m", "min_altitude_m", "max_speed_m_s"), required=False)
+    flight = root.table(
+        "flight", ("takeoff_altitude_m", "min_altitude_m", "max_speed_m_s", "max_accel_m_s2"), required=False
+    )
     flight = flight or Table(path, "flight", {}, ())
     takeoff = flight.number("takeoff_altitude_m", 2.0, positive=True)
     floor = flight.number("min_altitude_m", 1.0, nonnegative=True)
     flight_speed = flight.number("max_speed_m_s", None, positive=True)
+    flight_accel = flight.number("max_accel_m_s2", DEFAULT_MAX_ACCEL_M_S2, positive=True)
     if floor > takeoff:
         raise flight.fail(
             "min_altitude_m", f"must not exceed flight.takeoff_altitude_m = {takeoff:g}, got {floor:g}"
@@ -110,6 +116,7 @@ def load_mission(path: Path | str) -> Mission:
         lambda2=lambda2,
         max_speed_m_s=max_speed,
         flight_max_speed_m_s=flight_speed,
+        flight_max_accel_m_s2=flight_accel,
         initial_positions_enu=initial,
         takeoff_altitude_m=takeoff,
         min_altitude_m=floor,
@@ -117,8 +124,7 @@ def load_mission(path: Path | str) -> Mission:
         origin=origin,
         orientation_error=orientation_error,
     )
-    if geofence is not None:
-        _check_centroid_inside_fence(mission)
+    _check_centroid_reference(mission)
     return mission
 
 
@@ -234,26 +240,40 @@ def _orientation(t: Table) -> Orientation:
     return Orientation(phi_rad=wrap_angle(phi.rad), theta_rad=theta.rad, psi_rad=wrap_angle(psi.rad))
 
 
-def _check_centroid_inside_fence(m: Mission) -> None:
-    """Preflight: the centroid reference (floored at min_altitude_m) stays inside the geofence.
+def _check_centroid_reference(m: Mission) -> None:
+    """The centroid reference, sampled every 10 ms (in chunks: a day-long mission is 8.6 million
+    samples): it stays inside the geofence (the altitude as a flight floors it) and asks for no
+    more acceleration than ``[flight] max_accel_m_s2`` where it is fed forward.
 
     Only the centroid: the robots' own positions are the station's live geofence check.
     """
     fence = m.geofence
-    assert fence is not None
     bounds = [*m.phase_start_times.tolist(), m.end_s]
     for i, phase in enumerate(m.phases):
-        t = np.arange(bounds[i], bounds[i + 1], _FENCE_CHECK_DT_S)
-        p, _, _ = phase.centroid.evaluate(t)
-        for what, limit_key, limit, value in (
-            ("horizontal distance", "max_horizontal_m", fence.max_horizontal_m, np.hypot(p[0], p[1])),
-            ("altitude", "max_altitude_m", fence.max_altitude_m, np.maximum(p[2], m.min_altitude_m)),
-        ):
-            k = int(np.argmax(value))
-            if limit is not None and value[k] > limit:
-                raise MissionError(
-                    m.source,
-                    f"phases[{i}].centroid",
-                    f"reference leaves the geofence: {what} {value[k]:.3g} m at t = {t[k]:.3g} s "
-                    f"> geofence.{limit_key} = {limit:g}",
-                )
+        floor = m.min_altitude_m + phase.depth_below_centroid_m
+        key = f"phases[{i}].centroid"
+        for t0 in np.arange(bounds[i], bounds[i + 1], _CHECK_DT_S * _CHECK_CHUNK):
+            t = np.arange(t0, min(t0 + _CHECK_DT_S * _CHECK_CHUNK, bounds[i + 1]), _CHECK_DT_S)
+            p, _, a = phase.centroid.evaluate(t)
+            checks = []
+            if fence is not None:
+                checks += [
+                    ("leaves the geofence: horizontal distance", "geofence.max_horizontal_m",
+                     fence.max_horizontal_m, np.hypot(p[0], p[1]), "m"),
+                    ("leaves the geofence: altitude", "geofence.max_altitude_m",
+                     fence.max_altitude_m, np.maximum(p[2], floor), "m"),
+                ]  # fmt: skip
+            if phase.centroid_feedforward:
+                checks.append(
+                    ("asks for an acceleration of", "flight.max_accel_m_s2", m.flight_max_accel_m_s2,
+                     np.sqrt((a * a).sum(axis=0)), "m/s^2")
+                )  # fmt: skip
+            for what, limit_key, limit, value, unit in checks:
+                k = int(np.argmax(value))
+                if limit is not None and value[k] > limit:
+                    raise MissionError(
+                        m.source,
+                        key,
+                        f"reference {what} {value[k]:.3g} {unit} at t = {t[k]:.3g} s "
+                        f"> {limit_key} = {limit:g}",
+                    )

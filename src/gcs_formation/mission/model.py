@@ -9,11 +9,13 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
+from gcs_formation.formation import inverse
 from gcs_formation.mission.errors import MissionError
 
 
@@ -113,6 +115,13 @@ class Phase:
         s, o = self.shape, self.orientation
         return _frozen([s.d1_m, s.d2_m, s.beta_rad, o.phi_rad, o.theta_rad, o.psi_rad])
 
+    @cached_property
+    def depth_below_centroid_m(self) -> float:
+        """How far the lowest robot of this phase's reference formation sits below its centroid,
+        m (>= 0; 0 for a level triangle): f^-1 (SPEC §2) of the shape and orientation."""
+        x = inverse(np.concatenate([np.zeros(3), self.q1_d])).reshape(3, 3)
+        return max(0.0, -float(x[:, 2].min()))
+
 
 @dataclass(frozen=True)
 class Geofence:
@@ -160,6 +169,9 @@ class Mission:
     ``simulate``; a flight uses at most ``flight_max_speed_m_s`` too."""
     flight_max_speed_m_s: float | None
     """``[flight] max_speed_m_s``: a flight's speed limit, m/s (None: the station's default)."""
+    flight_max_accel_m_s2: float
+    """``[flight] max_accel_m_s2``: the largest centroid acceleration the reference may ask for
+    (checked at load) and the cap on the acceleration feed-forward a flight sends, m/s^2."""
     initial_positions_enu: np.ndarray | None
     """(3, 3): rows are R1, R2, R3 in world ENU m (simulation only); None if the file gives none."""
     takeoff_altitude_m: float
@@ -196,8 +208,9 @@ class Mission:
 
         Shape and orientation are piecewise constant (their derivatives are 0). The centroid
         derivatives are the exact derivatives of its sinusoids, or 0 in a positioning phase.
-        With `min_altitude_m` the centroid altitude is clamped to at least that (a flight's floor;
-        while clamped its derivatives are 0). The offline simulation does not clamp.
+        With `min_altitude_m` (a flight's floor, m) the centroid altitude is clamped so that the
+        lowest robot of the reference formation is at least that high (while clamped the vertical
+        derivatives are 0). The offline simulation does not clamp.
         """
         i = self.phase_index(t_s)
         phase = self.phases[i]
@@ -205,10 +218,12 @@ class Mission:
         if not phase.centroid_feedforward:
             v = np.zeros(3)
             a = np.zeros(3)
-        if min_altitude_m is not None and p[2] < min_altitude_m:
-            p[2] = min_altitude_m
-            v[2] = 0.0
-            a[2] = 0.0
+        if min_altitude_m is not None:
+            floor = min_altitude_m + phase.depth_below_centroid_m  # the lowest robot at the floor
+            if p[2] < floor:
+                p[2] = floor
+                v[2] = 0.0
+                a[2] = 0.0
         zeros6 = np.zeros(6)
         return Reference(
             t_s=float(t_s),

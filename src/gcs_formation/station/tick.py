@@ -17,6 +17,7 @@ No I/O, no clock: the station calls ``compute`` and sends the result.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +79,7 @@ class FormationTick:
             orientation_error=mission.orientation_error,
         )
         self._floor = mission.min_altitude_m
+        self.max_accel_m_s2 = mission.flight_max_accel_m_s2
 
     def reference(self, t_s: float) -> Reference:
         """The flight's reference at mission time ``t_s``: the mission's, centroid z floored."""
@@ -91,7 +93,13 @@ class FormationTick:
         v = out.xdot_d.reshape(3, 3).copy()
         a = None
         if self.accel_feedforward:
-            a = np.array(ref.qddot_d[0:3], dtype=float)
+            # Scaled with the velocity: a saturated command follows the reference's path slower
+            # than the reference, so the reference's own acceleration would overdrive it. Capped
+            # at the mission's limit (its reference was checked against it at load).
+            a = np.array(ref.qddot_d[0:3], dtype=float) * out.speed_scale
+            norm = math.sqrt(float(a @ a))
+            if norm > self.max_accel_m_s2:
+                a *= self.max_accel_m_s2 / norm
             if self.lead_s:
                 v += self.lead_s * a
         clamped = limit_speed(v, self.max_speed_m_s)
