@@ -3,17 +3,21 @@ vehicles it starts and stops itself, writes logs and plots, and reports the fina
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
+import signal
 import subprocess
 import sys
 import time
 
 import pytest
-from test_fly_helpers import ROOT
+from test_fly_helpers import PAPER, ROOT
 
+from gcs_formation.errors import UserError
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mission import load_mission
+from gcs_formation.station import demo
 from gcs_formation.station.demo import homes_for
 
 
@@ -62,3 +66,26 @@ def test_demo_refuses_a_bad_speedup_before_starting_anything(tmp_path):
     )
     assert r.returncode == 2 and "--speedup must be between" in r.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_a_sitl_that_never_gets_ready_is_stopped_not_orphaned(tmp_path, monkeypatch):
+    started = []
+    make = demo.Sitl.__init__
+
+    def sleeper(self, *args, **kwargs):  # a child that starts but never says "SITL ready"
+        make(self, *args, **kwargs)
+        self.args = [sys.executable, "-c", "import time; time.sleep(60)"]
+        started.append(self)
+
+    monkeypatch.setattr(demo.Sitl, "__init__", sleeper)
+    monkeypatch.setattr(demo, "SITL_START_TIMEOUT_S", 0.5)
+    with pytest.raises(UserError, match=r"did not start within 0\.5 s"):
+        asyncio.run(demo.run_demo(load_mission(PAPER), speedup=10, flavour="ardupilot", out_dir=tmp_path))
+    (sitl,) = started
+    assert sitl.proc is not None and sitl.proc.returncode == -signal.SIGTERM  # ended by its PID
+
+
+def test_the_default_mission_is_found_from_any_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = demo.default_mission_path()
+    assert path.is_file() and path.samefile(PAPER)

@@ -50,7 +50,7 @@ def default_mission_path() -> Path:
     here = Path("configs") / "paper.toml"
     if here.exists():
         return here
-    return Path(__file__).resolve().parents[2] / "configs" / "paper.toml"
+    return Path(__file__).resolve().parents[3] / "configs" / "paper.toml"  # src/gcs_formation/station/
 
 
 def homes_for(
@@ -183,8 +183,8 @@ async def run_demo(
     )
     homes, _ = homes_for(mission, origin)
     sitl = Sitl(flavour, speedup, homes, out_dir / "sitl.log")
-    ports = await sitl.start()
-    try:
+    try:  # start inside: a failed start or a Ctrl-C while it starts still stops the process
+        ports = await sitl.start()
         endpoints = [parse_connection_string(f"udpout:127.0.0.1:{p}") for p in ports]
         cfg = config or FlightConfig()
         if cfg.origin is None:
