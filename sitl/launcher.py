@@ -151,6 +151,13 @@ class Plan:
             self.out = [None] * count
         else:
             self.out = [("127.0.0.1", args.out_base + 10 * i) for i in range(count)]
+        # A vehicle sending its telemetry into another vehicle's listen port would talk to itself.
+        clash = {a[1] for a in self.listen if a[1]} & {a[1] for a in self.out if a and a[0] == "127.0.0.1"}
+        if clash:
+            raise LaunchError(
+                f"--base-port {args.base_port} and --out-base {args.out_base}: port {min(clash)} would be "
+                "both a vehicle's listen port and where a vehicle sends (choose ranges that do not overlap)"
+            )
 
 
 def _fmt_addr(a) -> str:

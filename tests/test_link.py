@@ -51,6 +51,7 @@ def test_good_connection_strings_parse(text, kind, host, port):
         ("udpout:bad host:14550", "host 'bad host' is not"),
         ("/dev/ttyACM0", "unknown scheme '/dev/ttyACM0'"),
         ("udpin:127.0.0.1:port", "port 'port' is not a number"),
+        ("udpin:127.0.0.1:\uff11\uff15\uff10\uff10\uff10", "port '１５０００' is not a number"),  # full-width
     ],
 )
 def test_bad_connection_strings_name_the_string_and_the_problem(text, why):

@@ -78,7 +78,7 @@ def parse_connection_string(text: str) -> Endpoint:
     _check_host(text, host)
     if not port_text:
         raise _bad(text, "missing port")
-    if not port_text.isdigit():
+    if not (port_text.isascii() and port_text.isdigit()):  # str.isdigit accepts "１５" and "²"
         raise _bad(text, f"port {port_text!r} is not a number")
     port = int(port_text)
     low = 0 if kind == "udpin" else 1
