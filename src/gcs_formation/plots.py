@@ -83,7 +83,7 @@ def plot_errors(log: FormationLog, path: Path) -> Path:
         axes[-1].set_xlim(log.t[0], log.t[-1])
     for tc in changes:
         axes[0].annotate(
-            f"{tc:.4g} s", (tc, 1.0), xycoords=("data", "axes fraction"), xytext=(0, 2),
+            f"{tc:.3g} s", (tc, 1.0), xycoords=("data", "axes fraction"), xytext=(0, 2),
             textcoords="offset points", fontsize=8, color="0.3", ha="center", va="bottom",
         )  # fmt: skip
     fig.suptitle(f"Control errors $\\tilde q = q_d - q$ ({_run_name(log)})", fontsize=11)
