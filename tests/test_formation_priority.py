@@ -49,6 +49,16 @@ def test_dls_damps_near_singular_and_stays_bounded(sigma_small):
     assert np.linalg.norm(J_inv, 2) <= 1 / 0.1 + 1e-9  # eps = lambda_max gives ||J#|| <= 1/eps
 
 
+@pytest.mark.parametrize("sigma", [0.0, 0.02, 0.05, 0.08, 0.0999])
+def test_dls_damping_follows_the_spec_profile_between_zero_and_eps(sigma):
+    # SPEC §3 item 2: lambda^2 = lambda_max^2 (1 - (sigma/eps)^2), so the damped inverse of the
+    # small direction is sigma / (sigma^2 + lambda^2); e.g. 5.0 at sigma = eps/2 = 0.05.
+    J_inv, _, damped = dls_inverse(np.diag([1.0, sigma]), eps=0.1, lambda_max=0.1)
+    lam2 = 0.1**2 * (1.0 - (sigma / 0.1) ** 2)
+    assert damped and J_inv[1, 1] == pytest.approx(sigma / (sigma * sigma + lam2), abs=1e-12)
+    assert J_inv[0, 0] == pytest.approx(1.0 / (1.0 + lam2), abs=1e-12)
+
+
 @settings(max_examples=100, deadline=None)
 @given(seeds)
 def test_lower_priority_tasks_never_disturb_higher_ones(seed):

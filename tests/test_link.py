@@ -158,6 +158,27 @@ async def test_udpin_link_hears_a_pymavlink_vehicle_and_answers_the_sender():
 
 
 @async_test
+async def test_udpin_link_answers_a_vehicle_at_its_latest_address():
+    # The vehicle restarts on another source port (a new SITL instance, a radio re-association):
+    # replies must follow it, not go to where it first spoke from.
+    async with Link("udpin:127.0.0.1:0", heartbeat_hz=0) as link:
+        inbox = Inbox()
+        link.add_handler(inbox)
+        port = link.local_address[1]
+        with PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=4, heartbeat_hz=20):  # closed after
+            await inbox.wait(_count("HEARTBEAT", 1, sysid=4))
+        inbox.msgs.clear()
+        with PymavlinkPeer(f"udpout:127.0.0.1:{port}", system_id=4, heartbeat_hz=20) as new:
+            await inbox.wait(_count("HEARTBEAT", 1, sysid=4))
+            msg = link.mav.command_long_encode(4, 1, mav2.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+            link.send(msg, system_id=4)  # to system 4's address, as a Vehicle sends
+            got = await asyncio.to_thread(
+                new.wait, lambda rs: any(r.msg.get_type() == "COMMAND_LONG" for r in rs)
+            )
+            assert any(r.msg.get_type() == "COMMAND_LONG" and r.msg.param1 == 148.0 for r in got)
+
+
+@async_test
 async def test_udpout_link_talks_first_to_a_listening_pymavlink_vehicle():
     with PymavlinkPeer("udpin:127.0.0.1:0", system_id=3, heartbeat_hz=20) as peer:
         async with Link(f"udpout:127.0.0.1:{peer.port}", heartbeat_hz=20) as link:

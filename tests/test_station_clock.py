@@ -3,6 +3,7 @@ current time, median over vehicles, pause/resume, reboot, silence in simulated s
 
 from __future__ import annotations
 
+import itertools
 import random
 
 import pytest
@@ -99,6 +100,20 @@ def test_pause_freezes_mission_time_and_resume_continues_from_there():
     c.resume(t)
     t = feed(c, 2.6, 2.8, rng=rng)
     assert c.mission_time(t) == pytest.approx(frozen + B * 0.2, abs=0.05)
+
+
+def test_every_pause_is_subtracted_not_just_the_last():
+    c, rng, t = started(6)
+    e0 = c.mission_time(t)
+    edges = [2.0, 2.2, 2.4, 2.5, 2.8, 3.0, 3.1, 3.2]  # wall s: fly, hold, fly, hold, fly, hold, fly
+    for k, (a, b) in enumerate(itertools.pairwise(edges)):
+        t = feed(c, a, b, rng=rng)
+        if k in (0, 2, 4):
+            c.pause(t)
+        elif k in (1, 3, 5):
+            c.resume(t)
+    flown = B * (0.2 + 0.1 + 0.2 + 0.1)  # simulated s outside the three holds
+    assert c.mission_time(t) - e0 == pytest.approx(flown, abs=0.05)
 
 
 def test_time_never_goes_back_and_wall_seconds_follow_the_speedup():

@@ -201,6 +201,18 @@ async def test_a_long_reason_sent_in_statustext_chunks_arrives_whole():
 
 
 @async_test
+async def test_an_ack_addressed_to_another_ground_station_is_not_ours():
+    def script(peer, m):
+        if m.command == mav2.MAV_CMD_COMPONENT_ARM_DISARM:  # first a DENIED for GCS 42, then ours
+            peer.send(peer.conn.mav.command_ack_encode(m.command, mav2.MAV_RESULT_DENIED, 0, 0, 42, 190))
+        return default_script(peer, m)
+
+    async with vehicle_with_peer(2, script=script) as (v, _):
+        ack = await v.command_long(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED and ack.target_system == v.link.mav.srcSystem
+
+
+@async_test
 async def test_arm_waits_for_readiness_then_arms():
     script = refusing(
         mav2.MAV_CMD_COMPONENT_ARM_DISARM, mav2.MAV_RESULT_FAILED, "PreArm: Need Position Estimate", times=3
