@@ -134,7 +134,8 @@ def test_dropped_from_1_m_never_goes_below_ground_and_lands():
     assert min(zs) >= 0.0
     assert quad.landed and quad.on_ground
     assert quad.state == (0.0,) * 12
-    assert quad.last_touchdown_speed_m_s == pytest.approx(math.sqrt(2 * P.g_m_s2 * 1.0), rel=0.02)
+    # 4.43 m/s: a 1 m fall under standard gravity (a literal, so that the default g is pinned too).
+    assert quad.last_touchdown_speed_m_s == pytest.approx(math.sqrt(2 * 9.81 * 1.0), rel=0.02)
 
 
 def test_touchdown_levels_the_vehicle_and_keeps_position_and_heading():

@@ -1,6 +1,7 @@
 """The onboard controller flies the airframe: hover, take-off, landing, velocity and position
 tracking, limits and anti-windup, yaw, and refusal of non-finite setpoints (limits on)."""
 
+import dataclasses
 import math
 import random
 
@@ -8,6 +9,7 @@ import pytest
 
 from sitl.frames import wrap_pi
 from sitl.quadrotor import Quadrotor, QuadrotorParams
+from sitl.shaper import sqrt_controller
 from sitl.tracking import Setpoint, TrackingController, TrackingGains
 
 P = QuadrotorParams()
@@ -300,3 +302,17 @@ def test_re_sending_the_same_setpoint_at_20_hz_changes_nothing(sp):
         return quad.state
 
     assert fly(resend_every=5) == fly(resend_every=0)
+
+
+def test_the_vertical_braking_curve_uses_the_limit_of_the_direction_it_decelerates_in():
+    # Closing on a target above means braking a climb, i.e. accelerating downwards (and the
+    # reverse below): with 1 m/s^2 down and 5 m/s^2 up the approach from below must be gentler.
+    P = dataclasses.replace(QuadrotorParams(), max_accel_up_m_s2=5.0, max_accel_down_m_s2=1.0)
+    ctrl = TrackingController(P)
+    g = ctrl.gains
+    kp, f = (1.0 - g.k_pos) / g.period_s, g.brake_fraction
+    up = ctrl._position_feedback(0.0, 0.0, 2.0)[2]
+    down = ctrl._position_feedback(0.0, 0.0, -2.0)[2]
+    assert up == pytest.approx(sqrt_controller(2.0, kp, f * 1.0))
+    assert down == pytest.approx(-sqrt_controller(2.0, kp, f * 5.0))
+    assert 0.0 < up < -down
