@@ -472,6 +472,31 @@ def test_disarm_in_flight_is_refused_unless_forced(ardupilot):
     c.wait_type("EXTENDED_SYS_STATE", lambda e: e.landed_state == M.MAV_LANDED_STATE_ON_GROUND, 3.0)
 
 
+def test_arm_while_falling_after_a_forced_disarm_is_refused_until_on_the_ground(ardupilot):
+    """Force-disarmed at 2 m it falls; an arm (not forced) while it is still in the air is refused
+    with a reason. GUIDED is armable and the estimate is ready, so only the not-landed check stands
+    in the way: once it is on the ground the very same command arms it."""
+    _, c = ardupilot
+    c.takeoff_ardupilot(2.0, SPEED)
+    seen = len(c.texts)
+    # Back to back (a 2 m fall takes 0.64 s, 64 ms of wall time at 10x): the forced disarm, then arm.
+    c.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+    c.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    acks = [c.wait_type("COMMAND_ACK").result for _ in range(2)]
+    assert acks == [M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_FAILED]
+    # Sent after the refusal, so no higher than the vehicle was then: still up, disarmed, falling.
+    lp = c.wait_type("LOCAL_POSITION_NED")
+    assert -lp.z > 1.0 and lp.vz > 0.1, (lp.z, lp.vz)
+    assert c.wait_type("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_IN_AIR
+    assert not c.wait_type("HEARTBEAT").base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    if "Arm: Mode not armable" not in c.texts[seen:]:
+        c.wait_type("STATUSTEXT", lambda s: s.text == "Arm: Mode not armable", 1.0)
+    c.wait_type("EXTENDED_SYS_STATE", lambda e: e.landed_state == M.MAV_LANDED_STATE_ON_GROUND, 3.0)
+    assert c.wait_type("HEARTBEAT").custom_mode == 4  # still GUIDED
+    assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+    c.wait_type("HEARTBEAT", lambda h: h.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 1.0)
+
+
 def test_bad_setpoints_are_rejected_and_never_flown(ardupilot):
     sitl, c = ardupilot
     c.takeoff_ardupilot(2.0, SPEED)
