@@ -94,8 +94,11 @@ def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
     r = station.report
     assert r.outcome == "aborted" and r.holds == 1
     assert CUT_AT_S <= r.mission_time_s < CUT_AT_S + 1.5  # mission time stopped while holding
-    # Hold after ~1 s of silence, land 3 s later (simulated time, within a few ticks).
-    assert 2.7 <= marks["land"] - marks["hold"] <= 3.6, marks
+    # Hold after ~1 s of silence, land 3 s later: the station's record, in the vehicles' time (the
+    # test's own polling of the two moments lags by up to its poll period times the speed-up).
+    events = {e["event"]: e["elapsed_s"] for e in r.events}
+    assert set(events) == {"hold", "land"}, r.events
+    assert 2.85 <= events["land"] - events["hold"] <= 3.15, r.events
     # The others held position: after 1 s of braking they stood still until the landing.
     for i in (1, 3):
         held = [row for row in hist[i] if marks["hold"] + 1.0 <= row[0] <= marks["land"]]
@@ -138,4 +141,8 @@ def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
 
     assert report.outcome == "landed" and report.holds == 1
     assert report.mission_time_s > 19.9
+    hold, resume = report.events  # in the vehicles' time: held while R2 was silent, then resumed
+    assert (hold["event"], resume["event"]) == ("hold", "resume")
+    assert resume["mission_time_s"] == pytest.approx(hold["mission_time_s"], abs=0.06)  # time stood still
+    assert 0.5 < resume["elapsed_s"] - hold["elapsed_s"] < 3.0
     assert np.all(np.linalg.norm(final[:, :2] - SPEC6_FINAL_XY, axis=1) <= 0.15)

@@ -165,6 +165,9 @@ class FlightReport:
     wall_s: dict[str, float] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
     log_errors: list[str] = field(default_factory=list)  # a log file given up mid-flight (disk full...)
+    # What the link-loss policy did, stamped in the vehicles' time: {"elapsed_s": simulated s
+    # since the mission started (holds included), "mission_time_s", "event": "hold" | "resume" | "land"}.
+    events: list[dict] = field(default_factory=list)
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
@@ -282,6 +285,11 @@ class Station:
             await self._close()
             r.wall_s["total"] = round(time.monotonic() - t0, 3)
             self._finish_report()
+
+    def _event(self, what: str, elapsed_s: float, mission_time_s: float) -> None:
+        self.report.events.append(
+            {"elapsed_s": round(elapsed_s, 3), "mission_time_s": round(mission_time_s, 3), "event": what}
+        )
 
     def _log_failed(self, path: Path, e: OSError) -> None:
         """A log file was given up (disk full, removed): say so once and fly on without it."""
@@ -631,6 +639,7 @@ class Station:
             silences = [clock.silence_s(i, now) for i in range(3)]
             decision = policy.update(elapsed, silences)
             if decision.action is LinkAction.LAND:
+                self._event("land", elapsed, clock.mission_time(now))
                 self._lost = {vehicles[i] for i in decision.lost}
                 lost = ", ".join(str(vehicles[i]) for i in decision.lost)
                 raise _Abort(f"link lost: {lost} silent for {max(silences):.1f} s")
@@ -639,6 +648,7 @@ class Station:
                 if not clock.paused:
                     clock.pause(now)
                     self.report.holds += 1
+                    self._event("hold", elapsed, t)
                     lost = ", ".join(str(vehicles[i]) for i in decision.lost)
                     self.status.message(
                         f"fly: link lost: {lost} silent {max(silences):.1f} s: the others hold position, "
@@ -655,6 +665,7 @@ class Station:
                     now = mono()
                     clock.resume(now)
                     t = clock.mission_time(now)
+                    self._event("resume", clock.elapsed(now), t)
                 if t >= mission.end_s:
                     break
                 self.fly_tick(t, now)
