@@ -34,6 +34,11 @@ from gcs_formation.station.flight import EXIT_ABORTED, FlightConfig, Station, fl
 from gcs_formation.station.status import StatusLine
 
 CUT_AT_S = 6.0  # mission time at which R2's telemetry stops reaching the station
+# 5x: R2's traffic goes through the Relay, a thread of this test process, which waits for the
+# GIL while the station computes; on a loaded 2-core machine that added tens of ms per datagram,
+# i.e. seconds of feedback delay at 10x, enough to upset phase C (seen once with two suites
+# running at the same time). At 5x the same wall delay is half the simulated delay.
+SPEEDUP = 5.0
 
 
 async def _wait(pred, timeout_s: float, what: str) -> None:
@@ -57,7 +62,7 @@ def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
     q = free_out_base()
     status = io.StringIO()
     with (
-        SitlProcess(homes=paper_homes(), out_base=q) as sitl,
+        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
         Watcher(q) as watcher,
         Relay(sitl.ports[1]) as relay,
     ):
@@ -113,7 +118,7 @@ def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
 def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
     q = free_out_base()
     with (
-        SitlProcess(homes=paper_homes(), out_base=q) as sitl,
+        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
         Watcher(q) as watcher,
         Relay(sitl.ports[1]) as relay,
     ):
