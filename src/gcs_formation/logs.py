@@ -6,17 +6,16 @@ formation variables `xf..psi` (m, rad; SPEC §0 order) and their references with
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 
 from gcs_formation.errors import UserError
+from gcs_formation.logfile import LogFile, OnError
 
 Q_NAMES: tuple[str, ...] = ("xf", "yf", "zf", "d1", "d2", "beta", "phi", "theta", "psi")
 """Formation variables q in SPEC §0 order (m for the first five, rad for the last four)."""
@@ -64,49 +63,41 @@ class FormationCsvWriter:
     """
 
     def __init__(
-        self, path: Path | str, *, flush_every_s: float = 0.0, clock=time.monotonic, on_error=None
+        self,
+        path: Path | str,
+        *,
+        flush_every_s: float = 0.0,
+        clock=time.monotonic,
+        on_error: OnError | None = None,
     ) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: IO[str] = self.path.open("w", encoding="utf-8", newline="", buffering=1 << 20)
-        self._f.write(",".join(FORMATION_CSV_COLUMNS) + "\n")
+        self._file: LogFile[str] = LogFile(path, "w", on_error=on_error)
+        self.path = self._file.path
+        self._file.write(",".join(FORMATION_CSV_COLUMNS) + "\n")
         self.rows = 0
-        self.dropped = 0
-        self.error: OSError | None = None
-        self._on_error = on_error
         self.flush_every_s = flush_every_s
         self._clock = clock
         self._flushed_at = -math.inf
 
+    @property
+    def error(self) -> OSError | None:
+        return self._file.error
+
+    @property
+    def dropped(self) -> int:
+        return self._file.dropped
+
     def write_row(self, t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequence[float]) -> None:
         """One tick: mission time t_s (s), x (9,) world ENU m, measured q (9,) and reference q_d (9,)."""
-        if self.error is not None:
-            self.dropped += 1
-            return
-        try:
-            self._f.write(_format_row(t_s, x, q, q_d))
-            now = self._clock()
-            if now - self._flushed_at >= self.flush_every_s:
-                self._f.flush()
-                self._flushed_at = now
-        except OSError as e:
-            self._give_up(e)
+        if not self._file.write(_format_row(t_s, x, q, q_d)):
             return
         self.rows += 1
+        now = self._clock()
+        if now - self._flushed_at >= self.flush_every_s:
+            self._file.flush()
+            self._flushed_at = now
 
     def close(self) -> None:
-        if self.error is None:
-            try:
-                self._f.close()
-            except OSError as e:
-                self._give_up(e)
-
-    def _give_up(self, e: OSError) -> None:
-        self.error = e
-        with contextlib.suppress(OSError):  # closed even when its last flush fails: buffer lost
-            self._f.close()
-        if self._on_error is not None:
-            self._on_error(self.path, e)
+        self._file.close()
 
     def __enter__(self) -> FormationCsvWriter:
         return self
