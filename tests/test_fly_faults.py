@@ -81,3 +81,30 @@ def test_a_log_directory_that_cannot_be_made_fails_preflight_with_nothing_armed(
         asyncio.run(fly(station))
     assert info.value.exit_code == EXIT_PREFLIGHT
     assert str(info.value) == f"preflight: log directory {not_a_dir}: File exists; nothing was armed"
+
+
+@pytest.mark.timeout(90)
+def test_cancelling_the_flight_from_outside_lands_every_vehicle_first(tmp_path):
+    # Off the main thread there are no signal handlers: the caller stops a flight by cancelling it.
+    q = free_out_base()
+    with SitlProcess(homes=paper_homes(), out_base=q) as sitl, Watcher(q) as watcher:
+        eps = [parse_connection_string(sitl.udpout(i)) for i in range(3)]
+        station = Station(
+            load_mission(PAPER), eps, tmp_path, FlightConfig(origin=ORIGIN), StatusLine(io.StringIO())
+        )
+
+        async def scenario() -> None:
+            task = asyncio.ensure_future(fly(station, plots=False))
+            deadline = asyncio.get_running_loop().time() + 60
+            while station.report.ticks < 40 and not task.done():
+                assert asyncio.get_running_loop().time() < deadline, "the mission never started"
+                await asyncio.sleep(0.01)  # polling a condition, with a deadline
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+
+        asyncio.run(scenario())
+        watcher.wait_all_landed(timeout_s=20)
+        flew = [watcher.views[i].armed_ever for i in (1, 2, 3)]
+    assert all(flew) and 40 <= station.report.ticks < 400
+    assert "landing: R1 landed, R2 landed, R3 landed" in station._landing_summary

@@ -295,7 +295,8 @@ class Station:
         """A log file was given up (disk full, removed): say so once and fly on without it."""
         text = f"{path}: {e.strerror or e}"
         self.report.log_errors.append(text)
-        self.status.message(f"fly: warning: logging stopped: {text}; the flight goes on")
+        with contextlib.suppress(Exception):  # the terminal may be gone too; the flight is not
+            self.status.message(f"fly: warning: logging stopped: {text}; the flight goes on")
 
     def _on_signal(self, signum: int) -> None:
         if self._signal is None:
@@ -309,12 +310,22 @@ class Station:
         try:
             done, _ = await asyncio.wait({task, sig_wait}, return_when=asyncio.FIRST_COMPLETED)
         except asyncio.CancelledError:
+            # Our caller stops the flight (run() off the main thread has no signal handlers):
+            # what flies lands first; a second cancel stops that wait, like a second Ctrl-C.
             task.cancel()
             sig_wait.cancel()
+            with contextlib.suppress(BaseException):
+                await task
+            if self._armed_any:
+                await self._emergency_land("cancelled", hold_first=self._stage != "landing")
             raise
         if task in done:
             sig_wait.cancel()
-            exc = task.exception()
+            exc = (
+                asyncio.CancelledError("the flight task was cancelled")
+                if task.cancelled()
+                else task.exception()
+            )
             if exc is None:
                 return
             if isinstance(exc, FlightAborted):
@@ -324,14 +335,15 @@ class Station:
                     await self._restore_params()
                     raise self._fail(str(exc)) from None
                 raise exc
-            if isinstance(exc, (_Abort, VehicleError)):
-                await self._emergency_land(str(exc), hold_first=True)
+            hold_first = self._stage != "landing"  # already descending: LAND again, no BRAKE
+            if isinstance(exc, (_Abort, VehicleError, UserError)):
+                await self._emergency_land(str(exc), hold_first=hold_first)
                 raise FlightAborted(f"{exc}; {self._landing_summary}") from None
             # Anything else once a vehicle is armed (a bug, an OS error) still lands them first;
             # the traceback goes to stderr for whoever has to fix it.
             traceback.print_exception(exc, file=sys.stderr)
             what = f"unexpected {type(exc).__name__} during {self._stage}: {exc}"
-            await self._emergency_land(what, hold_first=True)
+            await self._emergency_land(what, hold_first=hold_first)
             raise FlightAborted(f"{what}; {self._landing_summary}") from None
         task.cancel()  # a signal came first
         with contextlib.suppress(BaseException):
@@ -828,16 +840,16 @@ class Station:
     # ---- closing -----------------------------------------------------------------------------
     async def _close(self) -> None:
         """Release everything; each step on its own, so one failure cannot skip the others."""
-        for u in self._unsubscribe:
-            u()
-        for v in self.vehicles:
-            v.close()
+        for release in (*self._unsubscribe, *(v.close for v in self.vehicles)):
+            with contextlib.suppress(Exception):
+                release()
         for link in self.links:
             with contextlib.suppress(Exception):
                 await link.close()
         for writer in (self.csv, self.tlog):
             if writer is not None:
-                writer.close()  # never raises: a failing disk is reported through _log_failed
+                with contextlib.suppress(Exception):  # a failing disk is reported by _log_failed
+                    writer.close()
 
     def _finish_report(self) -> None:
         r = self.report
