@@ -12,7 +12,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcs_formation.formation import inverse
-from gcs_formation.mission import AxisSignal, Mission, Reference, SinusoidTerm, load_mission
+from gcs_formation.mission import (
+    AxisSignal,
+    Mission,
+    MissionError,
+    Reference,
+    SinusoidTerm,
+    check_flyable,
+    load_mission,
+)
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 PI = math.pi
@@ -212,3 +220,45 @@ orientation = { phi_rad = 0.1, theta_deg = -30, psi_deg = 270 }
     np.testing.assert_allclose(
         r.q_d, [1 + 2 * math.sin(2 + PI / 6), 0, 3, 1.5, 2.5, 1.0, 0.1, -PI / 6, -PI / 2], atol=1e-14
     )
+
+
+def _paper_variant(tmp_path, old: str, new: str, name: str) -> Path:
+    text = PAPER.read_text(encoding="utf-8")
+    assert text.count(old) == 1
+    path = tmp_path / name
+    path.write_text(text.replace(old, new), encoding="utf-8")
+    return path
+
+
+def test_a_simulation_only_file_is_not_held_to_flight_limits_but_cannot_be_flown(tmp_path):
+    # omega 1.0 instead of 0.5: 4 m/s^2, over the flight default of 3. Without [flight] the file
+    # is for simulation, where no acceleration limit applies; a flight checks it anyway.
+    text = PAPER.read_text(encoding="utf-8")
+    start = text.index("[flight]")
+    text = text[:start] + text[text.index("[geofence]") :]
+    path = tmp_path / "sim-only.toml"
+    path.write_text(
+        text.replace("amplitude_m = 4.0, omega_rad_s = 0.5", "amplitude_m = 4.0, omega_rad_s = 1.0")
+    )
+    m = load_mission(path)
+    with pytest.raises(MissionError, match=r"phases\[0\]\.centroid: reference asks for an acceleration of 4"):
+        check_flyable(m)
+    check_flyable(load_mission(PAPER))  # the paper mission is flyable
+
+
+@pytest.mark.parametrize(
+    ("omega", "fragment"),
+    [
+        ("314.159", "asks for an acceleration of 9.87e+04 m/s^2 at t = "),  # zero at every 10 ms sample
+        ("1e7", "asks for an acceleration of up to 1e+14 m/s^2 (bound from its terms, too fast to sample)"),
+    ],
+)
+def test_a_fast_term_cannot_hide_between_the_check_samples(tmp_path, omega, fragment):
+    path = _paper_variant(
+        tmp_path, "{ amplitude_m = 4.0, omega_rad_s = 0.5 }",
+        f"{{ amplitude_m = 4.0, omega_rad_s = 0.5 }}, {{ amplitude_m = 1.0, omega_rad_s = {omega} }}",
+        "fast.toml",
+    )  # fmt: skip
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    assert "phases[0].centroid" in str(info.value) and fragment in str(info.value), str(info.value)

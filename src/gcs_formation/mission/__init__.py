@@ -1,7 +1,7 @@
 """Mission files: TOML -> a validated, immutable `Mission` giving q_d(t), q̇_d(t), q̈_d(t) (SPEC §6)."""
 
 from gcs_formation.mission.errors import MissionError
-from gcs_formation.mission.loader import load_mission
+from gcs_formation.mission.loader import check_flyable, load_mission
 from gcs_formation.mission.model import (
     AxisSignal,
     CentroidReference,
@@ -27,5 +27,6 @@ __all__ = [
     "Reference",
     "Shape",
     "SinusoidTerm",
+    "check_flyable",
     "load_mission",
 ]

@@ -34,6 +34,7 @@ _ORIENTATION_KEYS = ("phi_deg", "phi_rad", "theta_deg", "theta_rad", "psi_deg", 
 
 _CHECK_DT_S = 0.01  # s, the preflight sampling of the centroid reference
 _CHECK_CHUNK = 100_000  # samples per evaluation (~7 MB of arrays)
+MAX_SAMPLES = 20_000_000  # per phase (~3 s of checking); beyond it the analytic bound decides
 DEFAULT_MAX_ACCEL_M_S2 = 3.0
 """[flight] max_accel_m_s2 when not given: about what a multirotor's position controller allows
 (ArduCopter's WPNAV_ACCEL is 2.5 m/s^2); the paper mission needs 1.0."""
@@ -93,6 +94,7 @@ def load_mission(path: Path | str) -> Mission:
     flight = root.table(
         "flight", ("takeoff_altitude_m", "min_altitude_m", "max_speed_m_s", "max_accel_m_s2"), required=False
     )
+    flight_given = flight is not None  # a mission for flights: its reference must be flyable
     flight = flight or Table(path, "flight", {}, ())
     takeoff = flight.number("takeoff_altitude_m", 2.0, positive=True)
     floor = flight.number("min_altitude_m", 1.0, nonnegative=True)
@@ -124,7 +126,7 @@ def load_mission(path: Path | str) -> Mission:
         origin=origin,
         orientation_error=orientation_error,
     )
-    _check_centroid_reference(mission)
+    _check_centroid_reference(mission, acceleration=flight_given)
     return mission
 
 
@@ -240,40 +242,77 @@ def _orientation(t: Table) -> Orientation:
     return Orientation(phi_rad=wrap_angle(phi.rad), theta_rad=theta.rad, psi_rad=wrap_angle(psi.rad))
 
 
-def _check_centroid_reference(m: Mission) -> None:
-    """The centroid reference, sampled every 10 ms (in chunks: a day-long mission is 8.6 million
-    samples): it stays inside the geofence (the altitude as a flight floors it) and asks for no
-    more acceleration than ``[flight] max_accel_m_s2`` where it is fed forward.
+def check_flyable(m: Mission) -> None:
+    """MissionError unless ``m``'s centroid reference can be flown: inside the geofence and no
+    more acceleration than ``[flight] max_accel_m_s2`` (its default when the file has no
+    ``[flight]`` table, which ``load_mission`` then checks for the geofence only)."""
+    _check_centroid_reference(m, acceleration=True)
 
-    Only the centroid: the robots' own positions are the station's live geofence check.
+
+def _check_centroid_reference(m: Mission, *, acceleration: bool) -> None:
+    """The centroid reference stays inside the geofence (its altitude as a flight floors it) and,
+    with ``acceleration`` (a flight), asks for no more than ``[flight] max_accel_m_s2`` where it
+    is fed forward. Only the centroid: the robots' own positions are the station's live check.
+
+    Sampled every 10 ms, or 20 samples per period of the phase's fastest sinusoid if that is
+    finer (10 ms would alias a fast term to zero), in chunks (a day-long mission is 8.6 million
+    samples). A phase that would need more than MAX_SAMPLES is judged by the analytic bound of
+    its terms instead (|c| + sum |A| per axis for positions, sum |A| w^2 for acceleration).
     """
-    fence = m.geofence
+    fence = m.geofence or Geofence()
     bounds = [*m.phase_start_times.tolist(), m.end_s]
     for i, phase in enumerate(m.phases):
+        accel_limit = m.flight_max_accel_m_s2 if acceleration and phase.centroid_feedforward else None
+        limits = {  # quantity -> (what, limit key, limit, unit)
+            "horizontal": ("leaves the geofence: horizontal distance", "geofence.max_horizontal_m",
+                           fence.max_horizontal_m, "m"),
+            "altitude": ("leaves the geofence: altitude", "geofence.max_altitude_m",
+                         fence.max_altitude_m, "m"),
+            "accel": ("asks for an acceleration of", "flight.max_accel_m_s2", accel_limit, "m/s^2"),
+        }  # fmt: skip
+        limits = {q: lim for q, lim in limits.items() if lim[2] is not None}
+        if not limits:
+            continue
         floor = m.min_altitude_m + phase.depth_below_centroid_m
         key = f"phases[{i}].centroid"
-        for t0 in np.arange(bounds[i], bounds[i + 1], _CHECK_DT_S * _CHECK_CHUNK):
-            t = np.arange(t0, min(t0 + _CHECK_DT_S * _CHECK_CHUNK, bounds[i + 1]), _CHECK_DT_S)
+        axes = (phase.centroid.x, phase.centroid.y, phase.centroid.z)
+        w_max = max((abs(term.omega_rad_s) for ax in axes for term in ax.terms), default=0.0)
+        dt = min(_CHECK_DT_S, 2.0 * math.pi / (20.0 * w_max)) if w_max > 0 else _CHECK_DT_S
+        if (bounds[i + 1] - bounds[i]) / dt > MAX_SAMPLES:
+            peak = _analytic_peaks(axes, floor)
+            for q, (what, limit_key, limit, unit) in limits.items():
+                if peak[q] > limit:
+                    raise MissionError(
+                        m.source, key, f"reference {what} up to {peak[q]:.3g} {unit} (bound from its "
+                        f"terms, too fast to sample) > {limit_key} = {limit:g}",
+                    )  # fmt: skip
+            continue
+        for t0 in np.arange(bounds[i], bounds[i + 1], dt * _CHECK_CHUNK):
+            t = np.arange(t0, min(t0 + dt * _CHECK_CHUNK, bounds[i + 1]), dt)
             p, _, a = phase.centroid.evaluate(t)
-            checks = []
-            if fence is not None:
-                checks += [
-                    ("leaves the geofence: horizontal distance", "geofence.max_horizontal_m",
-                     fence.max_horizontal_m, np.hypot(p[0], p[1]), "m"),
-                    ("leaves the geofence: altitude", "geofence.max_altitude_m",
-                     fence.max_altitude_m, np.maximum(p[2], floor), "m"),
-                ]  # fmt: skip
-            if phase.centroid_feedforward:
-                checks.append(
-                    ("asks for an acceleration of", "flight.max_accel_m_s2", m.flight_max_accel_m_s2,
-                     np.sqrt((a * a).sum(axis=0)), "m/s^2")
-                )  # fmt: skip
-            for what, limit_key, limit, value, unit in checks:
-                k = int(np.argmax(value))
-                if limit is not None and value[k] > limit:
+            values = {
+                "horizontal": np.hypot(p[0], p[1]),
+                "altitude": np.maximum(p[2], floor),
+                "accel": np.sqrt((a * a).sum(axis=0)),
+            }
+            for q, (what, limit_key, limit, unit) in limits.items():
+                k = int(np.argmax(values[q]))
+                if values[q][k] > limit:
                     raise MissionError(
                         m.source,
                         key,
-                        f"reference {what} {value[k]:.3g} {unit} at t = {t[k]:.3g} s "
+                        f"reference {what} {values[q][k]:.3g} {unit} at t = {t[k]:.3g} s "
                         f"> {limit_key} = {limit:g}",
                     )
+
+
+def _analytic_peaks(axes, floor: float) -> dict[str, float]:
+    """Upper bounds of the horizontal distance, altitude (floored) and acceleration of a centroid
+    signal (constant + sinusoids per axis), m and m/s^2."""
+    reach = [abs(ax.constant_m) + sum(abs(term.amplitude_m) for term in ax.terms) for ax in axes]
+    accel = [sum(abs(term.amplitude_m) * term.omega_rad_s**2 for term in ax.terms) for ax in axes]
+    return {
+        "horizontal": math.hypot(reach[0], reach[1]),
+        "altitude": max(reach[2], floor),
+        "accel": math.hypot(*accel),
+    }

@@ -41,7 +41,7 @@ from gcs_formation.errors import FlightAborted, UserError
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
-from gcs_formation.mission import Mission, load_mission
+from gcs_formation.mission import Mission, check_flyable, load_mission
 from gcs_formation.station.clock import MissionClock
 from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, too_close
 from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
@@ -214,6 +214,7 @@ class Station:
     ) -> None:
         if len(endpoints) != 3:
             raise UserError(f"--vehicles: need 3 connection strings, got {len(endpoints)}")
+        check_flyable(mission)  # a simulation-only file was not checked for flight limits
         self.mission = mission
         self.endpoints = list(endpoints)
         self.log_dir = Path(log_dir)
