@@ -10,6 +10,7 @@ by ``flush``. Pure bookkeeping: times are passed in (monotonic s), no I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 __all__ = ["CHUNK_CHARS", "GAP", "StatusTextJoiner"]
@@ -40,26 +41,32 @@ class _Pending:
 
 class StatusTextJoiner:
     """Feed every STATUSTEXT to ``add``; it returns the whole messages that are now complete,
-    as ``(severity, text)`` in the order they completed."""
+    as ``(severity, text, first_s)`` in the order they completed, ``first_s`` being when their
+    first chunk arrived (so a reason released late still dates from when it was sent). A chunk
+    of an id that completed within ``timeout_s`` (a duplicated datagram) is ignored rather than
+    starting a fragment."""
 
     def __init__(self, timeout_s: float = 2.0) -> None:
         self.timeout_s = timeout_s
         self._pending: dict[int, _Pending] = {}
+        self._done: dict[int, float] = {}  # id -> when it completed (monotonic s)
 
     def add(
         self, severity: int, text: str, msg_id: int, chunk_seq: int, now_s: float
-    ) -> list[tuple[int, str]]:
+    ) -> list[tuple[int, str, float]]:
         """One received STATUSTEXT (``text`` as decoded, NUL-stripped) at monotonic ``now_s``."""
         out = self._expire(now_s)
         if msg_id == 0:
-            out.append((severity, text))
+            out.append((severity, text, now_s))
             return out
         p = self._pending.get(msg_id)
+        if p is None and now_s - self._done.get(msg_id, -math.inf) <= self.timeout_s:
+            return out  # a late duplicate of a message already given out
         if p is None:
             if len(self._pending) >= MAX_PENDING:  # release the oldest, marked incomplete
                 oldest = min(self._pending, key=lambda k: self._pending[k].started_s)
                 q = self._pending.pop(oldest)
-                out.append((q.severity, q.text()))
+                out.append((q.severity, q.text(), q.started_s))
             p = self._pending[msg_id] = _Pending(severity, now_s)
         if chunk_seq < MAX_CHUNKS:
             p.chunks[chunk_seq] = text
@@ -67,15 +74,17 @@ class StatusTextJoiner:
                 p.last_seq = chunk_seq
         if p.complete() or (p.last_seq is None and len(p.chunks) >= MAX_CHUNKS):
             del self._pending[msg_id]
-            out.append((p.severity, p.text()))
+            self._done = {k: t for k, t in self._done.items() if now_s - t <= self.timeout_s}
+            self._done[msg_id] = now_s
+            out.append((p.severity, p.text(), p.started_s))
         return out
 
-    def flush(self) -> list[tuple[int, str]]:
+    def flush(self) -> list[tuple[int, str, float]]:
         """Every message still waiting for chunks, marked where they are missing."""
-        out = [(p.severity, p.text()) for p in self._pending.values()]
+        out = [(p.severity, p.text(), p.started_s) for p in self._pending.values()]
         self._pending.clear()
         return out
 
-    def _expire(self, now_s: float) -> list[tuple[int, str]]:
+    def _expire(self, now_s: float) -> list[tuple[int, str, float]]:
         stale = [k for k, p in self._pending.items() if now_s - p.started_s > self.timeout_s]
-        return [(p.severity, p.text()) for p in (self._pending.pop(k) for k in stale)]
+        return [(p.severity, p.text(), p.started_s) for p in (self._pending.pop(k) for k in stale)]

@@ -274,8 +274,10 @@ class Vehicle:
 
     def _on_statustext(self, m: MAVLinkMessage) -> None:
         now = time.monotonic()
-        for severity, text in self._statustext_joiner.add(m.severity, m.text, m.id, m.chunk_seq, now):
-            s = StatusText(received_s=now, severity=severity, text=text)
+        for severity, text, first_s in self._statustext_joiner.add(
+            m.severity, m.text, m.id, m.chunk_seq, now
+        ):
+            s = StatusText(received_s=first_s, severity=severity, text=text)
             self.statustexts.append(s)
             self.statustext.set(s)
 
