@@ -152,11 +152,13 @@ class Plan:
         else:
             self.out = [("127.0.0.1", args.out_base + 10 * i) for i in range(count)]
         # A vehicle sending its telemetry into another vehicle's listen port would talk to itself.
-        clash = {a[1] for a in self.listen if a[1]} & {a[1] for a in self.out if a and a[0] == "127.0.0.1"}
+        local = ("127.0.0.1", "0.0.0.0", "localhost")  # the vehicles listen on 127.0.0.1
+        clash = {a[1] for a in self.listen if a[1]} & {a[1] for a in self.out if a and a[0] in local}
         if clash:
+            sends = f"--gcs {args.gcs}" if gcs is not None else f"--out-base {args.out_base}"
             raise LaunchError(
-                f"--base-port {args.base_port} and --out-base {args.out_base}: port {min(clash)} would be "
-                "both a vehicle's listen port and where a vehicle sends (choose ranges that do not overlap)"
+                f"--base-port {args.base_port} and {sends}: port {min(clash)} would be both a vehicle's "
+                "listen port and where a vehicle sends (choose ports that do not overlap)"
             )
 
 

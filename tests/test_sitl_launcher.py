@@ -164,6 +164,7 @@ def test_gcs_option_sends_every_vehicle_to_one_address_with_explicit_homes():
         (["--gcs", "127.0.0.1"], "--gcs"),
         (["--base-port", "65535", "--count", "3"], "--base-port"),
         (["--count", "2", "--base-port", "16600", "--out-base", "16601"], "port 16601 would be both"),
+        (["--count", "2", "--base-port", "16600", "--gcs", "0.0.0.0:16601"], "--gcs 0.0.0.0:16601: port"),
     ],
 )
 def test_bad_options_fail_with_one_line_naming_the_option(args, needle):
