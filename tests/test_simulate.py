@@ -145,6 +145,15 @@ def test_an_out_dir_that_is_a_file_exits_2_naming_it(tmp_path: Path):
     ]
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux /proc")
+def test_an_out_dir_that_cannot_be_written_fails_before_the_run():
+    proc = _cli("simulate", str(PAPER), "--out", "/proc/self")
+    assert proc.returncode == 2, proc.stderr
+    first = "gcs-formation: error: --out /proc/self: cannot write /proc/self/formation.csv"
+    assert proc.stderr.startswith(first), proc.stderr
+    assert "simulate: " not in proc.stderr  # no progress: it never ran
+
+
 def test_mission_without_initial_positions_cannot_be_simulated(tmp_path: Path):
     text = PAPER.read_text(encoding="utf-8")
     start = text.index("[initial_positions]")

@@ -169,7 +169,17 @@ def run_simulation_cli(mission_path: Path, dt_s: float, out_dir: Path, plot: boo
         Path(out_dir).mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"--out {out_dir}: cannot make the directory: {e.strerror or e}") from None
-    result = run_simulation(mission, dt_s, progress=Progress("simulate"))
+    existed = csv_path.exists()
+    try:
+        csv_path.open("a").close()  # the probe a permission check cannot be (root, read-only mounts)
+    except OSError as e:
+        raise UserError(f"--out {out_dir}: cannot write {csv_path}: {e.strerror or e}") from None
+    try:
+        result = run_simulation(mission, dt_s, progress=Progress("simulate"))
+    except BaseException:
+        if not existed:
+            csv_path.unlink(missing_ok=True)
+        raise
     try:
         write_formation_csv(csv_path, result.t, result.x, result.q, result.q_d)
         written = [csv_path]
