@@ -73,7 +73,7 @@ class FormationCsvWriter:
         self._file: LogFile[str] = LogFile(path, "w", on_error=on_error)
         self.path = self._file.path
         self._file.write(",".join(FORMATION_CSV_COLUMNS) + "\n")
-        self.rows = 0
+        self.rows = 0  # rows buffered; a flush that fails loses those not yet on disk
         self.flush_every_s = flush_every_s
         self._clock = clock
         self._flushed_at = -math.inf

@@ -27,7 +27,7 @@ class TlogWriter:
         self._file: LogFile[bytes] = LogFile(path, "wb", on_error=on_error)
         self.path = self._file.path
         self._clock = clock
-        self.records = 0
+        self.records = 0  # packets buffered; a flush that fails loses those not yet on disk
         self._flushed_at = -float("inf")  # monotonic s
 
     @property
