@@ -10,7 +10,7 @@ import json
 import os
 
 import pytest
-from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, free_out_base, paper_homes
+from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, free_out_base, paper_homes, wait_until
 
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import parse_connection_string
@@ -95,10 +95,7 @@ def test_cancelling_the_flight_from_outside_lands_every_vehicle_first(tmp_path):
 
         async def scenario() -> None:
             task = asyncio.ensure_future(fly(station, plots=False))
-            deadline = asyncio.get_running_loop().time() + 60
-            while station.report.ticks < 40 and not task.done():
-                assert asyncio.get_running_loop().time() < deadline, "the mission never started"
-                await asyncio.sleep(0.01)  # polling a condition, with a deadline
+            await wait_until(lambda: station.report.ticks >= 40 or task.done(), 60, "40 mission ticks")
             task.cancel()
             with pytest.raises(asyncio.CancelledError):
                 await task

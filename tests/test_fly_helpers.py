@@ -3,6 +3,7 @@ pymavlink listener on the SITL's telemetry, and a UDP relay that can cut one veh
 
 from __future__ import annotations
 
+import asyncio
 import math
 import queue
 import random
@@ -39,6 +40,24 @@ def paper_homes() -> str:
 
     homes, _ = homes_for(load_mission(PAPER), ORIGIN)
     return ";".join(f"{a:.9f},{b:.9f},{c:.3f}" for a, b, c in homes)
+
+
+def until(pred, timeout_s: float, what: str, poll_s: float = 0.002) -> None:
+    """Block until ``pred()`` holds, polling; AssertionError naming ``what`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+async def wait_until(pred, timeout_s: float, what: str, poll_s: float = 0.005) -> None:
+    """``until`` inside an event loop: the flight under test keeps running while it polls."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(poll_s)
 
 
 def free_out_base() -> int:

@@ -25,6 +25,7 @@ from test_fly_helpers import (
     free_out_base,
     paper_homes,
     speed_xy,
+    wait_until,
 )
 
 from gcs_formation.errors import FlightAborted
@@ -39,14 +40,6 @@ CUT_AT_S = 6.0  # mission time at which R2's telemetry stops reaching the statio
 # i.e. seconds of feedback delay at 10x, enough to upset phase C (seen once with two suites
 # running at the same time). At 5x the same wall delay is half the simulated delay.
 SPEEDUP = 5.0
-
-
-async def _wait(pred, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.005)
 
 
 def _flight(sitl: SitlProcess, relay: Relay, tmp_path, status: io.StringIO) -> Station:
@@ -74,13 +67,13 @@ def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
 
         async def scenario() -> BaseException:
             task = asyncio.ensure_future(fly(station, plots=False))
-            await _wait(
+            await wait_until(
                 lambda: station.report.mission_time_s >= CUT_AT_S or task.done(), 60, "mission t = 6 s"
             )
             relay.drop_down = True
-            await _wait(lambda: station.clock.paused or task.done(), 10, "the hold")
+            await wait_until(lambda: station.clock.paused or task.done(), 10, "the hold")
             marks["hold"] = sim_now()
-            await _wait(lambda: station._stage == "emergency landing" or task.done(), 10, "the landing")
+            await wait_until(lambda: station._stage == "emergency landing" or task.done(), 10, "the landing")
             marks["land"] = sim_now()
             try:
                 await task
@@ -126,13 +119,13 @@ def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
 
         async def scenario():
             task = asyncio.ensure_future(fly(station, plots=False))
-            await _wait(
+            await wait_until(
                 lambda: station.report.mission_time_s >= CUT_AT_S or task.done(), 60, "mission t = 6 s"
             )
             relay.drop_down = True
-            await _wait(lambda: station.clock.paused or task.done(), 10, "the hold")
+            await wait_until(lambda: station.clock.paused or task.done(), 10, "the hold")
             # Lost for 2 simulated s in all (held for 1 of them), under the 1 + 3 s that lands all.
-            await _wait(
+            await wait_until(
                 lambda: station.clock.silence_s(1, time.monotonic()) >= 2.0 or task.done(),
                 10,
                 "2 s of silence",

@@ -10,12 +10,11 @@ from __future__ import annotations
 import asyncio
 import io
 import threading
-import time
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, free_out_base, paper_homes
+from test_fly_helpers import ORIGIN, PAPER, SitlProcess, Watcher, free_out_base, paper_homes, until
 
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import parse_connection_string
@@ -26,14 +25,6 @@ from gcs_formation.station.status import StatusLine
 TAKEN_AFTER_TICKS = 40  # 2 s of mission time, in phase A: the formation is moving
 ARDUCOPTER_LOITER = 5
 HEARTBEAT_PERIOD_S = 1.0  # simulated; the station sees the new mode at R2's next HEARTBEAT
-
-
-def _until(pred, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.002)
 
 
 @pytest.mark.timeout(90)
@@ -56,7 +47,7 @@ def test_a_pilot_switching_one_vehicle_to_loiter_mid_mission_lands_all(tmp_path)
 
         def take_over() -> None:
             try:
-                _until(
+                until(
                     lambda: station.report.ticks > TAKEN_AFTER_TICKS or flight_over.is_set(),
                     60,
                     f"{TAKEN_AFTER_TICKS} ticks",
