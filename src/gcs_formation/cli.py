@@ -88,6 +88,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--connect-timeout", type=float, default=15.0, dest="connect_timeout",
         help="seconds to wait for every vehicle's heartbeat and position (default 15)",
     )  # fmt: skip
+    s.add_argument(
+        "--ready-timeout", type=float, default=None, dest="ready_timeout",
+        help="vehicle seconds to wait for every vehicle to report it can fly: GPS fix, position, "
+        "home, EKF, pre-arm (default 120; ArduCopter SITL needs ~41 s from start)",
+    )  # fmt: skip
     s.set_defaults(func=_cmd_fly)
 
     s = sub.add_parser("demo", help="fly the paper's mission against three bundled SITL vehicles")
