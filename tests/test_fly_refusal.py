@@ -1,8 +1,10 @@
-"""A refused command aborts cleanly before the formation moves: R3 (its own SITL process, GPS fix
-after 30 s, ready to arm after 60 s of its time) keeps refusing to arm ("PreArm: Need Position
-Estimate") past the station's 8 s readiness timeout; R1 and R2, armed and climbing by then, land
-and disarm; the formation never starts; exit 3. The same for a PX4 R3 whose setpoints never
-reach it (a relay drops them): it refuses OFFBOARD, and is never armed."""
+"""A vehicle that is not ready, or refuses a command, stops the flight before the formation moves.
+
+R3 (its own SITL process, GPS fix after 30 s, ready after 60 s of its time) does not report
+that it can fly within the station's 8 s readiness timeout: preflight fails naming R3 and what
+it lacks, exit 4, and nothing is armed (the station never arms to probe). A PX4 R3 whose
+setpoints never reach it (a relay drops them) refuses OFFBOARD, and is never armed; R1 and R2,
+armed by then, land: exit 3."""
 
 from __future__ import annotations
 
@@ -16,14 +18,15 @@ from test_fly_helpers import ORIGIN, PAPER, Relay, SitlProcess, Watcher, free_ou
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
-from gcs_formation.station.flight import FlightConfig, Station, fly
+from gcs_formation.station.flight import FlightConfig, PreflightFailed, Station, fly
 from gcs_formation.station.status import StatusLine
 
 
 @pytest.mark.timeout(90)
-def test_a_vehicle_that_refuses_to_arm_aborts_before_the_formation_moves(tmp_path):
+def test_a_vehicle_not_ready_in_time_fails_preflight_naming_what_it_lacks_and_nothing_arms(tmp_path):
     homes = paper_homes().split(";")
     qa, qb = free_out_base(), free_out_base()
+    status = io.StringIO()
     with (
         SitlProcess(count=2, homes=";".join(homes[:2]), out_base=qa) as ready,
         SitlProcess(count=1, homes=homes[2], out_base=qb, extra=("--ready-delay", "60")) as never,
@@ -31,19 +34,21 @@ def test_a_vehicle_that_refuses_to_arm_aborts_before_the_formation_moves(tmp_pat
         Watcher(qb, count=1) as wb,
     ):
         eps = [parse_connection_string(s) for s in (ready.udpout(0), ready.udpout(1), never.udpout(0))]
-        cfg = FlightConfig(origin=ORIGIN, readiness_timeout_s=8.0)  # simulated s
-        station = Station(load_mission(PAPER), eps, tmp_path, cfg, StatusLine(io.StringIO()))
-        with pytest.raises(FlightAborted) as info:
+        cfg = FlightConfig(origin=ORIGIN, ready_timeout_s=8.0)  # simulated s
+        station = Station(load_mission(PAPER), eps, tmp_path, cfg, StatusLine(status))
+        with pytest.raises(PreflightFailed) as info:
             asyncio.run(fly(station))
-        wa.wait_all_landed(timeout_s=15, sysids=(1, 2))
-        flew = [wa.views[i].armed_ever for i in (1, 2)]
-        r3_armed = wb.views[1].armed_ever
+        armed = [wa.views[i].armed_ever for i in (1, 2)] + [wb.views[1].armed_ever]
     msg = str(info.value)
-    assert info.value.exit_code == 3
-    assert msg.startswith("before the formation moved: vehicle R3")
-    assert "not ready to arm" in msg and "PreArm: Need Position Estimate" in msg
-    assert "R1 landed" in msg and "R2 landed" in msg and "R3 not armed" in msg
-    assert all(flew) and not r3_armed
+    assert info.value.exit_code == 4
+    assert msg.startswith("preflight: not ready after 8 s (--ready-timeout): vehicle R3 (system id 1, ")
+    assert "vehicle R1" not in msg and "vehicle R2" not in msg
+    assert "lacks " in msg and "EKF position estimate" in msg and msg.endswith("nothing was armed")
+    assert armed == [False, False, False]
+    lines = status.getvalue().splitlines()
+    assert any("R1 ready after" in x for x in lines) and any("R2 ready after" in x for x in lines)
+    waiting = [x for x in lines if x.startswith("preflight: waiting for readiness")]
+    assert waiting and "R3 needs" in waiting[-1]
     assert station.report.ticks == 0 and not (tmp_path / "formation.csv").exists()
 
 

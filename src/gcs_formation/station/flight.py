@@ -98,7 +98,11 @@ class FlightConfig:
     telemetry_hz: float = 50.0  # sim: GLOBAL_POSITION_INT rate asked of every vehicle
     lost_after_s: float = 1.0  # sim: a vehicle silent for longer is lost; the others hold
     land_after_s: float = 3.0  # sim: still lost after this much holding -> all land
-    readiness_timeout_s: float = 90.0  # sim: arming retried while pre-arm checks refuse
+    # sim: how long preflight waits for every vehicle to report it can fly (GPS fix, position,
+    # home, EKF, pre-arm). ArduCopter SITL needs ~41 s from start, a real GPS cold start up to
+    # ~60 s more; 120 s is about three times the measured SITL figure (--ready-timeout).
+    ready_timeout_s: float = 120.0
+    readiness_timeout_s: float = 90.0  # sim: arming retried while pre-arm checks still refuse
     takeoff_timeout_s: float | None = None  # sim: default 20 + 5 x take-off altitude (m)
     land_timeout_s: float = 60.0  # sim: LAND -> disarmed
     speedup_timeout_s: float = 5.0  # wall: to measure the vehicles' clock rate
@@ -247,6 +251,7 @@ class Station:
         self._restore: list[tuple[Vehicle, str, float]] = []
         self._landing_summary = "the vehicles were told to land"
         self._lost: set[Vehicle] = set()  # not heard from: LAND is sent, no BRAKE first
+        self._background: set[asyncio.Task] = set()  # fire-and-forget requests, kept referenced
 
     # ---- top level ---------------------------------------------------------------------------
     async def run(self) -> FlightReport:
@@ -389,8 +394,10 @@ class Station:
         self.status.message(f"fly: {self.mission.name} from {self.mission.source}; logs in {self.log_dir}")
         await self.connect()
 
-        self._stage_is("preflight: positions")
+        self._stage_is("preflight: readiness")
         await self._all(self._request_streams)
+        await self._wait_ready()
+        self._stage_is("preflight: positions")
         fixes = await self._all(lambda v: v.wait_position(timeout=cfg.connect_timeout_s))
         for v, g in zip(self.vehicles, fixes, strict=True):
             if not all(math.isfinite(c) for c in (g.lat_deg, g.lon_deg, g.alt_amsl_m)) or (
@@ -488,15 +495,82 @@ class Station:
         return handler
 
     async def _request_streams(self, v: Vehicle) -> None:
-        """Positions at telemetry_hz, landed state at 5 Hz; a refusal only costs a note."""
-        for msg_id, hz in (
+        """Positions at telemetry_hz, landed state at 5 Hz, the readiness reports at 2 Hz (HOME
+        at 1 Hz; EKF_STATUS_REPORT from ArduPilot only); a refusal only costs a note."""
+        streams = [
             (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.config.telemetry_hz),
             (mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
-        ):
+            (mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT, 2.0),
+            (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
+            (mavlink2.MAVLINK_MSG_ID_HOME_POSITION, 1.0),
+        ]
+        if v.flavour.name == "ardupilot":
+            streams.append((mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 2.0))
+        for msg_id, hz in streams:
             try:
                 await v.set_message_interval(msg_id, hz)
             except VehicleError as e:
                 self.status.message(f"fly: note: {e} (keeping the vehicle's own stream rate)")
+
+    async def _wait_ready(self) -> None:
+        """Wait until every vehicle can fly, from its own reports (vehicles/readiness.py): GPS
+        fix, a non-zero position, home, ArduPilot's EKF flags, the pre-arm bit. One status line
+        says what each still lacks, in the autopilot's words too; after ``ready_timeout_s``
+        vehicle seconds (wall seconds x the vehicles' measured clock rate), PreflightFailed
+        naming each vehicle not ready and what it lacked. Never arms to probe."""
+        cfg, vehicles = self.config, self.vehicles
+        t0 = time.monotonic()
+        ready_at: dict[Vehicle, float] = {}
+        asked_home: dict[Vehicle, float] = {}
+        shown: tuple = ()
+        while True:
+            now = time.monotonic()
+            rate = float(np.median([max(v.sim_rate, 1e-3) for v in vehicles]))
+            waited = (now - t0) * rate
+            lacks = {v: v.readiness_missing() for v in vehicles}
+            for v, lack in lacks.items():
+                if not lack and v not in ready_at:
+                    ready_at[v] = waited
+                    self.status.message(f"fly: {v.name} ready after {waited:.1f} s")
+                elif (
+                    lack
+                    and v.home.value is None
+                    and v.gps_fix_type.value is not None
+                    and now - asked_home.get(v, -math.inf) > self.clock.wall_s(2.0)
+                ):
+                    # Some autopilots send HOME_POSITION only when asked (and only once home is set).
+                    asked_home[v] = now
+                    task = asyncio.ensure_future(self._ask_home(v))
+                    self._background.add(task)
+                    task.add_done_callback(self._background.discard)
+            if not any(lacks.values()):
+                self.report.wall_s["ready"] = round(now - t0, 3)
+                return
+            if waited > cfg.ready_timeout_s:
+                what = "; ".join(self._not_ready(v, lack) for v, lack in lacks.items() if lack)
+                raise self._fail(
+                    f"not ready after {cfg.ready_timeout_s:g} s (--ready-timeout): {what}"
+                )
+            parts = [f"{v.name} " + ("ready" if not k else "needs " + ", ".join(k)) for v, k in lacks.items()]
+            said = [f"{v.name}: {v.prearm_text.text}" for v in vehicles if lacks[v] and v.prearm_text]
+            line = f"preflight: waiting for readiness {waited:4.0f}/{cfg.ready_timeout_s:g} s  " + "  ".join(
+                parts
+            )
+            if said:
+                line += "  | " + "  ".join(said)
+            changed = (parts, said) != shown
+            shown = (parts, said)
+            self.status.show(line, force=changed)  # each change at once, else at the line's pace
+            await asyncio.sleep(0.1)  # a poll of the reports, not a synchronisation
+
+    @staticmethod
+    def _not_ready(v: Vehicle, lack: list[str]) -> str:
+        said = f' (it said "{v.prearm_text.text}")' if v.prearm_text is not None else ""
+        return f"{v} lacks {', '.join(lack)}{said}"
+
+    async def _ask_home(self, v: Vehicle) -> None:
+        with contextlib.suppress(VehicleError):
+            await v.request_message(mavlink2.MAVLINK_MSG_ID_HOME_POSITION)
 
     async def _world_frame(self) -> LocalTangentPlane:
         """The common ENU frame: the given origin, the mission's [origin], else R1's home."""
@@ -922,12 +996,15 @@ def config_from_args(args, **overrides) -> FlightConfig:
     """FlightConfig from the `fly` options (--rate, --max-speed, --connect-timeout)."""
     max_speed = getattr(args, "max_speed", None)
     timeout = getattr(args, "connect_timeout", None)
+    ready = getattr(args, "ready_timeout", None)
     _positive("--max-speed", max_speed)
     _positive("--connect-timeout", timeout)
+    _positive("--ready-timeout", ready)
     return FlightConfig(
         rate_hz=float(args.rate),
         max_speed_m_s=max_speed,
         connect_timeout_s=timeout if timeout is not None else FlightConfig.connect_timeout_s,
+        ready_timeout_s=ready if ready is not None else FlightConfig.ready_timeout_s,
         **overrides,
     )
 

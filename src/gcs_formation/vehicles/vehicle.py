@@ -35,6 +35,7 @@ from gcs_formation.mavlink.errors import CommandDenied, CommandTimeout, NotReady
 from gcs_formation.mavlink.link import Link
 from gcs_formation.mavlink.tlog import TlogWriter
 from gcs_formation.vehicles.flavours import GENERIC, Flavour, flavour_for
+from gcs_formation.vehicles.readiness import ReadinessFacts, is_prearm_text, missing
 from gcs_formation.vehicles.setpoints import (
     IGNORE_YAW,
     MASK_POSITION,
@@ -133,6 +134,11 @@ class Vehicle:
         self.home: Latest[Home] = Latest("HOME_POSITION")
         self.statustext: Latest[StatusText] = Latest("STATUSTEXT")
         self.statustexts: deque[StatusText] = deque(maxlen=64)
+        # Readiness reports (vehicles/readiness.py): the latest of each, as plain numbers.
+        self.gps_fix_type: Latest[int] = Latest("GPS_RAW_INT")
+        self.ekf_flags: Latest[int] = Latest("EKF_STATUS_REPORT")
+        self.sensors: Latest[tuple[int, int]] = Latest("SYS_STATUS")  # (present, health) bits
+        self.prearm_text: StatusText | None = None  # the latest "PreArm: ..." in its own words
         self._statustext_joiner = StatusTextJoiner()  # long texts come in 50-character chunks
         self.params: dict[str, float] = {}
         self.time_boot_ms: int | None = None  # vehicle clock of the latest timed telemetry
@@ -162,6 +168,9 @@ class Vehicle:
             "EXTENDED_SYS_STATE": self._on_extended_sys_state,
             "HOME_POSITION": self._on_home,
             "STATUSTEXT": self._on_statustext,
+            "GPS_RAW_INT": self._on_gps_raw,
+            "EKF_STATUS_REPORT": self._on_ekf_status,
+            "SYS_STATUS": self._on_sys_status,
             "COMMAND_ACK": self._on_command_ack,
             "PARAM_VALUE": self._on_param_value,
         }
@@ -280,6 +289,17 @@ class Vehicle:
             s = StatusText(received_s=first_s, severity=severity, text=text)
             self.statustexts.append(s)
             self.statustext.set(s)
+            if is_prearm_text(text):
+                self.prearm_text = s
+
+    def _on_gps_raw(self, m: MAVLinkMessage) -> None:
+        self.gps_fix_type.set(m.fix_type)
+
+    def _on_ekf_status(self, m: MAVLinkMessage) -> None:
+        self.ekf_flags.set(m.flags)
+
+    def _on_sys_status(self, m: MAVLinkMessage) -> None:
+        self.sensors.set((m.onboard_control_sensors_present, m.onboard_control_sensors_health))
 
     def _on_command_ack(self, m: MAVLinkMessage) -> None:
         if m.target_system not in (0, self.link.mav.srcSystem):
@@ -307,6 +327,24 @@ class Vehicle:
     def mode(self) -> str | None:
         hb = self.heartbeat.value
         return None if hb is None else hb.mode
+
+    def readiness_facts(self) -> ReadinessFacts:
+        """The latest readiness reports (GPS fix, position, home, EKF, pre-arm), no awaiting."""
+        g, sensors, text = self.global_position.value, self.sensors.value, self.prearm_text
+        return ReadinessFacts(
+            gps_fix_type=self.gps_fix_type.value,
+            lat_deg=None if g is None else g.lat_deg,
+            lon_deg=None if g is None else g.lon_deg,
+            home=self.home.value is not None,
+            ekf_flags=self.ekf_flags.value,
+            sensors_present=None if sensors is None else sensors[0],
+            sensors_health=None if sensors is None else sensors[1],
+            prearm_text=None if text is None else text.text,
+        )
+
+    def readiness_missing(self) -> list[str]:
+        """What this vehicle still lacks to fly, from its reports ([] when ready; readiness.missing)."""
+        return missing(self.readiness_facts(), self.flavour.name)
 
     def seconds_since_heartbeat(self) -> float:
         """Monotonic seconds since the last autopilot HEARTBEAT (inf if none yet)."""
