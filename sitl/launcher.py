@@ -21,6 +21,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import re
 import signal
 import socket
 import sys
@@ -52,6 +53,33 @@ def parse_geodetic(text: str, what: str) -> Geodetic:
         return Geodetic(lat, lon, alt)
     except ValueError as e:
         raise LaunchError(f"{what}: {text!r}: {e}") from None
+
+
+COORDINATE_OPTIONS = ("--home", "--homes")
+_NEGATIVE_START = re.compile(r"^-[0-9.]")
+
+
+def attach_coordinate_values(argv: Sequence[str], options: Sequence[str] = COORDINATE_OPTIONS) -> list[str]:
+    """``--home -35.36,149.17,584`` -> ``--home=-35.36,149.17,584`` before argparse sees it.
+
+    argparse takes a value that starts with "-" and is not a plain number for an option, so a
+    southern or western coordinate typed after a space fails. A value that starts with "-" and a
+    digit or "." right after one of ``options`` is attached with "="; nothing after "--" changes.
+    (gcs_formation.autopilots.common has the same 10 lines: sitl/ never imports gcs_formation.)
+    """
+    out, args = [], list(argv)
+    k = 0
+    while k < len(args):
+        a = args[k]
+        if a == "--":
+            return out + args[k:]
+        if a in options and k + 1 < len(args) and _NEGATIVE_START.match(args[k + 1]):
+            out.append(f"{a}={args[k + 1]}")
+            k += 2
+            continue
+        out.append(a)
+        k += 1
+    return out
 
 
 def parse_hostport(text: str, what: str) -> tuple[str, int]:
@@ -238,7 +266,7 @@ async def run(plan: Plan, stop: asyncio.Event | None = None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: parse ``argv``, run until Ctrl-C/SIGTERM; 0 on a clean stop, 2 on bad options."""
-    args = build_parser().parse_args(list(argv) if argv is not None else None)
+    args = build_parser().parse_args(attach_coordinate_values(sys.argv[1:] if argv is None else argv))
     try:
         plan = Plan(args)
         return asyncio.run(run(plan))

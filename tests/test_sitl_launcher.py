@@ -176,3 +176,31 @@ def test_bad_options_fail_with_one_line_naming_the_option(args, needle):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr
     assert r.stdout == ""
+
+
+@pytest.mark.parametrize("entry", [("-m", "sitl"), ("-m", "gcs_formation.cli", "sitl")])
+def test_southern_and_western_coordinates_as_typed_after_a_space(entry):
+    # argparse alone takes "-35.36,..." for an option: `--home -35.36,...` failed, only `--home=` worked.
+    proc, vehicles = _start(
+        "--count", "1", "--base-port", "0", "--out-base", "0", "--home", "-35.36,-149.17,584", entry=entry
+    )
+    _stop(proc)
+    v = vehicles[0]
+    assert (v["lat"], v["lon"], v["alt"]) == ("-35.3600000", "-149.1700000", "584.000")
+    proc, vehicles = _start(
+        "--base-port", "0", "--out-base", "0", "--homes", "-35.36,149.17,584;-35.37,149.17,585", entry=entry
+    )
+    _stop(proc)
+    expected = [("-35.3600000", "584.000"), ("-35.3700000", "585.000")]
+    assert [(v["lat"], v["alt"]) for v in vehicles] == expected
+
+
+def test_attach_coordinate_values_only_touches_coordinate_values():
+    from sitl.launcher import attach_coordinate_values as attach
+
+    assert attach(["--home", "-35.3,149.1,584", "--count", "2"]) == ["--home=-35.3,149.1,584", "--count", "2"]
+    assert attach(["--homes", "-.5,1,2;3,4,5"]) == ["--homes=-.5,1,2;3,4,5"]
+    assert attach(["--home", "35.3,149.1,584"]) == ["--home", "35.3,149.1,584"]  # argparse handles these
+    assert attach(["--home", "--count", "2"]) == ["--home", "--count", "2"]  # a missing value stays missing
+    assert attach(["--speedup", "-1", "--home"]) == ["--speedup", "-1", "--home"]
+    assert attach(["--", "--home", "-1,2,3"]) == ["--", "--home", "-1,2,3"]
