@@ -45,6 +45,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo_cli(args)
 
 
+def _cmd_arducopter_sitl(args: argparse.Namespace) -> int:
+    from gcs_formation.autopilots.ardupilot import run_cli
+
+    return run_cli(args.arducopter_sitl_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gcs-formation", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -101,6 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot")
     s.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
     s.set_defaults(func=_cmd_demo)
+
+    s = sub.add_parser(
+        "arducopter-sitl",
+        help="start ArduCopter SITL instances (your binary) at a mission's start positions "
+        "(all further arguments go to it: --binary, --mission, ...)",
+        add_help=False,
+        prefix_chars="\0",  # its options are parsed by gcs_formation.autopilots.ardupilot (as `sitl`'s)
+    )
+    s.add_argument("arducopter_sitl_args", nargs=argparse.REMAINDER)
+    s.set_defaults(func=_cmd_arducopter_sitl)
     return p
 
 
