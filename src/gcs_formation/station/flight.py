@@ -38,12 +38,14 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.errors import FlightAborted, UserError
+from gcs_formation.formation import inverse
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
 from gcs_formation.mission import Mission, check_flyable, load_mission
 from gcs_formation.station.clock import MissionClock
 from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, too_close
+from gcs_formation.station.settle import SettleTolerance, SettleWatch
 from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
 from gcs_formation.station.tick import FormationTick, TickOutput
 from gcs_formation.vehicles.vehicle import Vehicle, VehicleError
@@ -105,6 +107,7 @@ class FlightConfig:
     readiness_timeout_s: float = 90.0  # sim: arming retried while pre-arm checks still refuse
     takeoff_timeout_s: float | None = None  # sim: default 20 + 5 x take-off altitude (m)
     land_timeout_s: float = 60.0  # sim: LAND -> disarmed
+    settle: SettleTolerance = field(default_factory=SettleTolerance)  # before LAND (station/settle.py)
     speedup_timeout_s: float = 5.0  # wall: to measure the vehicles' clock rate
     min_separation_m: float = 0.5  # preflight: vehicles closer than this are refused
     origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL); else mission/R1 home
@@ -172,6 +175,8 @@ class FlightReport:
     # What the link-loss policy did, stamped in the vehicles' time: {"elapsed_s": simulated s
     # since the mission started (holds included), "mission_time_s", "event": "hold" | "resume" | "land"}.
     events: list[dict] = field(default_factory=list)
+    # Before LAND: {"settled": bool, "waited_s" after end_s, "worst_position_m", "worst_speed_m_s"}.
+    settle: dict | None = None
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
@@ -252,6 +257,8 @@ class Station:
         self._landing_summary = "the vehicles were told to land"
         self._lost: set[Vehicle] = set()  # not heard from: LAND is sent, no BRAKE first
         self._background: set[asyncio.Task] = set()  # fire-and-forget requests, kept referenced
+        self._settle: SettleWatch | None = None  # after end_s: waiting for the formation to settle
+        self._x_now = np.zeros((3, 3))  # the latest tick's positions, world ENU m
 
     # ---- top level ---------------------------------------------------------------------------
     async def run(self) -> FlightReport:
@@ -548,9 +555,7 @@ class Station:
                 return
             if waited > cfg.ready_timeout_s:
                 what = "; ".join(self._not_ready(v, lack) for v, lack in lacks.items() if lack)
-                raise self._fail(
-                    f"not ready after {cfg.ready_timeout_s:g} s (--ready-timeout): {what}"
-                )
+                raise self._fail(f"not ready after {cfg.ready_timeout_s:g} s (--ready-timeout): {what}")
             parts = [f"{v.name} " + ("ready" if not k else "needs " + ", ".join(k)) for v, k in lacks.items()]
             said = [f"{v.name}: {v.prearm_text.text}" for v in vehicles if lacks[v] and v.prearm_text]
             line = f"preflight: waiting for readiness {waited:4.0f}/{cfg.ready_timeout_s:g} s  " + "  ".join(
@@ -753,9 +758,9 @@ class Station:
                     clock.resume(now)
                     t = clock.mission_time(now)
                     self._event("resume", clock.elapsed(now), t)
-                if t >= mission.end_s:
+                out = self.fly_tick(t, now)
+                if t >= mission.end_s and self._settled(t, out):
                     break
-                self.fly_tick(t, now)
                 self._tick_wall.append(perf() - w0)
                 self._tick_cpu.append(cpu() - c0)
                 if self.status.due():
@@ -767,6 +772,41 @@ class Station:
                 self.report.late_ticks += 1
                 next_elapsed = e_now
             await asyncio.sleep(clock.wall_s(next_elapsed - e_now))
+
+    def _settled(self, t: float, out: TickOutput) -> bool:
+        """After ``end_s``: the formation is held on its final reference until it has settled
+        (``station.settle``), so that LAND, which brakes from the current velocity, lands it in
+        formation; True once settled or after the settle timeout (noted in the report)."""
+        if self._settle is None:
+            self._settle = SettleWatch(self.config.settle, t)
+            self.status.message(
+                f"fly: mission time {t:.2f} s: holding the final formation until it settles "
+                f"(each vehicle within {self.config.settle.position_m:g} m and "
+                f"{self.config.settle.speed_m_s:g} m/s for {self.config.settle.hold_s:g} s, "
+                f"at most {self.config.settle.timeout_s:g} s)"
+            )
+        x_ref = inverse(out.reference.q_d).reshape(3, 3)
+        v = np.array([v.snapshot().velocity_enu_mps for v in self.vehicles], dtype=float)
+        st = self._settle.update(t, self._x_now, x_ref, v)
+        if not (st.settled or st.timed_out):
+            return False
+        waited = t - self._settle.start_s
+        self.report.settle = {
+            "settled": st.settled,
+            "waited_s": round(waited, 3),
+            "worst_position_m": round(st.worst_position_m, 4),
+            "worst_speed_m_s": round(st.worst_speed_m_s, 4),
+        }
+        if st.settled:
+            self.status.message(
+                f"fly: settled {waited:.2f} s after the end (worst {st.worst_position_m:.3f} m)"
+            )
+        else:
+            self.status.message(
+                f"fly: warning: not settled {waited:.1f} s after the end (worst {st.worst_position_m:.3f} m, "
+                f"{st.worst_speed_m_s:.2f} m/s): landing anyway"
+            )
+        return True
 
     def fly_tick(self, t: float, now: float) -> TickOutput:
         """One control tick at mission time ``t`` (s), wall time ``now`` (monotonic s): checks,
@@ -791,6 +831,7 @@ class Station:
         for i, v in enumerate(vehicles):
             v.send_velocity_enu(vel[i], acc)
         # Off the latency path: the formation as of now, for the log and the status line.
+        self._x_now = x_now
         x = x_now.reshape(9)
         out = self.tick.observe(t, x, cmd)
         if self.csv is not None:

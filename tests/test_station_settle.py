@@ -1,0 +1,52 @@
+"""Before LAND the formation must be settled on its final reference (station/settle.py): every
+vehicle close to its final position and slow, without a break for hold_s; or the timeout."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gcs_formation.station.settle import SettleTolerance, SettleWatch
+
+REF = np.array([[1.85, 0.0, 1.0], [-0.92, 1.15, 1.0], [-0.92, -1.15, 1.0]])
+STILL = np.zeros((3, 3))
+TOL = SettleTolerance(position_m=0.02, speed_m_s=0.05, hold_s=0.5, timeout_s=10.0)
+
+
+def test_settles_only_after_holding_inside_the_tolerance_for_hold_s():
+    w = SettleWatch(TOL, start_s=20.0)
+    x = REF + np.array([[0.01, 0, 0], [0, 0, 0], [0, -0.01, 0]])
+    assert not w.update(20.0, x, REF, STILL).settled
+    assert not w.update(20.45, x, REF, STILL).settled
+    st = w.update(20.5, x, REF, STILL)
+    assert st.settled and not st.timed_out and abs(st.worst_position_m - 0.01) < 1e-12
+
+
+def test_a_vehicle_too_far_or_too_fast_restarts_the_hold():
+    w = SettleWatch(TOL, start_s=20.0)
+    w.update(20.0, REF, REF, STILL)
+    fast = STILL.copy()
+    fast[1] = [0.0, 0.06, 0.0]
+    assert not w.update(20.3, REF, REF, fast).settled  # R2 at 0.06 m/s
+    assert not w.update(20.6, REF, REF, STILL).settled  # the hold restarted at 20.6
+    far = REF.copy()
+    far[2, 0] += 0.021
+    assert not w.update(21.2, far, REF, STILL).settled
+    assert not w.update(21.5, REF, REF, STILL).settled
+    assert w.update(22.0, REF, REF, STILL).settled
+
+
+def test_never_settling_times_out_after_timeout_s():
+    w = SettleWatch(TOL, start_s=20.0)
+    far = REF + 0.5
+    st = w.update(29.9, far, REF, STILL)
+    assert not st.settled and not st.timed_out
+    st = w.update(30.0, far, REF, STILL)
+    assert st.timed_out and not st.settled and st.worst_position_m > 0.8
+
+
+def test_non_finite_positions_never_count_as_settled():
+    w = SettleWatch(TOL, start_s=0.0)
+    bad = REF.copy()
+    bad[0, 0] = np.nan
+    for t in (0.0, 0.5, 1.0):
+        assert not w.update(t, bad, REF, STILL).settled
