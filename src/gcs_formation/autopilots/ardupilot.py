@@ -307,9 +307,10 @@ def run_cli(argv: Sequence[str]) -> int:
 
 
 def _print_stopped(sitl: ArduCopterSitl, codes: list[int | None]) -> None:
-    for i, (pid, code) in enumerate(zip(sitl.pids, codes, strict=True)):
+    for i, (pid, code, sig) in enumerate(zip(sitl.pids, codes, sitl.group.signalled, strict=True)):
+        how = f"stopped with {sig}" if sig else "had exited by itself"
         print(
             f"arducopter-sitl: instance {sitl.instances[i]} (sysid {sitl.sysids[i]}, pid {pid}) "
-            f"stopped ({describe_exit(code)}); log {sitl.log_paths[i]}",
+            f"{how} ({describe_exit(code)}); log {sitl.log_paths[i]}",
             file=sys.stderr,
         )

@@ -168,7 +168,7 @@ class SitlExitedEarly(Exception):
         self.label, self.pid, self.returncode = label, pid, returncode
         self.after_s, self.log_path, self.tail = after_s, log_path, tail
         how = describe_exit(returncode)
-        self.headline = f"{label} (pid {pid}) exited by itself ({how}) {after_s:.1f} s after start"
+        self.headline = f"{label} exited by itself ({how}) {after_s:.1f} s after start (pid {pid})"
         super().__init__(self.headline)
 
     def __str__(self) -> str:
@@ -234,6 +234,7 @@ class ChildGroup:
         self.stop_grace_s = stop_grace_s
         self.procs: list[subprocess.Popen] = []
         self.returncodes: list[int | None] = []
+        self.signalled: list[str | None] = []  # per child: the last signal stop() sent it, if any
         self._logs: list = []
         self._started_at = 0.0
 
@@ -294,16 +295,19 @@ class ChildGroup:
         """SIGTERM each running child by its PID, wait up to ``stop_grace_s`` for all, SIGKILL the
         rest, reap every one; return their exit codes (negative: the signal that ended it)."""
         deadline = time.monotonic() + self.stop_grace_s
-        for p in self.procs:
+        self.signalled += [None] * (len(self.procs) - len(self.signalled))
+        for k, p in enumerate(self.procs):
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
-        for p in self.procs:
+                    self.signalled[k] = "SIGTERM"
+        for k, p in enumerate(self.procs):
             try:
                 p.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     p.kill()
+                    self.signalled[k] = "SIGKILL"
                 p.wait()
         for f in self._logs:
             with contextlib.suppress(OSError):
