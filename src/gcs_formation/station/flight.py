@@ -97,6 +97,9 @@ class FlightConfig:
     lookahead_s: float = 0.1  # sim: each command is computed for t + this (vehicles trail ~0.1 s)
     lead_s: float = 0.0  # sim: MAVLINK.md's simpler variant, v + lead * a (0: use lookahead_s)
     accel_feedforward: bool = True  # type_mask 3079 with the mission's centroid acceleration
+    # m/s^2: the error corrections follow the square-root braking curve at this deceleration
+    # (formation/braking.py, docs/notes-transients.md); None: eq. 21's linear corrections.
+    braking_accel_m_s2: float | None = 1.5
     telemetry_hz: float = 50.0  # sim: GLOBAL_POSITION_INT rate asked of every vehicle
     lost_after_s: float = 1.0  # sim: a vehicle silent for longer is lost; the others hold
     land_after_s: float = 3.0  # sim: still lost after this much holding -> all land
@@ -238,6 +241,7 @@ class Station:
             lead_s=cfg.lead_s,
             accel_feedforward=cfg.accel_feedforward,
             max_speed_m_s=self.speed_limit_m_s,
+            braking_accel_m_s2=cfg.braking_accel_m_s2,
         )
         self.clock = MissionClock(3)
         self.links: list[Link] = []

@@ -24,6 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs_formation.formation import ControlOutput, NullSpaceController, direct, wrap_angle
+from gcs_formation.formation.braking import braking_scale
+from gcs_formation.formation.priority import saturate
 from gcs_formation.mission import Mission, Reference
 from gcs_formation.station.safety import limit_speed
 
@@ -39,6 +41,7 @@ class Command:
     velocity_enu: NDArray[np.float64]
     accel_enu: NDArray[np.float64] | None
     clamped: bool  # the per-vehicle speed clamp changed something (after the lead term)
+    correction_scale: float = 1.0  # the braking curve's factor on the error terms (1: eq. 21's own)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -63,11 +66,19 @@ class FormationTick:
         lead_s: float = 0.0,
         accel_feedforward: bool = True,
         max_speed_m_s: float | None = None,
+        braking_accel_m_s2: float | None = None,
     ) -> None:
         """``lead_s`` (s): velocity sent as v + lead * a (MAVLINK.md's recipe; 0 when the station
-        looks ahead instead). ``max_speed_m_s`` (m/s): the flight's speed limit, default the mission's."""
+        looks ahead instead). ``max_speed_m_s`` (m/s): the flight's speed limit, default the mission's.
+        ``braking_accel_m_s2``: scale the error corrections onto the square-root braking curve
+        (formation/braking.py) at this deceleration; None: eq. 21's linear corrections."""
         if not lead_s >= 0.0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s!r}")
+        if braking_accel_m_s2 is not None and not (
+            math.isfinite(braking_accel_m_s2) and braking_accel_m_s2 > 0
+        ):
+            raise ValueError(f"braking_accel_m_s2 must be > 0 m/s^2 or None, got {braking_accel_m_s2!r}")
+        self.braking_accel_m_s2 = braking_accel_m_s2
         self.mission = mission
         self.lead_s = float(lead_s)
         self.accel_feedforward = accel_feedforward
@@ -78,6 +89,11 @@ class FormationTick:
             max_speed_m_s=self.max_speed_m_s,
             orientation_error=mission.orientation_error,
         )
+        # The same law without the speed limit: the braking curve scales its corrections first.
+        self._free = NullSpaceController(
+            lambda1=mission.lambda1, lambda2=mission.lambda2, orientation_error=mission.orientation_error
+        )
+        self._gain = float(max(mission.lambda1.max(), mission.lambda2.max()))
         self._floor = mission.min_altitude_m
         self.max_accel_m_s2 = mission.flight_max_accel_m_s2
 
@@ -89,7 +105,10 @@ class FormationTick:
         """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``
         (9,) world ENU m predicted to that instant: eq. 21 saturated, + lead * a, speed clamp."""
         ref = self.reference(t_s + lookahead_s)
-        out = self.controller.step(x_enu, ref.q_d, ref.qdot_d)
+        if self.braking_accel_m_s2 is None:
+            out, k = self.controller.step(x_enu, ref.q_d, ref.qdot_d), 1.0
+        else:
+            out, k = self._braked_step(x_enu, ref)
         v = out.xdot_d.reshape(3, 3).copy()
         a = None
         if self.accel_feedforward:
@@ -103,7 +122,19 @@ class FormationTick:
             if self.lead_s:
                 v += self.lead_s * a
         clamped = limit_speed(v, self.max_speed_m_s)
-        return Command(ref, out, v, a, clamped)
+        return Command(ref, out, v, a, clamped, k)
+
+    def _braked_step(self, x_enu: NDArray[np.float64], ref: Reference) -> tuple[ControlOutput, float]:
+        """Eq. 21 with its error corrections scaled onto the braking curve, then saturated:
+        xdot = ff + k * correction, ff = eq. 21 at zero error (the references' own rates)."""
+        full = self._free.step(x_enu, ref.q_d, ref.qdot_d)
+        ff = self._free.step(x_enu, full.q, ref.qdot_d).xdot_d  # q_d = q: the error terms vanish
+        corr = full.xdot_d - ff
+        k = braking_scale(corr.reshape(3, 3), self._gain, self.braking_accel_m_s2)
+        free = ff + k * corr
+        xdot, saturated = saturate(free, self.max_speed_m_s)
+        scale = float(np.linalg.norm(xdot) / np.linalg.norm(free)) if saturated else 1.0
+        return ControlOutput(xdot, full.q, full.error, full.degenerate, saturated, full.damped, scale), k
 
     def observe(self, t_s: float, x_enu: NDArray[np.float64], command: Command) -> TickOutput:
         """The formation at mission time ``t_s`` with positions ``x_enu`` (9,) world ENU m, for the
