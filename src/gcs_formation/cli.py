@@ -99,6 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="vehicle seconds to wait for every vehicle to report it can fly: GPS fix, position, "
         "home, EKF, pre-arm (default 120; ArduCopter SITL needs ~41 s from start)",
     )  # fmt: skip
+    s.add_argument(
+        "--braking-accel", type=float, default=None, dest="braking_accel",
+        help="m/s^2: error corrections follow the square-root braking curve at this deceleration "
+        "(default 1.5; 0 = eq. 21's linear corrections)",
+    )  # fmt: skip
     s.set_defaults(func=_cmd_fly)
 
     s = sub.add_parser("demo", help="fly the paper's mission against three bundled SITL vehicles")

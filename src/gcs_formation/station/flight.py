@@ -1016,6 +1016,13 @@ def summary_lines(report: FlightReport) -> list[str]:
         f"{p.orientation_rad:.3f} rad, centroid {p.centroid_m:.3f} m"
         for p in report.phase_ends
     ]
+    st = report.settle
+    if st is not None:
+        how = "settled" if st["settled"] else "NOT settled (landed anyway)"
+        lines.append(
+            f"before LAND: {how} {st['waited_s']:.2f} s after the end, worst vehicle "
+            f"{st['worst_position_m']:.3f} m from its final position, {st['worst_speed_m_s']:.3f} m/s"
+        )
     for name, row in zip(VEHICLE_NAMES, report.landed_positions_enu_m or [], strict=False):
         lines.append(f"{name} on the ground at ({row[0]:.3f}, {row[1]:.3f}, {row[2]:.3f}) m ENU")
     if report.ticks:
@@ -1045,6 +1052,11 @@ def config_from_args(args, **overrides) -> FlightConfig:
     _positive("--max-speed", max_speed)
     _positive("--connect-timeout", timeout)
     _positive("--ready-timeout", ready)
+    braking = getattr(args, "braking_accel", None)
+    if braking is not None:
+        if not (math.isfinite(braking) and braking >= 0):
+            raise UserError(f"--braking-accel must be a number of m/s^2 >= 0 (0 = off), got {braking!r}")
+        overrides.setdefault("braking_accel_m_s2", braking or None)
     return FlightConfig(
         rate_hz=float(args.rate),
         max_speed_m_s=max_speed,
