@@ -1,0 +1,130 @@
+"""The figures a flight of the paper's mission is judged by, from its log directory.
+
+``figures(run_dir)`` reads ``summary.json`` (phase ends, landed positions) and ``formation.csv``
+and returns, as a dict:
+
+* phase A and B end errors: |[d1, d2, beta]| (shape), |[phi, theta, psi]| rad (orientation),
+  |[x, y, z]| m (centroid), the station's own ``phase_ends`` (the last tick of each phase); a
+  run without a summary (``simulate``) gets them from the CSV's last tick before 5 and 15 s;
+* the phase-B RMS centroid error over 8-14.9 s of mission time (steady tracking of the
+  figure-eight, the transient after the 5 s orientation step excluded);
+* the landed x-y distance of each vehicle from SPEC §6's final formation, and the worst one.
+
+``python -m gcs_formation.figures RUN_DIR...`` prints one Markdown table row per run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from gcs_formation.errors import UserError
+from gcs_formation.formation.geometry import wrap_angle
+from gcs_formation.logs import FORMATION_CSV_NAME, read_formation_csv
+
+# SPEC §6: the exact final formation of configs/paper.toml (centroid 0, d1 = d2 = 3, beta = pi/4).
+SPEC6_FINAL_XY = np.array(
+    [
+        [1.8477590650225735, 0.0],
+        [-0.9238795325112867, 1.1480502970952693],
+        [-0.9238795325112867, -1.1480502970952693],
+    ]
+)
+PHASE_ENDS_S = {"A": 5.0, "B": 15.0}  # the paper's schedule (SPEC §6), for runs without a summary
+B_RMS_WINDOW_S = (8.0, 14.9)
+COLUMNS = (
+    ("a_end_shape", "A shape"),
+    ("a_end_orientation_rad", "A orient rad"),
+    ("a_end_centroid_m", "A centroid m"),
+    ("b_end_shape", "B shape"),
+    ("b_end_orientation_rad", "B orient rad"),
+    ("b_end_centroid_m", "B centroid m"),
+    ("b_rms_centroid_m", "B RMS centroid 8-14.9 s m"),
+    ("landed_xy_max_m", "landed x-y max m"),
+)
+
+
+def _norms(e: np.ndarray) -> tuple[float, float, float]:
+    """(|[d1, d2, beta]|, |[phi, theta, psi]|, |[x, y, z]|) of an error q_d - q (SPEC order)."""
+    return float(np.linalg.norm(e[3:6])), float(np.linalg.norm(e[6:9])), float(np.linalg.norm(e[0:3]))
+
+
+def figures(run_dir: Path | str) -> dict:
+    """The run's figures (keys: ``COLUMNS``' plus ``run``, ``outcome``, ``landed_xy_m``); a figure
+    the run has no data for is None. UserError if the directory has no readable formation.csv."""
+    d = Path(run_dir)
+    log = read_formation_csv(d / FORMATION_CSV_NAME)
+    summary = None
+    if (d / "summary.json").exists():
+        try:
+            summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            raise UserError(f"{d / 'summary.json'}: cannot read it: {e}") from None
+    out: dict = {"run": str(d), "outcome": summary.get("outcome") if summary else "simulated"}
+    ends = {p["phase"]: p for p in (summary or {}).get("phase_ends", [])}
+    for phase, boundary in PHASE_ENDS_S.items():
+        k = phase.lower()
+        if phase in ends:
+            s, o, c = ends[phase]["shape"], ends[phase]["orientation_rad"], ends[phase]["centroid_m"]
+        else:
+            before = np.flatnonzero(log.t < boundary)
+            if summary is not None or before.size == 0 or log.t[-1] < boundary - 0.5:
+                s = o = c = None  # a flight that never got there
+            else:
+                e = log.q_d[before[-1]] - log.q[before[-1]]
+                e[6:9] = wrap_angle(e[6:9])
+                s, o, c = _norms(e)
+        out[f"{k}_end_shape"], out[f"{k}_end_orientation_rad"], out[f"{k}_end_centroid_m"] = s, o, c
+    lo, hi = B_RMS_WINDOW_S
+    rows = (log.t >= lo) & (log.t <= hi)
+    err = np.linalg.norm(log.q_d[rows, 0:3] - log.q[rows, 0:3], axis=1)
+    err = err[np.isfinite(err)]
+    out["b_rms_centroid_m"] = float(np.sqrt(np.mean(err**2))) if err.size and log.t[-1] >= hi else None
+    landed = (summary or {}).get("landed_positions_enu_m")
+    if landed:
+        xy = np.linalg.norm(np.asarray(landed, dtype=float)[:, :2] - SPEC6_FINAL_XY, axis=1)
+        out["landed_xy_m"] = [float(v) for v in xy]
+        out["landed_xy_max_m"] = float(xy.max())
+    else:
+        out["landed_xy_m"] = None
+        out["landed_xy_max_m"] = None
+    return out
+
+
+def table_header() -> str:
+    names = ["run", *(h for _, h in COLUMNS)]
+    return "| " + " | ".join(names) + " |\n|" + "---|" * len(names)
+
+
+def table_row(fig: dict) -> str:
+    """One Markdown table row: the run, then ``COLUMNS`` to 3 decimals ('-' when missing)."""
+    cells = [fig["run"]]
+    for key, _ in COLUMNS:
+        v = fig.get(key)
+        cells.append("-" if v is None or not math.isfinite(v) else f"{v:.3f}")
+    return "| " + " | ".join(cells) + " |"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print("usage: python -m gcs_formation.figures RUN_DIR...  (directories with formation.csv)")
+        return 0 if args else 2
+    print(table_header())
+    code = 0
+    for run in args:
+        try:
+            print(table_row(figures(run)), flush=True)
+        except UserError as e:
+            print(f"figures: error: {e}", file=sys.stderr)
+            code = 2
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
