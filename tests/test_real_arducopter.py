@@ -1,0 +1,122 @@
+"""The paper's mission flown by `gcs-formation fly` against three real ArduCopter SITL instances.
+
+Opt-in: runs only when GCS_FORMATION_ARDUCOPTER gives the path of an ArduCopter SITL binary
+(ardupilot/build/sitl/bin/arducopter; README, "Real ArduCopter SITL"):
+
+    GCS_FORMATION_ARDUCOPTER=/path/to/arducopter ./dev test tests/test_real_arducopter.py
+
+Optional: GCS_FORMATION_ARDUCOPTER_DEFAULTS (copter.parm; default: found next to the binary),
+GCS_FORMATION_ARDUCOPTER_OUT_BASE (default 14550: fly listens on 14550, 14560, 14570) and
+GCS_FORMATION_ARDUCOPTER_INSTANCE_BASE (ArduPilot -I of the first instance, default 0), to keep
+clear of another SITL or ground station on this machine.
+
+The launcher starts the three instances at the paper's start positions (speed-up 1) and `fly`
+is started right after them, as a user would: it waits through the SITLs' start-up (GPS lock,
+EKF origin, pre-arm checks: ~40 s) by itself. The figures asserted are the issue's:
+phase A end shape <= 0.2, orientation <= 0.02 rad, centroid <= 0.05 m; phase B end centroid
+<= 0.015 m, B RMS centroid over 8-14.9 s <= 0.02 m; landed x-y within 0.05 m of SPEC §6.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY
+
+from gcs_formation.autopilots import ArduCopterSitl
+from gcs_formation.autopilots.ardupilot import ardupilot_ports
+from gcs_formation.autopilots.common import log_tail, mission_homes
+from gcs_formation.figures import figures, table_header, table_row
+from gcs_formation.mission import load_mission
+
+BINARY = os.environ.get("GCS_FORMATION_ARDUCOPTER", "")
+DEFAULTS = os.environ.get("GCS_FORMATION_ARDUCOPTER_DEFAULTS") or None
+OUT_BASE = int(os.environ.get("GCS_FORMATION_ARDUCOPTER_OUT_BASE", "14550"))
+INSTANCE_BASE = int(os.environ.get("GCS_FORMATION_ARDUCOPTER_INSTANCE_BASE", "0"))
+FLY_TIMEOUT_S = 240.0
+LOCK = Path(tempfile.gettempdir()) / "gcs-formation-wellknown-ports.lock"  # test_fly_wellknown_ports'
+
+LIMITS = {  # the issue's figures
+    "a_end_shape": 0.2,
+    "a_end_orientation_rad": 0.02,
+    "a_end_centroid_m": 0.05,
+    "b_end_centroid_m": 0.015,
+    "b_rms_centroid_m": 0.02,
+    "landed_xy_max_m": 0.05,
+}
+
+pytestmark = pytest.mark.skipif(
+    not BINARY,
+    reason="GCS_FORMATION_ARDUCOPTER is not set: set it to the path of an ArduCopter SITL binary "
+    "(ardupilot/build/sitl/bin/arducopter) to fly against real ArduCopter",
+)
+
+
+@contextlib.contextmanager
+def ports_for_us(out_ports: list[int], instances: list[int]):
+    """The well-known ports' lock when we use 14550 (as test_fly_wellknown_ports does), then a
+    skip if anything is bound to our ports or to the instances' own UDP ports."""
+    with open(LOCK, "w") as f:
+        if 14550 in out_ports:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        pytest.skip(f"another test holds {LOCK}")
+                    time.sleep(0.2)
+        wanted = [(p, "fly's") for p in out_ports]
+        wanted += [(p, f"instance {n}'s {use}") for n in instances for p, use in ardupilot_ports(n).items()]
+        for port, what in wanted:
+            kind = socket.SOCK_STREAM if "TCP" in what else socket.SOCK_DGRAM
+            s = socket.socket(socket.AF_INET, kind)
+            try:
+                s.bind(("127.0.0.1", port))  # no SO_REUSEADDR: fails if anyone is bound there
+            except OSError as e:
+                pytest.skip(f"port {port} ({what}) is taken ({e.strerror}): another SITL or GCS runs")
+            finally:
+                s.close()
+        yield
+
+
+@pytest.mark.wellknown_ports
+@pytest.mark.timeout(FLY_TIMEOUT_S + 60)
+def test_paper_mission_on_three_real_arducopter_sitl_meets_the_issues_figures(tmp_path):
+    plan = mission_homes(load_mission(PAPER), 3)
+    log_dir = tmp_path / "fly"
+    sitl = ArduCopterSitl(BINARY, DEFAULTS, plan.homes, 1.0, tmp_path / "sitl", OUT_BASE, INSTANCE_BASE)
+    with ports_for_us(sitl.out_ports, sitl.instances), sitl:
+        try:
+            fly = subprocess.run(
+                [
+                    sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", sitl.vehicles_arg,
+                    "--mission", str(PAPER), "--log", str(log_dir),
+                ],
+                cwd=ROOT, capture_output=True, text=True, timeout=FLY_TIMEOUT_S,
+            )  # fmt: skip
+        finally:
+            tails = "\n".join(f"--- {p}:\n{log_tail(p, 8)}" for p in sitl.log_paths)
+        sitl.poll()  # no instance exited by itself during the flight
+    assert fly.returncode == 0, f"fly exited {fly.returncode}:\n{fly.stderr[-3000:]}\n{tails}"
+
+    f = figures(log_dir)
+    print(f"\n{table_header()}\n{table_row(f)}")
+    # The same comparison as the bundled-SITL smoke test (tests/test_fly_sitl.py): SPEC §6's x-y.
+    landed = np.array(json.loads((log_dir / "summary.json").read_text())["landed_positions_enu_m"])
+    xy = np.linalg.norm(landed[:, :2] - SPEC6_FINAL_XY, axis=1)
+    assert np.allclose(xy, f["landed_xy_m"])
+    over = {k: (f[k], lim) for k, lim in LIMITS.items() if f[k] is None or not f[k] <= lim}
+    assert not over, f"figures over the issue's limits (value, limit): {over}\n{table_row(f)}"
