@@ -533,6 +533,7 @@ class Station:
         t0 = time.monotonic()
         ready_at: dict[Vehicle, float] = {}
         asked_home: dict[Vehicle, float] = {}
+        asked_checks: dict[Vehicle, float] = {}
         shown: tuple = ()
         while True:
             now = time.monotonic()
@@ -551,16 +552,23 @@ class Station:
                 ):
                     # Some autopilots send HOME_POSITION only when asked (and only once home is set).
                     asked_home[v] = now
-                    task = asyncio.ensure_future(self._ask_home(v))
-                    self._background.add(task)
-                    task.add_done_callback(self._background.discard)
+                    self._in_background(self._ask(v, mavlink2.MAV_CMD_REQUEST_MESSAGE, 242))
+                if lack and now - asked_checks.get(v, -math.inf) > self.clock.wall_s(5.0):
+                    # The autopilot's own words on what fails ("PreArm: ..."): ArduPilot reports
+                    # its pre-arm failures on request; this is a check, not an arming attempt.
+                    asked_checks[v] = now
+                    self._in_background(self._ask(v, mavlink2.MAV_CMD_RUN_PREARM_CHECKS))
             if not any(lacks.values()):
                 self.report.wall_s["ready"] = round(now - t0, 3)
                 return
             if waited > cfg.ready_timeout_s:
                 what = "; ".join(self._not_ready(v, lack) for v, lack in lacks.items() if lack)
                 raise self._fail(f"not ready after {cfg.ready_timeout_s:g} s (--ready-timeout): {what}")
-            parts = [f"{v.name} " + ("ready" if not k else "needs " + ", ".join(k)) for v, k in lacks.items()]
+            # The line names what is missing; the failure message gives the details.
+            parts = [
+                f"{v.name} " + ("ready" if not k else "needs " + ", ".join(x.split(" (")[0] for x in k))
+                for v, k in lacks.items()
+            ]
             said = [f"{v.name}: {v.prearm_text.text}" for v in vehicles if lacks[v] and v.prearm_text]
             line = f"preflight: waiting for readiness {waited:4.0f}/{cfg.ready_timeout_s:g} s  " + "  ".join(
                 parts
@@ -577,9 +585,15 @@ class Station:
         said = f' (it said "{v.prearm_text.text}")' if v.prearm_text is not None else ""
         return f"{v} lacks {', '.join(lack)}{said}"
 
-    async def _ask_home(self, v: Vehicle) -> None:
+    async def _ask(self, v: Vehicle, command: int, *params: float) -> None:
+        """A request whose refusal changes nothing (the readiness reports decide)."""
         with contextlib.suppress(VehicleError):
-            await v.request_message(mavlink2.MAVLINK_MSG_ID_HOME_POSITION)
+            await v.command_long(command, *params, tries=1)
+
+    def _in_background(self, coro: Coroutine[Any, Any, None]) -> None:
+        task = asyncio.ensure_future(coro)
+        self._background.add(task)
+        task.add_done_callback(self._background.discard)
 
     async def _world_frame(self) -> LocalTangentPlane:
         """The common ENU frame: the given origin, the mission's [origin], else R1's home."""
@@ -960,6 +974,8 @@ class Station:
     # ---- closing -----------------------------------------------------------------------------
     async def _close(self) -> None:
         """Release everything; each step on its own, so one failure cannot skip the others."""
+        for task in list(self._background):
+            task.cancel()
         for release in (*self._unsubscribe, *(v.close for v in self.vehicles)):
             with contextlib.suppress(Exception):
                 release()
