@@ -569,7 +569,12 @@ class Station:
                 f"{v.name} " + ("ready" if not k else "needs " + ", ".join(x.split(" (")[0] for x in k))
                 for v, k in lacks.items()
             ]
-            said = [f"{v.name}: {v.prearm_text.text}" for v in vehicles if lacks[v] and v.prearm_text]
+            fresh_s = now - self.clock.wall_s(10.0)  # texts go stale once the checks pass
+            said = [
+                f"{v.name}: {v.prearm_text.text}"
+                for v in vehicles
+                if lacks[v] and v.prearm_text and v.prearm_text.received_s >= fresh_s
+            ]
             line = f"preflight: waiting for readiness {waited:4.0f}/{cfg.ready_timeout_s:g} s  " + "  ".join(
                 parts
             )
