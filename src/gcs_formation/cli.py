@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--braking-accel", type=float, default=None, dest="braking_accel",
         help="m/s^2: error corrections follow the square-root braking curve at this deceleration "
-        "(default 1.5; 0 = eq. 21's linear corrections)",
+        "(default 1; 0 = eq. 21's linear corrections)",
     )  # fmt: skip
     s.set_defaults(func=_cmd_fly)
 

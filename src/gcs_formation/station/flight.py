@@ -99,7 +99,7 @@ class FlightConfig:
     accel_feedforward: bool = True  # type_mask 3079 with the mission's centroid acceleration
     # m/s^2: the error corrections follow the square-root braking curve at this deceleration
     # (formation/braking.py, docs/notes-transients.md); None: eq. 21's linear corrections.
-    braking_accel_m_s2: float | None = 1.5
+    braking_accel_m_s2: float | None = 1.0
     telemetry_hz: float = 50.0  # sim: GLOBAL_POSITION_INT rate asked of every vehicle
     lost_after_s: float = 1.0  # sim: a vehicle silent for longer is lost; the others hold
     land_after_s: float = 3.0  # sim: still lost after this much holding -> all land
@@ -800,13 +800,13 @@ class Station:
         """After ``end_s``: the formation is held on its final reference until it has settled
         (``station.settle``), so that LAND, which brakes from the current velocity, lands it in
         formation; True once settled or after the settle timeout (noted in the report)."""
+        tol = self.config.settle
         if self._settle is None:
-            self._settle = SettleWatch(self.config.settle, t)
+            self._settle = SettleWatch(tol, t)
             self.status.message(
                 f"fly: mission time {t:.2f} s: holding the final formation until it settles "
-                f"(each vehicle within {self.config.settle.position_m:g} m and "
-                f"{self.config.settle.speed_m_s:g} m/s for {self.config.settle.hold_s:g} s, "
-                f"at most {self.config.settle.timeout_s:g} s)"
+                f"(each vehicle within {tol.position_m:g} m, {tol.speed_m_s:g} m/s and a mean drift of "
+                f"{tol.drift_m_s:g} m/s for {tol.hold_s:g} s; at most {tol.timeout_s:g} s)"
             )
         x_ref = inverse(out.reference.q_d).reshape(3, 3)
         v = np.array([v.snapshot().velocity_enu_mps for v in self.vehicles], dtype=float)
@@ -819,6 +819,7 @@ class Station:
             "waited_s": round(waited, 3),
             "worst_position_m": round(st.worst_position_m, 4),
             "worst_speed_m_s": round(st.worst_speed_m_s, 4),
+            "worst_drift_m_s": round(st.worst_drift_m_s, 4) if math.isfinite(st.worst_drift_m_s) else None,
         }
         if st.settled:
             self.status.message(

@@ -2,10 +2,13 @@
 
 ArduCopter's LAND (and the emulator's) brakes from the velocity a vehicle has when LAND starts
 and descends at that stopping point, so a formation still moving at ``end_s`` lands out of shape
-(0.46 m off, measured on ArduCopter SITL). The station therefore keeps the formation under
-control past ``end_s``, on the final reference, until every vehicle is within
-``position_m`` of its final position and slower than ``speed_m_s``, continuously for
-``hold_s`` (mission seconds), or ``timeout_s`` has passed; then LAND.
+(0.46 m off, measured on ArduCopter SITL); and it does not stop a slow drift either, it carries
+it down (a formation drifting at 3-4 cm/s when LAND went out landed 7-10 cm off, measured). The
+station therefore keeps the formation under control past ``end_s``, on the final reference,
+until for ``hold_s`` (mission seconds) without a break every vehicle is within ``position_m`` of
+its final position and slower than ``speed_m_s``, and its mean velocity over that window (the
+drift: a single velocity sample is noisy, GLOBAL_POSITION_INT has 1 cm/s steps) is under
+``drift_m_s``; or until ``timeout_s`` has passed. Then LAND.
 
 Pure: positions and velocities in, a decision out (world ENU, m, m/s, mission s).
 """
@@ -13,6 +16,7 @@ Pure: positions and velocities in, a decision out (world ENU, m, m/s, mission s)
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,8 +28,9 @@ class SettleTolerance:
     """When the formation counts as settled before LAND (world ENU, m, m/s, mission s)."""
 
     position_m: float = 0.02  # each vehicle's 3D distance from its final reference position
-    speed_m_s: float = 0.05  # each vehicle's measured speed
-    hold_s: float = 0.5  # both, without a break, for this long
+    speed_m_s: float = 0.05  # each vehicle's measured speed, every sample
+    drift_m_s: float = 0.01  # each vehicle's mean velocity over the hold window
+    hold_s: float = 1.0  # all of it, without a break, for this long
     timeout_s: float = 10.0  # after end_s: land anyway (said in the summary)
 
 
@@ -35,6 +40,7 @@ class SettleStatus:
     timed_out: bool  # timeout_s passed without settling: land anyway
     worst_position_m: float
     worst_speed_m_s: float
+    worst_drift_m_s: float  # the largest mean velocity over the current window (inf: no window yet)
 
 
 class SettleWatch:
@@ -43,21 +49,26 @@ class SettleWatch:
     def __init__(self, tolerance: SettleTolerance, start_s: float) -> None:
         self.tol = tolerance
         self.start_s = start_s
-        self._inside_since: float | None = None
+        self._window: deque[tuple[float, np.ndarray]] = deque()  # (t, v (3, 3)) since inside
 
     def update(self, t_s: float, x_enu: ArrayLike, x_ref_enu: ArrayLike, v_enu: ArrayLike) -> SettleStatus:
         """``x_enu``, ``x_ref_enu``, ``v_enu``: (3, 3) rows R1..R3 (m, m, m/s) at mission time ``t_s``."""
-        d = np.linalg.norm(
-            np.asarray(x_enu, float).reshape(3, 3) - np.asarray(x_ref_enu, float).reshape(3, 3), axis=1
-        )
-        s = np.linalg.norm(np.asarray(v_enu, float).reshape(3, 3), axis=1)
-        pos, spd = float(d.max()), float(s.max())
-        tol = self.tol
-        inside = pos <= tol.position_m and spd <= tol.speed_m_s and math.isfinite(pos + spd)
-        if not inside:
-            self._inside_since = None
-        elif self._inside_since is None:
-            self._inside_since = t_s
-        settled = self._inside_since is not None and t_s - self._inside_since >= tol.hold_s - 1e-9
+        x = np.asarray(x_enu, float).reshape(3, 3)
+        v = np.asarray(v_enu, float).reshape(3, 3)
+        pos = float(np.linalg.norm(x - np.asarray(x_ref_enu, float).reshape(3, 3), axis=1).max())
+        spd = float(np.linalg.norm(v, axis=1).max())
+        tol, w = self.tol, self._window
+        if pos <= tol.position_m and spd <= tol.speed_m_s and math.isfinite(pos + spd):
+            w.append((t_s, v))
+        else:
+            w.clear()
+        drift = math.inf
+        held = bool(w) and t_s - w[0][0] >= tol.hold_s - 1e-9
+        if held:
+            drift = float(np.linalg.norm(np.mean([s[1] for s in w], axis=0), axis=1).max())
+        settled = held and drift <= tol.drift_m_s
+        # Keep the window hold_s long: an old sample of a drift that has stopped must not count.
+        while w and t_s - w[0][0] > tol.hold_s + 1e-9:
+            w.popleft()
         timed_out = not settled and t_s - self.start_s >= tol.timeout_s
-        return SettleStatus(settled, timed_out, pos, spd)
+        return SettleStatus(settled, timed_out, pos, spd, drift)
