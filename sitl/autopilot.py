@@ -7,7 +7,9 @@ for every link (STATUSTEXT), and sitl.endpoint moves bytes.
 
 Frames: ENU inside, origin at the vehicle's own home; every NED or geodetic quantity from the
 wire goes through sitl.frames. Time: ``t_s`` is simulated seconds since boot, and every timer
-here (readiness, auto-disarm, setpoint timeouts) runs on it.
+here (readiness stages, auto-disarm, setpoint timeouts) runs on it. The readiness stages (GPS
+fix, EKF origin and home, pre-arm checks, position estimate) come from a
+sitl.readiness.ReadinessProfile.
 
 Untrusted input: every field that reaches the flight logic is checked (finite, in range);
 a bad setpoint is counted in ``counters`` and dropped whole, never integrated.
@@ -36,6 +38,13 @@ from sitl.flavours import (
 )
 from sitl.frames import Geodetic, TangentPlane
 from sitl.params import ParamSpec, ParamTable
+from sitl.readiness import (
+    ReadinessProfile,
+    fast_profile,
+    prearm_failures,
+    px4_profile,
+    stage_texts,
+)
 from sitl.shaper import ReferenceShaper
 from sitl.vehicle_model import CONTROL_PERIOD_S, GAIN_PARAMS, Setpoint, VehicleModel
 
@@ -46,6 +55,9 @@ MAV_SEVERITY_CRITICAL = 2
 MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_NOTICE = 5
 MAV_SEVERITY_INFO = 6
+
+_MSG_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+_MSG_GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
@@ -191,7 +203,10 @@ class Autopilot:
         ready_delay_s: float = 2.0,
         model: VehicleModel | None = None,
         boot_unix_s: float = 0.0,
+        readiness: ReadinessProfile | None = None,
     ) -> None:
+        """``readiness``: the stage times (default: the flavour's fast profile scaled to
+        ``ready_delay_s``, the simulated seconds until arming in GUIDED/OFFBOARD is allowed)."""
         if not 1 <= sysid <= 255:
             raise ValueError(f"system id {sysid} not in 1..255")
         if not (math.isfinite(ready_delay_s) and ready_delay_s >= 0.0):
@@ -201,14 +216,19 @@ class Autopilot:
         self.flavour = flavour
         self.home = home
         self.plane = TangentPlane(home)
-        self.ready_delay_s = ready_delay_s
+        if readiness is None:
+            readiness = px4_profile(ready_delay_s) if flavour.name == "px4" else fast_profile(ready_delay_s)
+        self.readiness = readiness
+        self.ready_delay_s = readiness.position_s
         self.boot_unix_s = boot_unix_s
         self.model = model if model is not None else VehicleModel()
         self.dt_s = CONTROL_PERIOD_S
         self.t_s = 0.0
         self._steps = 0
         self.counters = Counters()
-        self.outbox: list = []  # messages for every link (STATUSTEXT), drained by the endpoint
+        # Messages for every link (STATUSTEXT; a message id: that message as it is then),
+        # drained by the endpoint.
+        self.outbox: list = []
         self._codec = mavlink.MAVLink(None, sysid, 1)  # only for its *_encode helpers
 
         self._airframe_params = airframe_param_specs(self.model)
@@ -228,8 +248,9 @@ class Autopilot:
         self.target: Target | None = None
         self._last_setpoint_t = -math.inf  # any SET_POSITION_TARGET_* (PX4 offboard signal)
         self._speed_override: float | None = None
-        self._gps_announced = False
-        self._ready_announced = False
+        self._stages = readiness.stages()  # (name, start s), announced in order
+        self._next_stage = 0
+        self._last_prearm_display = 0.0
         self.shaper = ReferenceShaper(self._limits())
         y0 = self.model.yaw_enu_rad
         self.shaper.reset(self.model.position_enu, (0.0, 0.0, 0.0), y0)
@@ -238,14 +259,51 @@ class Autopilot:
 
     # ------------------------------------------------------------------ state read-outs
     @property
+    def booted(self) -> bool:
+        """Past the boot phase: telemetry streams (ArduPilot sends only HEARTBEAT before)."""
+        return self.t_s >= self.readiness.boot_s
+
+    @property
+    def ekf_started(self) -> bool:
+        return self.t_s >= self.readiness.ekf_init_s
+
+    @property
+    def ekf_aligned(self) -> bool:
+        return self.t_s >= self.readiness.ekf_align_s
+
+    @property
+    def gps_detected(self) -> bool:
+        return self.t_s >= self.readiness.gps_detect_s
+
+    @property
     def gps_fixed(self) -> bool:
-        """GPS 3D fix: half-way through the readiness delay (ArduCopter: fix first, then EKF)."""
-        return self.t_s >= 0.5 * self.ready_delay_s
+        """GPS 3D fix: GPS_RAW_INT fix type >= 3 and a geodetic position."""
+        return self.t_s >= self.readiness.gps_fix_s
+
+    @property
+    def origin_set(self) -> bool:
+        """EKF origin and home set: HOME_POSITION, GPS_GLOBAL_ORIGIN (PX4: position valid)."""
+        return self.t_s >= self.readiness.origin_s
 
     @property
     def ready(self) -> bool:
-        """Position estimate good: arming allowed (the readiness delay has passed)."""
-        return self.t_s >= self.ready_delay_s
+        """Position estimate good (ArduCopter: "EKF3 IMU0 is using GPS"); arming in GUIDED."""
+        return self.t_s >= self.readiness.position_s
+
+    def prearm_failures(self) -> list[str]:
+        """The pre-arm checks failing now in the current mode ([] = arming allowed).
+
+        ArduCopter: sitl.readiness.prearm_failures (a mode without GPS, e.g. STABILIZE, passes
+        before the position estimate is good). PX4: the flavour's one reason until ready."""
+        if self.flavour.name != "ardupilot":
+            return [] if self.ready else [self.flavour.text_not_ready]
+        info = self.mode_info
+        return prearm_failures(self.readiness, self.t_s, info is not None and info.requires_gps)
+
+    @property
+    def prearm_ok(self) -> bool:
+        """SYS_STATUS PREARM_CHECK healthy: the pre-arm checks pass in the current mode."""
+        return not self.prearm_failures()
 
     @property
     def mode_info(self):
@@ -341,15 +399,29 @@ class Autopilot:
             self._touched_down()
 
     def _announce(self) -> None:
-        if not self._gps_announced and self.gps_fixed:
-            self._gps_announced = True
-            self.statustext("GPS 1: detected as u-blox at 230400 baud")
-        if not self._ready_announced and self.ready:
-            self._ready_announced = True
-            if self.flavour.name == "ardupilot":
-                self.statustext("EKF3 IMU0 is using GPS")
-            else:
+        """Readiness stages reached since the last call: their STATUSTEXTs (and effects)."""
+        ardupilot = self.flavour.name == "ardupilot"
+        while self._next_stage < len(self._stages) and self.t_s >= self._stages[self._next_stage][1]:
+            stage = self._stages[self._next_stage][0]
+            self._next_stage += 1
+            if ardupilot:
+                if stage == "boot" and self.readiness.boot_s > 0.0 and not self.armed:
+                    # ArduCopter ends its start-up in the initial mode, whatever a client set.
+                    self._set_mode(self.flavour.initial_mode)
+                for text in stage_texts(stage, self.home.alt_m):
+                    self.statustext(text)
+                if stage == "origin":  # ArduPilot sends both at once when home is set
+                    self.outbox += [_MSG_HOME_POSITION, _MSG_GPS_GLOBAL_ORIGIN]
+            elif stage == "gps_fix":
+                self.statustext("GPS 1: detected as u-blox at 230400 baud")
+            elif stage == "position":
                 self.statustext("Ready for takeoff!")
+        # ArduCopter repeats its failing pre-arm checks every 30 s (AP_Arming::update).
+        if ardupilot and self.t_s - self._last_prearm_display > self.readiness.prearm_display_s:
+            self._last_prearm_display = self.t_s
+            if not self.armed and self.params.values.get("ARMING_CHECK", 1.0) != 0.0:
+                for reason in self.prearm_failures():
+                    self.statustext(f"PreArm: {reason}", MAV_SEVERITY_CRITICAL)
 
     def _touched_down(self) -> None:
         """The airframe reached the ground from the air (or a take-off never lifted)."""
@@ -622,8 +694,12 @@ class Autopilot:
             if self.armed:
                 return MAV_RESULT_ACCEPTED
             if not force:
-                if not self.ready and self.params.values.get("ARMING_CHECK", 1.0) != 0.0:
-                    self.statustext(self.flavour.text_not_ready, MAV_SEVERITY_CRITICAL)
+                failures = self.prearm_failures() if self.params.values.get("ARMING_CHECK", 1.0) else []
+                if failures:
+                    # ArduCopter: every failing check as "Arm: ..."; PX4: its one reason.
+                    for reason in failures:
+                        text = f"Arm: {reason}" if self.flavour.name == "ardupilot" else reason
+                        self.statustext(text, MAV_SEVERITY_CRITICAL)
                     return self.flavour.refused
                 info = self.mode_info
                 if info is None or not info.armable:

@@ -282,6 +282,9 @@ class VehicleEndpoint:
         if not ap.outbox:
             return
         msgs, ap.outbox = ap.outbox, []
+        # A message id stands for that message as it is now (HOME_POSITION when home is set).
+        msgs = [build_message(m, ap, requested=True) if isinstance(m, int) else m for m in msgs]
+        msgs = [m for m in msgs if m is not None]
         for link in self.links:
             if link.active:
                 for m in msgs:

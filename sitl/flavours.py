@@ -7,7 +7,8 @@ parameters, limits, timeouts and refusal codes its real autopilot has.
 * ``ardupilot``: ArduCopter mode numbers (STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 6,
   LAND 9, POSHOLD 16, BRAKE 17); take-off only from GUIDED/LOITER/ALT_HOLD/POSHOLD with
   NAV_TAKEOFF param7 = altitude above home; a velocity target expires 3 s after the last one;
-  refusals answer MAV_RESULT_FAILED with a "PreArm: ..." STATUSTEXT, as ArduCopter does.
+  refusals answer MAV_RESULT_FAILED with "Arm: ..." STATUSTEXTs (the failing pre-arm checks,
+  sitl.readiness), as ArduCopter does.
 * ``px4``: ``custom_mode = (main << 16) | (sub << 24)``; NAV_TAKEOFF param7 is AMSL (NaN: use
   MIS_TAKEOFF_ALT above home), flown in AUTO.TAKEOFF then AUTO.LOITER; OFFBOARD only while
   setpoints stream, left for AUTO.LOITER when they stop for COM_OF_LOSS_T; integer parameters
@@ -60,6 +61,7 @@ class ModeInfo:
     behaviour: str
     armable: bool = True
     can_takeoff: bool = False
+    requires_gps: bool = False  # ArduCopter: its pre-arm checks need a position estimate
 
 
 class Flavour:
@@ -121,7 +123,7 @@ class Flavour:
         """Setpoint silence after which OFFBOARD is left (and the freshness needed to enter), s."""
         return None
 
-    # STATUSTEXT wording
+    # STATUSTEXT wording (ArduPilot's not-ready reasons come from sitl.readiness)
     text_not_ready: str = ""
     text_mode_not_armable: str = ""
     text_takeoff_disarmed: str = ""
@@ -136,12 +138,12 @@ class ArduPilotFlavour(Flavour):
     modes: ClassVar[dict[int, ModeInfo]] = {
         0: ModeInfo("STABILIZE", HOLD),
         2: ModeInfo("ALT_HOLD", HOLD, can_takeoff=True),
-        4: ModeInfo("GUIDED", GUIDED, can_takeoff=True),
-        5: ModeInfo("LOITER", HOLD, can_takeoff=True),
-        6: ModeInfo("RTL", RTL, armable=False),
+        4: ModeInfo("GUIDED", GUIDED, can_takeoff=True, requires_gps=True),
+        5: ModeInfo("LOITER", HOLD, can_takeoff=True, requires_gps=True),
+        6: ModeInfo("RTL", RTL, armable=False, requires_gps=True),
         9: ModeInfo("LAND", LAND, armable=False),
-        16: ModeInfo("POSHOLD", HOLD, can_takeoff=True),
-        17: ModeInfo("BRAKE", HOLD, armable=False),
+        16: ModeInfo("POSHOLD", HOLD, can_takeoff=True, requires_gps=True),
+        17: ModeInfo("BRAKE", HOLD, armable=False, requires_gps=True),
     }
     initial_mode = 0
     guided_mode = 4
@@ -164,7 +166,6 @@ class ArduPilotFlavour(Flavour):
         | _CAP_PARAM_ENCODE_C_CAST
     )
     flight_sw_version = (4 << 24) | (6 << 16) | (0 << 8) | 255  # 4.6.0 official
-    text_not_ready = "PreArm: Need Position Estimate"
     text_mode_not_armable = "Arm: Mode not armable"
     text_takeoff_disarmed = "Takeoff: vehicle not armed"
     text_disarm_in_air = "Disarm: vehicle is flying"

@@ -36,10 +36,14 @@ class SitlThread:
         speedup: float = 1.0,
         ready_delay_s: float = 0.0,
         extra_args: Sequence[str] = (),
+        readiness: str = "fast",
     ) -> None:
+        """``readiness``: "fast" (stages within ``ready_delay_s``) or "arducopter" (measured times;
+        ``ready_delay_s`` is then ignored)."""
+        delay = ["--ready-delay", repr(ready_delay_s)] if readiness == "fast" else []
         argv = [
             "--count", str(count), "--flavour", flavour, "--speedup", repr(speedup),
-            "--ready-delay", repr(ready_delay_s), "--base-port", "0", "--out-base", "0", *extra_args,
+            "--readiness", readiness, *delay, "--base-port", "0", "--out-base", "0", *extra_args,
         ]  # fmt: skip
         self.plan = Plan(build_parser().parse_args(argv))
         self.endpoints: list[VehicleEndpoint] = []

@@ -12,7 +12,10 @@ Ctrl-C or SIGTERM; then it prints each vehicle's counters on stderr and exits 0.
         out_src=127.0.0.1:40211 home=-35.3632610,149.1652300,584.000
 
 (one line each; wrapped here).
-    SITL ready count=3 flavour=ardupilot speedup=1 ready_delay=2
+    SITL ready count=3 flavour=ardupilot speedup=1 readiness=fast ready_delay=2
+
+``ready_delay`` is the simulated time at which arming in GUIDED/OFFBOARD becomes possible
+(41.44 with ``--readiness arducopter``).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from sitl.autopilot import Autopilot
 from sitl.endpoint import VehicleEndpoint
 from sitl.flavours import FLAVOURS, make_flavour
 from sitl.frames import Geodetic, homes_along_east
+from sitl.readiness import ARDUCOPTER, PROFILES, ReadinessProfile, make_profile
 from sitl.simclock import SimClock
 
 DEFAULT_HOME = "-35.363261,149.165230,584"  # ArduPilot SITL's default location (CMAC)
@@ -101,9 +105,20 @@ def parse_hostport(text: str, what: str) -> tuple[str, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    a = ARDUCOPTER
     p = argparse.ArgumentParser(
         prog="gcs-formation sitl",
         description="Emulated quadcopters (ArduCopter- or PX4-like) behind MAVLink UDP endpoints.",
+        epilog=(
+            "Readiness, in simulated s from boot (wall s = that / --speedup). ArduPilot flavour, "
+            f"--readiness arducopter, as measured on ArduCopter SITL: telemetry from {a.boot_s:g} "
+            f"(HEARTBEAT only before), GPS fix {a.gps_fix_s:g} (GLOBAL_POSITION_INT lat = lon = 0 "
+            f"before), EKF origin and HOME_POSITION {a.origin_s:g}, SYS_STATUS pre-arm healthy "
+            f"{a.prearm_s:g} in modes without GPS, 'EKF3 IMU0 is using GPS' and arming in GUIDED "
+            f"{a.position_s:g}. --readiness fast (default): the same stages in --ready-delay "
+            "seconds (default 2), no boot phase. PX4 flavour: position valid at half "
+            "--ready-delay, arming at --ready-delay. Details: docs/notes-sitl-readiness.md."
+        ),
     )
     p.add_argument(
         "--count", type=int, default=None, help="number of vehicles (default 3, or as many as --homes)"
@@ -129,7 +144,17 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--gcs", default=None, help="HOST:PORT every vehicle sends to (instead of --out-base)")
     p.add_argument(
-        "--ready-delay", type=float, default=2.0, help="simulated s until arming is allowed (default 2)"
+        "--readiness",
+        choices=PROFILES,
+        default="fast",
+        help="readiness timeline: fast (default, scaled by --ready-delay) or arducopter "
+        "(ArduCopter SITL's measured stage times; ardupilot flavour only)",
+    )
+    p.add_argument(
+        "--ready-delay",
+        type=float,
+        default=None,
+        help="--readiness fast: simulated s until arming in GUIDED/OFFBOARD is allowed (default 2)",
     )
     return p
 
@@ -140,8 +165,14 @@ class Plan:
     def __init__(self, args: argparse.Namespace) -> None:
         if not (math.isfinite(args.speedup) and 0.01 <= args.speedup <= 10000.0):
             raise LaunchError(f"--speedup: {args.speedup!r} not in [0.01, 10000]")
-        if not (math.isfinite(args.ready_delay) and 0.0 <= args.ready_delay <= 3600.0):
+        if args.ready_delay is not None and not (
+            math.isfinite(args.ready_delay) and 0.0 <= args.ready_delay <= 3600.0
+        ):
             raise LaunchError(f"--ready-delay: {args.ready_delay!r} s not in [0, 3600]")
+        try:
+            self.readiness: ReadinessProfile = make_profile(args.readiness, args.flavour, args.ready_delay)
+        except ValueError as e:
+            raise LaunchError(str(e)) from None
         if not (math.isfinite(args.spacing) and 0.0 <= args.spacing <= 10000.0):
             raise LaunchError(f"--spacing: {args.spacing!r} m not in [0, 10000]")
         if args.homes is not None:
@@ -167,7 +198,7 @@ class Plan:
         self.count = count
         self.flavour = args.flavour
         self.speedup = args.speedup
-        self.ready_delay_s = args.ready_delay
+        self.ready_delay_s = self.readiness.position_s
         self.homes = homes
         self.out_bind_host = "127.0.0.1" if gcs is None or gcs[0].startswith("127.") else "0.0.0.0"
         self.listen: list[tuple[str, int]] = [
@@ -220,7 +251,9 @@ def make_vehicles(plan: Plan, boot_unix_s: float | None = None) -> list[VehicleE
     boot = time.time() if boot_unix_s is None else boot_unix_s
     eps = []
     for i in range(plan.count):
-        ap = Autopilot(i + 1, make_flavour(plan.flavour), plan.homes[i], plan.ready_delay_s, boot_unix_s=boot)
+        ap = Autopilot(
+            i + 1, make_flavour(plan.flavour), plan.homes[i], boot_unix_s=boot, readiness=plan.readiness
+        )
         eps.append(VehicleEndpoint(ap, plan.listen[i], plan.out[i], plan.out_bind_host))
     return eps
 
@@ -245,7 +278,7 @@ async def run(plan: Plan, stop: asyncio.Event | None = None) -> int:
         print(vehicle_line(ep))
     print(
         f"SITL ready count={plan.count} flavour={plan.flavour} speedup={plan.speedup:g} "
-        f"ready_delay={plan.ready_delay_s:g}",
+        f"readiness={plan.readiness.name} ready_delay={plan.ready_delay_s:g}",
         flush=True,
     )
     clock = SimClock(eps, plan.speedup)

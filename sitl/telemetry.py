@@ -2,7 +2,19 @@
 
 Every timestamp is simulated time (``Autopilot.t_s``); NED and geodetic values come from
 sitl.frames. ``build_message(msg_id, ap)`` returns None when the vehicle cannot send that
-message now (no position before the GPS fix, as a real autopilot) or does not know it.
+message now or does not know it.
+
+What is sent before the vehicle is ready follows the readiness stages (sitl.readiness) the way
+the real autopilots do (docs/notes-sitl-readiness.md):
+
+* ArduPilot: only HEARTBEAT (MAV_STATE_BOOT) during the boot phase; then GLOBAL_POSITION_INT
+  at once, with lat = lon = alt = relative_alt = 0 until the GPS fix, relative_alt 0 until the
+  EKF origin; GPS_RAW_INT fix type 0, 1 (no fix, a position 40 km off, as SITL's GPS reports
+  it), then 6; HOME_POSITION and GPS_GLOBAL_ORIGIN from the origin; LOCAL_POSITION_NED only
+  once the EKF uses GPS; EKF_STATUS_REPORT from the EKF start; SYS_STATUS with ArduCopter's
+  sensor bits, GPS from its detection, AHRS and PREARM_CHECK when the checks pass.
+* PX4: GLOBAL_POSITION_INT, LOCAL_POSITION_NED and HOME_POSITION only once the position is
+  valid; no EKF_STATUS_REPORT.
 """
 
 from __future__ import annotations
@@ -17,6 +29,7 @@ from sitl.flavours import GUIDED, OFFBOARD, RTL, TAKEOFF
 
 M = mavlink
 MAV_TYPE_QUADROTOR = 2
+MAV_STATE_BOOT = 1
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
 
@@ -60,6 +73,7 @@ DATA_STREAMS[0] = tuple(m for ids in DATA_STREAMS.values() for m in ids)
 
 # SYS_STATUS sensor bits
 _GYRO, _ACCEL, _MAG, _BARO, _GPS = 0x1, 0x2, 0x4, 0x8, 0x20
+_RC, _TERRAIN, _LOGGING, _PROXIMITY, _PROPULSION = 0x10000, 0x400000, 0x1000000, 0x4000000, 0x40000000
 _RATE_CTRL, _ATT_STAB, _YAW_POS, _Z_CTRL, _XY_CTRL, _MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
 _GEOFENCE, _AHRS, _BATTERY, _PREARM = 0x100000, 0x200000, 0x2000000, 0x10000000
 _SENSORS = (
@@ -78,6 +92,34 @@ _SENSORS = (
     | _BATTERY
     | _PREARM
 )
+
+
+# ArduCopter SITL's SYS_STATUS (measured): present / enabled / health while disarmed on the
+# ground in STABILIZE, before the GPS is detected and before the AHRS and pre-arm checks pass.
+# Z and XY control are enabled (and healthy) in modes that use them. GEOFENCE and PROXIMITY
+# are healthy without being present, as ArduCopter reports them.
+_AP_BASE = (
+    _GYRO | _ACCEL | _MAG | _BARO | _RATE_CTRL | _ATT_STAB | _YAW_POS | _MOTORS | _RC | _TERRAIN
+    | _LOGGING | _BATTERY | _PROPULSION
+)  # fmt: skip
+_AP_PRESENT = _AP_BASE | _Z_CTRL | _XY_CTRL | _GEOFENCE | _AHRS | _PREARM  # 0x5371fc0f
+_AP_ENABLED = _AP_BASE | _PREARM  # 0x53419c0f
+_AP_HEALTH = _AP_BASE | _GEOFENCE | _PROXIMITY  # 0x47519c0f
+_AP_POSITION_MODES = {4, 5, 6, 9, 16, 17}  # GUIDED LOITER RTL LAND POSHOLD BRAKE: Z and XY control
+_AP_ALTITUDE_MODES = {2}  # ALT_HOLD: Z control
+
+# EKF_STATUS_REPORT flags
+_EKF_UNINITIALIZED = 0x400
+_EKF_ALIGNED = 0x1 | 0x2 | 0x4 | 0x20 | 0x80  # attitude, velocities, vertical; constant position
+_EKF_USING_GPS = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x100 | 0x200  # 0x33f
+
+# GPS_RAW_INT before the fix: what ArduPilot SITL's GPS reports once detected (fix type 1,
+# 3 satellites, a position 0.36 deg north, 1.52 deg west and 6 m below the real one).
+_NO_FIX_OFFSET = (0.3612542, -1.5238006, -5.97)
+
+
+def _ardupilot(ap: Autopilot) -> bool:
+    return ap.flavour.name == "ardupilot"
 
 
 def streamable(ap: Autopilot) -> set[int]:
@@ -120,19 +162,41 @@ def heartbeat(ap: Autopilot):
         base |= 8  # GUIDED_ENABLED
     # ArduCopter: ACTIVE once off the ground; PX4: ACTIVE while armed.
     active = ap.landed_state != 1 if ap.flavour.name == "ardupilot" else ap.armed
-    status = MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY
+    status = MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY if ap.booted else MAV_STATE_BOOT
     return ap._codec.heartbeat_encode(MAV_TYPE_QUADROTOR, ap.flavour.autopilot_type, base, ap.mode, status, 3)
 
 
+def _sys_status_bits(ap: Autopilot) -> tuple[int, int, int]:
+    """(present, enabled, health) of SYS_STATUS now."""
+    if not _ardupilot(ap):
+        health = _SENSORS | _GEOFENCE  # no fence, so never breached (MAVProxy reads this bit)
+        if not ap.gps_fixed:
+            health &= ~_GPS
+        if not ap.ready:
+            health &= ~(_AHRS | _PREARM)
+        return _SENSORS, _SENSORS, health
+    present, enabled, health = _AP_PRESENT, _AP_ENABLED, _AP_HEALTH
+    control = 0
+    if ap.mode in _AP_POSITION_MODES:
+        control = _Z_CTRL | _XY_CTRL
+    elif ap.mode in _AP_ALTITUDE_MODES:
+        control = _Z_CTRL
+    enabled |= control
+    health |= control
+    if ap.gps_detected:
+        present, enabled, health = present | _GPS, enabled | _GPS, health | _GPS
+    if ap.t_s >= ap.readiness.prearm_s:
+        enabled, health = enabled | _AHRS, health | _AHRS
+    if ap.prearm_ok:
+        health |= _PREARM
+    return present, enabled, health
+
+
 def sys_status(ap: Autopilot):
-    health = _SENSORS | _GEOFENCE  # no fence, so never breached (MAVProxy reads this bit)
-    if not ap.gps_fixed:
-        health &= ~_GPS
-    if not ap.ready:
-        health &= ~(_AHRS | _PREARM)
+    present, enabled, health = _sys_status_bits(ap)
     c = ap.counters
     return ap._codec.sys_status_encode(
-        _SENSORS, _SENSORS, health, 200, 12600, 500, 100, 0,
+        present, enabled, health, 200, 12600, 500, 100, 0,
         _u16(c.rx_dropped), _u16(c.setpoints_rejected), _u16(c.rx_not_for_us),
         _u16(c.setpoints_ignored), _u16(c.params_rejected),
     )  # fmt: skip
@@ -144,15 +208,24 @@ def system_time(ap: Autopilot):
 
 def gps_raw_int(ap: Autopilot):
     if not ap.gps_fixed:
-        return ap._codec.gps_raw_int_encode(ap.time_usec, 1, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
+        if not _ardupilot(ap):
+            return ap._codec.gps_raw_int_encode(ap.time_usec, 1, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
+        if not ap.gps_detected:  # GPS_FIX_TYPE_NO_GPS, every field 0
+            return ap._codec.gps_raw_int_encode(ap.time_usec, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        lat, lon, alt = ap.geodetic()
+        lat, lon, alt = lat + _NO_FIX_OFFSET[0], lon + _NO_FIX_OFFSET[1], alt + _NO_FIX_OFFSET[2]
+        return ap._codec.gps_raw_int_encode(
+            ap.time_usec, 1, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), 121, 200, 0, 0, 3
+        )
+    fix, eph, epv, sats = (6, 121, 200, 10) if _ardupilot(ap) else (3, 80, 120, 12)
     lat, lon, alt = ap.geodetic()
     ve, vn, _ = ap.model.velocity_enu
     gs = math.hypot(ve, vn)
     cog = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000 if gs > 0.2 else 65535
     alt_mm = round(alt * 1000.0)
     return ap._codec.gps_raw_int_encode(
-        ap.time_usec, 3, round(lat * 1e7), round(lon * 1e7), alt_mm, 80, 120,
-        round(gs * 100.0), cog, 12, alt_mm, 300, 500, 100, 0, 0,
+        ap.time_usec, fix, round(lat * 1e7), round(lon * 1e7), alt_mm, eph, epv,
+        round(gs * 100.0), cog, sats, alt_mm, 300, 500, 100, 0, 0,
     )  # fmt: skip
 
 
@@ -178,7 +251,8 @@ def attitude_quaternion(ap: Autopilot):
 
 
 def local_position_ned(ap: Autopilot):
-    if not ap.gps_fixed:
+    # ArduCopter: only once the EKF has a position (it uses GPS); PX4: once it is valid.
+    if not (ap.ready if _ardupilot(ap) else ap.origin_set):
         return None
     x, y, z = frames.enu_to_ned(ap.model.position_enu)
     vx, vy, vz = frames.enu_to_ned(ap.model.velocity_enu)
@@ -186,13 +260,17 @@ def local_position_ned(ap: Autopilot):
 
 
 def global_position_int(ap: Autopilot):
-    if not ap.gps_fixed:
+    # ArduCopter sends it from boot, lat = lon = alt = 0 until the GPS fix and relative_alt 0
+    # until the EKF origin (home) is set; PX4 only once the position is valid.
+    if not _ardupilot(ap) and not ap.origin_set:
         return None
     lat, lon, alt = ap.geodetic()
+    rel = alt - ap.home.alt_m if ap.origin_set else 0.0
+    if not ap.gps_fixed:
+        lat = lon = alt = 0.0
     vn, ve, vd = frames.enu_to_ned(ap.model.velocity_enu)
     return ap._codec.global_position_int_encode(
-        ap.time_boot_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
-        round((alt - ap.home.alt_m) * 1000.0),
+        ap.time_boot_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(rel * 1000.0),
         _clip_i16(vn * 100.0), _clip_i16(ve * 100.0), _clip_i16(vd * 100.0), _heading_cdeg(ap),
     )  # fmt: skip
 
@@ -206,7 +284,7 @@ def vfr_hud(ap: Autopilot):
 
 
 def home_position(ap: Autopilot):
-    if not ap.gps_fixed:
+    if not ap.origin_set:
         return None
     h = ap.home
     return ap._codec.home_position_encode(
@@ -216,7 +294,7 @@ def home_position(ap: Autopilot):
 
 
 def gps_global_origin(ap: Autopilot):
-    if not ap.gps_fixed:
+    if not ap.origin_set:
         return None
     h = ap.home
     return ap._codec.gps_global_origin_encode(
@@ -234,12 +312,9 @@ def battery_status(ap: Autopilot):
 
 
 def ekf_status_report(ap: Autopilot):
-    if ap.ready:
-        flags = 0x1 | 0x2 | 0x4 | 0x8 | 0x10 | 0x20 | 0x100 | 0x200
-    elif ap.gps_fixed:
-        flags = 0x1 | 0x2 | 0x4 | 0x20 | 0x80  # attitude, velocities, vertical; constant-position mode
-    else:
-        flags = 0x1 | 0x4 | 0x20 | 0x80
+    if not ap.ekf_started:
+        return None
+    flags = _EKF_USING_GPS if ap.ready else _EKF_ALIGNED if ap.ekf_aligned else _EKF_UNINITIALIZED
     return ap._codec.ekf_status_report_encode(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
 
 
@@ -301,5 +376,7 @@ def build_message(msg_id: int, ap: Autopilot, requested: bool = False):
         return None
     if msg_id == M.MAVLINK_MSG_ID_EKF_STATUS_REPORT and ap.flavour.name != "ardupilot":
         return None
+    if msg_id != M.MAVLINK_MSG_ID_HEARTBEAT and not ap.booted:
+        return None  # ArduCopter's boot phase: HEARTBEAT only
     b = BUILDERS.get(msg_id)
     return None if b is None else b(ap)

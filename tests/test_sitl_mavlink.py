@@ -71,7 +71,7 @@ def test_default_streams_arrive_with_positions_at_25_hz(ardupilot):
         c.wait_type(t)
     assert c.wait_type("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_ON_GROUND
     gps = c.wait_type("GPS_RAW_INT")
-    assert gps.fix_type == 3 and gps.satellites_visible > 0
+    assert gps.fix_type >= 3 and gps.satellites_visible > 0  # ArduCopter SITL reports 6
     stamps = [c.wait_type("LOCAL_POSITION_NED").time_boot_ms for _ in range(6)]
     assert all(b - a == 40 for a, b in pairwise(stamps)), stamps
 
@@ -144,6 +144,8 @@ def test_icmp_port_unreachable_at_the_out_address_is_counted_and_harmless():
 def test_arm_is_refused_with_a_reason_until_the_position_estimate_is_ready(flavour, refusal, text):
     with SitlThread(1, flavour, SPEED, ready_delay_s=3.0) as sitl, Client(sitl.listen_ports[0]) as c:
         c.wait_type("HEARTBEAT")
+        if flavour == "ardupilot":  # GUIDED: its pre-arm checks need the position estimate
+            assert c.set_mode(4).result == M.MAV_RESULT_ACCEPTED
         sys_status = c.wait_type("SYS_STATUS")
         assert not sys_status.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
         ack = c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)

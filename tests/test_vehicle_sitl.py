@@ -197,7 +197,9 @@ async def test_arm_never_ready_gives_a_clear_error(flavour):
         with pytest.raises(NotReady) as e:
             await v.arm(readiness_timeout_s=0.5, retry_s=0.1)
         msg = str(e.value)
-        assert NOT_READY_TEXT[flavour] in msg and "system id 1" in msg and "udpout:127.0.0.1:" in msg
+        # ArduCopter's reasons in its first seconds (STABILIZE); sitl.readiness.prearm_failures
+        reason = "Arm: AHRS: EKF3 not started" if flavour == "ardupilot" else NOT_READY_TEXT[flavour]
+        assert reason in msg and "system id 1" in msg and "udpout:127.0.0.1:" in msg
         assert not v.armed
 
 
