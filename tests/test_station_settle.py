@@ -11,6 +11,7 @@ from gcs_formation.station.settle import SettleTolerance, SettleWatch
 REF = np.array([[1.85, 0.0, 1.0], [-0.92, 1.15, 1.0], [-0.92, -1.15, 1.0]])
 STILL = np.zeros((3, 3))
 TOL = SettleTolerance(position_m=0.02, speed_m_s=0.05, drift_m_s=0.01, hold_s=0.5, timeout_s=10.0)
+# (speed_m_s 0.05 here, so that a fast sample shows; the default is a gross 0.1)
 
 
 def test_settles_only_after_holding_inside_the_tolerance_for_hold_s():
@@ -53,19 +54,19 @@ def test_non_finite_positions_never_count_as_settled():
         assert not w.update(t, bad, REF, STILL).settled
 
 
-def test_a_slow_steady_drift_is_not_settled_but_noise_around_zero_is():
-    tol = SettleTolerance(position_m=0.02, speed_m_s=0.05, drift_m_s=0.01, hold_s=1.0, timeout_s=10.0)
+def test_a_slow_steady_drift_is_not_settled_but_noisy_velocities_are():
+    tol = SettleTolerance(position_m=0.02, speed_m_s=0.1, drift_m_s=0.01, hold_s=1.0, timeout_s=10.0)
     drifting, noisy = SettleWatch(tol, 0.0), SettleWatch(tol, 0.0)
-    drift = np.zeros((3, 3))
-    drift[:, 1] = -0.03  # all three sliding south at 3 cm/s, each sample under speed_m_s
+    start = REF + np.array([0.0, 0.015, 0.0])
     results_d, results_n = [], []
     for k in range(60):  # 3 s at 20 Hz
         t = 0.05 * k
-        sign = 1.0 if k % 2 else -1.0
-        results_d.append(drifting.update(t, REF, REF, drift))
-        results_n.append(noisy.update(t, REF, REF, sign * np.full((3, 3), 0.02)))
-    assert not any(r.settled for r in results_d)
-    assert results_d[-1].worst_drift_m_s == pytest.approx(0.03)
+        x = start + np.array([0.0, -0.012 * t, 0.0])  # sliding south at 1.2 cm/s, through the reference
+        results_d.append(drifting.update(t, x, REF, np.zeros((3, 3))))
+        # still, but the reported velocities carry an offset (as ArduCopter SITL's do)
+        results_n.append(noisy.update(t, REF, REF, np.full((3, 3), 0.035)))
+    assert not any(r.settled for r in results_d[:40])
+    assert results_d[39].worst_drift_m_s == pytest.approx(0.012, rel=1e-6)
     first = next(k for k, r in enumerate(results_n) if r.settled)
     assert first == 20  # after hold_s = 1 s of samples
-    assert results_n[first].worst_drift_m_s <= 0.01
+    assert results_n[first].worst_drift_m_s == 0.0
