@@ -386,12 +386,12 @@ class Autopilot:
         dt = self.dt_s
         fresh = False
         if self._steps % NAV_DIVIDER == 0:
-            self._announce()
             self.setpoint = self._flight_logic(dt * NAV_DIVIDER) if self.armed else None
             fresh = True
         self.model.step(self.setpoint, dt, fresh)
         self._steps += 1
         self.t_s = self._steps * dt  # no accumulated round-off in the stream schedule
+        self._announce()  # readiness stages begin on time (their texts precede that period's telemetry)
         if not self.model.landed:
             self._airborne = True
         elif self._airborne:
