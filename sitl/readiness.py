@@ -9,7 +9,8 @@ stage           time s  what a ground station sees from then on
 boot            2.45    telemetry streams (before: HEARTBEAT only, MAV_STATE_BOOT);
                         "ArduPilot Ready"; the flight mode is reset to STABILIZE
 ekf_init        4.44    "EKF3 IMU0 initialised", ...; EKF_STATUS_REPORT (UNINITIALIZED)
-ekf_align       6.04    tilt / yaw alignment texts; EKF flags 0x0a7 (CONST_POS_MODE)
+ekf_align       5.64    tilt / yaw alignment texts; EKF flags 0x0a7 (CONST_POS_MODE;
+                        ArduCopter: 0x000 until 6.04)
 gps_detect      9.64    "GPS 1: detected u-blox"; GPS_RAW_INT fix type 1 (no fix)
 gps_fix         10.04   GPS_RAW_INT fix type 6; GLOBAL_POSITION_INT lat / lon / alt
                         (before: all 0)
@@ -17,8 +18,10 @@ accels_ok       12.5    the refusal reason "Accels inconsistent" becomes "Gyros
                         inconsistent" (SITL's IMUs settling)
 origin          19.84   "EKF3 IMU0 origin set", "Field Elevation Set: ..m";
                         HOME_POSITION, GPS_GLOBAL_ORIGIN, relative_alt
-prearm          23.64   IMUs consistent, AHRS healthy: the pre-arm checks of modes
-                        without GPS pass (SYS_STATUS PREARM_CHECK healthy in STABILIZE)
+prearm          22.64   IMUs consistent, AHRS healthy: the pre-arm checks of modes
+                        without GPS pass (arming in STABILIZE; SYS_STATUS AHRS and
+                        PREARM_CHECK healthy; ArduCopter's bit follows at its next 1 Hz
+                        check, 0.2-1.0 s later)
 position        41.44   "EKF3 IMU0 is using GPS"; EKF flags 0x33f (POS_HORIZ_ABS,
                         PRED_POS_HORIZ_ABS); LOCAL_POSITION_NED; arming in GUIDED
 ==============  ======  =============================================================
@@ -85,12 +88,12 @@ ARDUCOPTER = ReadinessProfile(
     "arducopter",
     boot_s=2.45,
     ekf_init_s=4.44,
-    ekf_align_s=6.04,
+    ekf_align_s=5.64,
     gps_detect_s=9.64,
     gps_fix_s=10.04,
     accels_ok_s=12.5,
     origin_s=19.84,
-    prearm_s=23.64,
+    prearm_s=22.64,
     position_s=41.44,
 )
 
@@ -168,7 +171,7 @@ def prearm_failures(p: ReadinessProfile, t_s: float, requires_gps: bool) -> list
         elif t_s < p.position_s:
             out.append("Need Position Estimate")
     elif t_s < p.ekf_init_s:
-        out.append("AHRS: EKF3 not started")
+        out.append("AHRS: not using configured AHRS type")  # DCM until EKF3 starts
     elif t_s < p.ekf_align_s:
         out.append("AHRS: EKF3 still initialising")
     return out

@@ -145,7 +145,7 @@ def _near(t: float, stage_s: float) -> bool:
 
 def test_profiles_arducopter_times_and_the_fast_one_scaled_into_the_ready_delay():
     a = ARDUCOPTER
-    assert (a.gps_fix_s, a.origin_s, a.prearm_s, a.position_s) == (10.04, 19.84, 23.64, 41.44)
+    assert (a.gps_fix_s, a.origin_s, a.prearm_s, a.position_s) == (10.04, 19.84, 22.64, 41.44)
     f = fast_profile(2.0)
     assert f.boot_s == 0.0 and f.position_s == pytest.approx(2.0)
     for (name, fast_s), (_, ac_s) in zip(f.stages()[1:], a.stages()[1:], strict=True):
@@ -182,6 +182,7 @@ def test_prearm_failures_follow_arducopters_reasons_by_stage_and_mode():
     assert prearm_failures(a, 3.0, True) == [
         "Need Alt Estimate", "Accels inconsistent", "EKF attitude is bad", "AHRS: waiting for home",
     ]  # fmt: skip
+    assert prearm_failures(a, 3.0, False)[-1] == "AHRS: not using configured AHRS type"  # DCM
     assert prearm_failures(a, 5.0, False) == [
         "Accels inconsistent", "EKF attitude is bad", "AHRS: EKF3 still initialising",
     ]  # fmt: skip

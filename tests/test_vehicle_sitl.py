@@ -198,7 +198,8 @@ async def test_arm_never_ready_gives_a_clear_error(flavour):
             await v.arm(readiness_timeout_s=0.5, retry_s=0.1)
         msg = str(e.value)
         # ArduCopter's reasons in its first seconds (STABILIZE); sitl.readiness.prearm_failures
-        reason = "Arm: AHRS: EKF3 not started" if flavour == "ardupilot" else NOT_READY_TEXT[flavour]
+        early = {"ardupilot": "Arm: AHRS: not using configured AHRS type"}
+        reason = early.get(flavour, NOT_READY_TEXT[flavour])
         assert reason in msg and "system id 1" in msg and "udpout:127.0.0.1:" in msg
         assert not v.armed
 
