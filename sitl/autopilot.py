@@ -56,6 +56,7 @@ MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_NOTICE = 5
 MAV_SEVERITY_INFO = 6
 
+_MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _MSG_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 _MSG_GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 
@@ -410,6 +411,8 @@ class Autopilot:
                     self._set_mode(self.flavour.initial_mode)
                 for text in stage_texts(stage, self.home.alt_m):
                     self.statustext(text)
+                if stage == "boot" and self.readiness.boot_s > 0.0:
+                    self.outbox.append(_MSG_HEARTBEAT)  # at once: now MAV_STATE_STANDBY
                 if stage == "origin":  # ArduPilot sends both at once when home is set
                     self.outbox += [_MSG_HOME_POSITION, _MSG_GPS_GLOBAL_ORIGIN]
             elif stage == "gps_fix":

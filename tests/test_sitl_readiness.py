@@ -202,13 +202,14 @@ def test_boot_phase_sends_only_heartbeats_then_resets_the_mode(arducopter):
     k = next(i for i, ty in enumerate(types) if ty not in ("HEARTBEAT", "COMMAND_ACK"))
     boot_texts = ["Barometer 1 calibration complete", "Barometer 2 calibration complete", "ArduPilot Ready"]
     assert [getattr(m, "text", None) for _, m in tl.msgs[k : k + 3]] == boot_texts
-    first_stamped = next(t for t, m in tl.msgs[k:] if getattr(m, "time_boot_ms", None) is not None)
-    assert _near(first_stamped, a.boot_s)  # the first telemetry, with the boot texts
+    j = next(i for i in range(k, len(types)) if getattr(tl.msgs[i][1], "time_boot_ms", None) is not None)
+    assert _near(tl.msgs[j][0], a.boot_s)  # the first telemetry, with the boot texts
     early = [m for _, m in tl.msgs[:k] if m.get_type() == "HEARTBEAT"]
     assert early and all(m.system_status == M.MAV_STATE_BOOT for m in early)
     assert any(m.custom_mode == GUIDED for m in early)  # the client's GUIDED, before boot...
-    after = [m for _, m in tl.msgs[k:] if m.get_type() == "HEARTBEAT"]
-    assert after[0].custom_mode == STABILIZE and after[0].system_status == M.MAV_STATE_STANDBY  # ...reset
+    i, hb = next((i, m) for i, (_, m) in enumerate(tl.msgs) if i > k and types[i] == "HEARTBEAT")
+    assert (hb.custom_mode, hb.system_status) == (STABILIZE, M.MAV_STATE_STANDBY)  # ...reset at boot
+    assert i < j  # and said at once, not at the next 1 Hz HEARTBEAT
 
 
 def test_stages_arrive_in_arducopters_order_at_its_times(arducopter):
