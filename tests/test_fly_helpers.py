@@ -4,6 +4,8 @@ pymavlink listener on the SITL's telemetry, and a UDP relay that can cut one veh
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import fcntl
 import math
 import queue
 import random
@@ -12,6 +14,7 @@ import select
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -58,6 +61,31 @@ async def wait_until(pred, timeout_s: float, what: str, poll_s: float = 0.005) -
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         await asyncio.sleep(poll_s)
+
+
+WELLKNOWN_LOCK = Path(tempfile.gettempdir()) / "gcs-formation-wellknown-ports.lock"
+
+
+@contextlib.contextmanager
+def wellknown_ports_lock(wait_s: float = 120.0, what: str = "ports 14550-14570"):
+    """Hold the lock that serialises the tests using 14550-14570 (waiting up to ``wait_s``,
+    else skip): two processes can bind one UDP port with SO_REUSEADDR and steal traffic."""
+    import pytest
+
+    with open(WELLKNOWN_LOCK, "w") as f:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    pytest.skip(f"another test holds {WELLKNOWN_LOCK} ({what})")
+                time.sleep(0.2)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def free_out_base() -> int:

@@ -12,19 +12,15 @@ reason when a port is taken (a ground station or a real SITL is running here).
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import shutil
 import socket
 import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_fly_helpers import PAPER, SPEC6_FINAL_XY, SitlProcess, paper_homes
+from test_fly_helpers import PAPER, SPEC6_FINAL_XY, SitlProcess, paper_homes, wellknown_ports_lock
 
 PORTS = (14550, 14560, 14570)
 COMMAND = [
@@ -34,22 +30,12 @@ COMMAND = [
     "--mission",
     "configs/paper.toml",
 ]
-LOCK = Path(tempfile.gettempdir()) / "gcs-formation-wellknown-ports.lock"
 
 
 @contextlib.contextmanager
 def exclusive_ports():
     """Hold the lock (waiting up to 120 s), then make sure no one is bound to the ports."""
-    with open(LOCK, "w") as f:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    pytest.skip(f"another test holds {LOCK} (ports {PORTS})")
-                time.sleep(0.2)
+    with wellknown_ports_lock(what=f"ports {PORTS}"):
         for port in PORTS:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
@@ -58,10 +44,7 @@ def exclusive_ports():
                 pytest.skip(f"UDP port {port} is taken ({e.strerror}): a ground station or SITL runs here")
             finally:
                 s.close()
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+        yield
 
 
 @pytest.mark.wellknown_ports

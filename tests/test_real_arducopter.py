@@ -20,19 +20,15 @@ phase A end shape <= 0.2, orientation <= 0.02 rad, centroid <= 0.05 m; phase B e
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import socket
 import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY
+from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY, wellknown_ports_lock
 
 from gcs_formation.autopilots import ArduCopterSitl
 from gcs_formation.autopilots.ardupilot import ardupilot_ports
@@ -45,7 +41,6 @@ DEFAULTS = os.environ.get("GCS_FORMATION_ARDUCOPTER_DEFAULTS") or None
 OUT_BASE = int(os.environ.get("GCS_FORMATION_ARDUCOPTER_OUT_BASE", "14550"))
 INSTANCE_BASE = int(os.environ.get("GCS_FORMATION_ARDUCOPTER_INSTANCE_BASE", "0"))
 FLY_TIMEOUT_S = 240.0
-LOCK = Path(tempfile.gettempdir()) / "gcs-formation-wellknown-ports.lock"  # test_fly_wellknown_ports'
 
 LIMITS = {  # the issue's figures
     "a_end_shape": 0.2,
@@ -67,17 +62,8 @@ pytestmark = pytest.mark.skipif(
 def ports_for_us(out_ports: list[int], instances: list[int]):
     """The well-known ports' lock when we use 14550 (as test_fly_wellknown_ports does), then a
     skip if anything is bound to our ports or to the instances' own UDP ports."""
-    with open(LOCK, "w") as f:
-        if 14550 in out_ports:
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        pytest.skip(f"another test holds {LOCK}")
-                    time.sleep(0.2)
+    lock = wellknown_ports_lock() if 14550 in out_ports else contextlib.nullcontext()
+    with lock:
         wanted = [(p, "fly's") for p in out_ports]
         wanted += [(p, f"instance {n}'s {use}") for n in instances for p, use in ardupilot_ports(n).items()]
         for port, what in wanted:
