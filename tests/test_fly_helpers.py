@@ -221,6 +221,8 @@ class Watcher:
             elif t == "EXTENDED_SYS_STATE":
                 v.landed_state = m.landed_state
             elif t == "GLOBAL_POSITION_INT":
+                if m.lat == 0 and m.lon == 0:
+                    return  # no fix yet: ArduCopter (and the emulator's ArduPilot flavour) send 0, 0
                 v.relative_alt_m = m.relative_alt * 1e-3
                 v.history.append(
                     (
