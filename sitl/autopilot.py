@@ -723,6 +723,17 @@ class Autopilot:
             return MAV_RESULT_ACCEPTED
         return MAV_RESULT_DENIED
 
+    def _cmd_run_prearm_checks(self, p, frame, out, link) -> int:
+        """MAV_CMD_RUN_PREARM_CHECKS: say each failing check (ArduCopter "PreArm: ...", as its
+        ``pre_arm_checks(true)``); refused while armed, as ArduPilot's handler does."""
+        if self.armed:
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        if self.params.values.get("ARMING_CHECK", 1.0):
+            for reason in self.prearm_failures():
+                text = f"PreArm: {reason}" if self.flavour.name == "ardupilot" else reason
+                self.statustext(text, MAV_SEVERITY_CRITICAL)
+        return MAV_RESULT_ACCEPTED
+
     def _cmd_takeoff(self, p, frame, out, link) -> int:
         alt_field = p[6]
         if frame in (_FRAME_GLOBAL_RELATIVE_ALT, _FRAME_GLOBAL_RELATIVE_ALT_INT) and math.isfinite(alt_field):
@@ -1168,6 +1179,7 @@ _HANDLERS = {
 
 _COMMANDS = {
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM: Autopilot._cmd_arm_disarm,
+    mavlink.MAV_CMD_RUN_PREARM_CHECKS: Autopilot._cmd_run_prearm_checks,
     mavlink.MAV_CMD_NAV_TAKEOFF: Autopilot._cmd_takeoff,
     mavlink.MAV_CMD_NAV_LAND: Autopilot._cmd_land,
     mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: Autopilot._cmd_rtl,

@@ -44,11 +44,13 @@ def test_a_vehicle_not_ready_in_time_fails_preflight_naming_what_it_lacks_and_no
     assert msg.startswith("preflight: not ready after 8 s (--ready-timeout): vehicle R3 (system id 1, ")
     assert "vehicle R1" not in msg and "vehicle R2" not in msg
     assert "lacks " in msg and "EKF position estimate" in msg and msg.endswith("nothing was armed")
+    # its own words, asked for with MAV_CMD_RUN_PREARM_CHECKS (never by arming)
+    assert 'it said "PreArm: ' in msg
     assert armed == [False, False, False]
     lines = status.getvalue().splitlines()
     assert any("R1 ready after" in x for x in lines) and any("R2 ready after" in x for x in lines)
     waiting = [x for x in lines if x.startswith("preflight: waiting for readiness")]
-    assert waiting and "R3 needs" in waiting[-1]
+    assert waiting and "R3 needs" in waiting[-1] and "R3: PreArm: " in waiting[-1]
     assert station.report.ticks == 0 and not (tmp_path / "formation.csv").exists()
 
 
