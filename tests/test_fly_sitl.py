@@ -2,19 +2,20 @@
 flavours); the errors at each phase end and the landed positions are checked, the landing by an
 independent pymavlink listener on the vehicles' own telemetry.
 
-Tolerances (docs/notes-station.md; measured over 8 flights at 10x: the worst seen in brackets; the
-test flies at 5x):
+Tolerances (docs/notes-station.md, docs/notes-transients.md; the worst seen in brackets, over 6
+flights at 5x and 4 at 10x with the braking curve; the test flies at 5x):
 
-* phase A end (t = 5 s): |shape| <= 1.0 [0.61], |orientation| <= 0.15 rad [0.052], |centroid|
-  <= 0.8 m [0.41]. The mission starts 3.2 m and 135 deg away from its reference; at the flight's
-  3 m/s limit and the vehicles' 2.5-3 m/s^2 acceleration the transient is still settling at
-  5 s (the kinematic simulation settles in 1.9 s). About 1.6-2.9x margin.
+* phase A end (t = 5 s): |shape| <= 0.3 [0.32 once at 10x, else 0.039], |orientation| <= 0.05 rad
+  [0.015], |centroid| <= 0.15 m [0.085]. The mission starts 3.2 m and 135 deg away from its
+  reference; with the corrections on the braking curve (1 m/s^2) the transient is over by ~4.3 s
+  (before it: shape 0.35-0.61 at 5 s, the tolerance was 1.0 / 0.15 / 0.8).
 * phase B end (t = 15 s): shape <= 0.05 [0.010], orientation <= 0.03 rad [0.005], centroid
   <= 0.12 m [0.052]: steady tracking of the figure-eight at up to 2.2 m/s; what is left is the
   vehicles' lag behind the 0.1 s look-ahead, the 20 Hz ticks and the 40 ms telemetry grid.
 * phase C end (t = 20 s): shape <= 0.10 [0.025], orientation <= 0.05 rad [0.008], centroid
   <= 0.08 m [0.023]: 5 s of positioning at <= 3 m/s, settled.
-* landed within 0.15 m (x-y) of SPEC §6's final formation [0.043], on the ground: z within
+* landed within 0.05 m (x-y) of SPEC §6's final formation [0.008], the formation settled before
+  LAND (station/settle.py; 0.15 m before that rule, worst 0.043), on the ground: z within
   0.05 m of the world frame's 0 (the homes' altitude) and disarmed.
 
 PX4 also launches the offboard way (read back from the .tlog): setpoints before OFFBOARD, OFFBOARD
@@ -51,14 +52,14 @@ from gcs_formation.station.flight import FlightConfig, Station, fly
 from gcs_formation.station.status import StatusLine
 
 TOLERANCES = {  # phase: (|[d1, d2, beta]|, |[phi, theta, psi]| rad, |[x, y, z]| m) at its end
-    "A": (1.0, 0.15, 0.8),
+    "A": (0.3, 0.05, 0.15),
     "B": (0.05, 0.03, 0.12),
     "C": (0.10, 0.05, 0.08),
 }
 # 5x, not the demo's 10x: the phase-A transient is what a stalled station (a 2-core CI VM not
 # scheduling it for tens of ms) hurts most, and at 5x a stall costs half the simulated time.
 SPEEDUP = 5.0
-FINAL_XY_TOL_M = 0.15
+FINAL_XY_TOL_M = 0.05
 LANDED_Z_TOL_M = 0.05
 
 
