@@ -51,6 +51,12 @@ def _cmd_arducopter_sitl(args: argparse.Namespace) -> int:
     return run_cli(args.arducopter_sitl_args)
 
 
+def _cmd_px4_sitl(args: argparse.Namespace) -> int:
+    from gcs_formation.autopilots.px4 import run_cli
+
+    return run_cli(args.px4_sitl_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gcs-formation", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -122,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("arducopter_sitl_args", nargs=argparse.REMAINDER)
     s.set_defaults(func=_cmd_arducopter_sitl)
+
+    s = sub.add_parser(
+        "px4-sitl",
+        help="start PX4 SITL SIH instances (your build) at a mission's start positions, fresh parameters "
+        "(all further arguments go to it: --build, --mission, ...)",
+        add_help=False,
+        prefix_chars="\0",  # its options are parsed by gcs_formation.autopilots.px4
+    )
+    s.add_argument("px4_sitl_args", nargs=argparse.REMAINDER)
+    s.set_defaults(func=_cmd_px4_sitl)
     return p
 
 

@@ -5,11 +5,12 @@
   and a group of child processes, each in its own working directory with its output in a log
   file, stopped by PID (SIGTERM, then SIGKILL after a grace period).
 * ``ardupilot``: ArduCopter SITL (``gcs-formation arducopter-sitl``, class ``ArduCopterSitl``).
-
-A PX4 launcher goes beside them as ``px4.py`` (AUTOPILOTS.md has its command line and ports).
+* ``px4``: PX4 SITL with SIH (``gcs-formation px4-sitl``, class ``Px4Sitl``), fresh parameters
+  each run, in run directories of our own.
 """
 
 from gcs_formation.autopilots.ardupilot import ArduCopterSitl
 from gcs_formation.autopilots.common import SitlExitedEarly
+from gcs_formation.autopilots.px4 import Px4Sitl
 
-__all__ = ["ArduCopterSitl", "SitlExitedEarly"]
+__all__ = ["ArduCopterSitl", "Px4Sitl", "SitlExitedEarly"]

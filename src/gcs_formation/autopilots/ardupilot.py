@@ -22,24 +22,23 @@ The command line (``gcs-formation arducopter-sitl``): ``run_cli``.
 from __future__ import annotations
 
 import argparse
-import shlex
-import signal
-import sys
-import threading
 from collections.abc import Sequence
 from pathlib import Path
 
 from gcs_formation.autopilots.common import (
+    DEFAULT_HOME,
+    DEFAULT_HOME_NAME,
     STOP_GRACE_S,
     ChildGroup,
-    SitlExitedEarly,
-    attach_coordinate_values,
+    SitlInstances,
+    add_launcher_arguments,
     check_executable,
-    describe_exit,
+    check_homes,
+    check_speedup,
     format_home,
     fresh_run_dir,
-    mission_homes,
-    parse_home,
+    parse_launcher_args,
+    serve,
 )
 from gcs_formation.errors import UserError
 
@@ -47,7 +46,6 @@ DEFAULTS_IN_SOURCE = Path("Tools") / "autotest" / "default_params" / "copter.par
 DEFAULT_OUT_BASE = 14550
 LOG_NAME = "arducopter.log"
 MAX_INSTANCE = 255  # ArduPilot keeps -I in a uint8_t
-SETTLE_S = 1.0  # wall s the command watches for an instance exiting at once before "ready"
 
 
 def find_defaults(binary: Path | str) -> Path | None:
@@ -101,13 +99,15 @@ def check_ports(out_base: int, count: int, instance_base: int) -> None:
                 )
 
 
-class ArduCopterSitl:
+class ArduCopterSitl(SitlInstances):
     """N ArduCopter SITL processes (N = len(homes)), one working directory each, stopped by PID.
 
     ``homes``: (lat deg, lon deg, alt m AMSL) per vehicle, e.g. ``mission_homes(...).homes``.
     ``defaults`` None: the source tree's copter.parm next to the binary (``find_defaults``).
     Bad input raises ``UserError`` here, before anything starts.
     """
+
+    name = "ArduCopter SITL"
 
     def __init__(
         self,
@@ -135,14 +135,8 @@ class ArduCopterSitl:
         if not d.is_file():
             raise UserError(f"--defaults: no such file: {str(defaults)!r}")
         self.defaults = d.absolute()
-        if not homes:
-            raise UserError("no homes: nothing to start")
-        self.homes = [tuple(float(v) for v in h) for h in homes]
-        for h in self.homes:
-            parse_home(format_home(h), "home")  # range checks
-        if not (isinstance(speedup, int | float) and 0.1 <= speedup <= 100.0):
-            raise UserError(f"--speedup: {speedup!r} not in [0.1, 100]")
-        self.speedup = float(speedup)
+        self.homes = check_homes(homes)
+        self.speedup = check_speedup(speedup)
         self.count = len(self.homes)
         check_ports(out_base, self.count, instance_base)
         self.out_base, self.instance_base = out_base, instance_base
@@ -172,47 +166,15 @@ class ArduCopterSitl:
         ]  # fmt: skip
 
     @property
-    def log_paths(self) -> list[Path]:
-        return self.group.log_paths
-
-    @property
-    def pids(self) -> list[int]:
-        return self.group.pids
-
-    @property
     def vehicles_arg(self) -> str:
         """``fly --vehicles``: one ``udpin:`` per instance, where it sends."""
         return ",".join(f"udpin:127.0.0.1:{p}" for p in self.out_ports)
-
-    def fly_command(self, mission_path: Path | str) -> str:
-        return f"gcs-formation fly --vehicles {self.vehicles_arg} --mission {shlex.quote(str(mission_path))}"
-
-    def start(self, *, settle_s: float = 0.0, die_with_parent: bool = False) -> ArduCopterSitl:
-        """Start every instance (not waiting for anything but, for ``settle_s``, an instance that
-        exits at once: ``SitlExitedEarly``, the others stopped). ``die_with_parent``: Linux, each
-        instance gets SIGTERM if this process dies (only for a process that stays in its thread)."""
-        self.group.start(settle_s=settle_s, die_with_parent=die_with_parent)
-        return self
-
-    def poll(self) -> None:
-        """``SitlExitedEarly`` if an instance has exited by itself."""
-        self.group.poll()
-
-    def stop(self) -> list[int | None]:
-        """SIGTERM each instance by its PID, SIGKILL after the grace period; exit codes."""
-        return self.group.stop()
-
-    def __enter__(self) -> ArduCopterSitl:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def vehicle_line(self, i: int) -> str:
         """The key=value line announcing vehicle i (like the bundled ``sitl``'s)."""
         pid = self.pids[i] if i < len(self.pids) else "none"
         return (
-            f"ArduCopter SITL vehicle sysid={self.sysids[i]} instance={self.instances[i]} pid={pid} "
+            f"{self.name} vehicle sysid={self.sysids[i]} instance={self.instances[i]} pid={pid} "
             f"home={format_home(self.homes[i])} out=127.0.0.1:{self.out_ports[i]} "
             f"workdir={self.workdirs[i]} log={self.log_paths[i]}"
         )
@@ -231,24 +193,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--defaults", default=None,
         help=f"parameter defaults (default: {DEFAULTS_IN_SOURCE} of the binary's source tree)",
     )  # fmt: skip
-    p.add_argument("--mission", required=True, help="mission file (TOML): [initial_positions], [origin]")
-    p.add_argument("--count", type=int, default=3, help="number of instances (default 3)")
-    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time (default 1)")
-    p.add_argument(
-        "--workdir", default=None,
-        help="DIR: instance i runs in DIR/i, its output in DIR/i/arducopter.log "
-        "(default: a fresh runs/arducopter-sitl-<time>)",
+    add_launcher_arguments(
+        p, log_name=LOG_NAME, workdir_stem="arducopter-sitl", default_home=DEFAULT_HOME,
+        instance_help="instance i is ArduPilot's -I N+i (default 0)",
     )  # fmt: skip
     p.add_argument(
         "--out-base", type=int, default=DEFAULT_OUT_BASE,
         help=f"instance i sends to 127.0.0.1:OUT+10i (default {DEFAULT_OUT_BASE})",
-    )  # fmt: skip
-    p.add_argument(
-        "--instance-base", type=int, default=0, help="instance i is ArduPilot's -I N+i (default 0)"
-    )
-    p.add_argument(
-        "--home", default=None,
-        help="world origin LAT,LON,ALT for a mission without [origin] (default -35.363261,149.165230,584)",
     )  # fmt: skip
     return p
 
@@ -259,58 +210,12 @@ def run_cli(argv: Sequence[str]) -> int:
     0 after a signal (like the bundled ``sitl``); 1 when an instance exited by itself (the others
     are stopped); bad input raises ``UserError`` (exit 2) before anything starts.
     """
-    from gcs_formation.mission import load_mission
-
-    args = build_parser().parse_args(attach_coordinate_values(argv, ("--home",)))
-    home = parse_home(args.home, "--home") if args.home is not None else None
-    mission = load_mission(Path(args.mission))
-    plan = mission_homes(mission, args.count, home)
+    args, _, plan = parse_launcher_args(build_parser(), argv, DEFAULT_HOME, DEFAULT_HOME_NAME)
     sitl = ArduCopterSitl(
         args.binary, args.defaults, plan.homes, args.speedup, args.workdir, args.out_base, args.instance_base
     )
-    for note in plan.notes:
-        print(f"arducopter-sitl: note: {note}", file=sys.stderr)
-
-    stop = threading.Event()
-    received: list[int] = []
-
-    def on_signal(signum, _frame) -> None:
-        received.append(signum)
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        try:
-            sitl.start(settle_s=SETTLE_S, die_with_parent=True)
-            for i in range(sitl.count):
-                print(sitl.vehicle_line(i))
-            print(
-                f"ArduCopter SITL ready count={sitl.count} speedup={sitl.speedup:g} "
-                f"instance_base={sitl.instance_base} out_base={sitl.out_base} "
-                f"workdir={sitl.workdir.absolute()} origin={format_home(plan.origin)}"
-            )
-            print(f"ArduCopter SITL fly command: {sitl.fly_command(args.mission)}", flush=True)
-            while not stop.wait(0.2):
-                sitl.poll()
-        except SitlExitedEarly as e:
-            print(f"arducopter-sitl: error: {e}", file=sys.stderr)
-            codes = sitl.stop()
-            _print_stopped(sitl, codes)
-            return 1
-        codes = sitl.stop()
-        _print_stopped(sitl, codes)
-        return 0
-    finally:
-        sitl.stop()  # a no-op when stopped; stops them on any other exception
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
-def _print_stopped(sitl: ArduCopterSitl, codes: list[int | None]) -> None:
-    for i, (pid, code, sig) in enumerate(zip(sitl.pids, codes, sitl.group.signalled, strict=True)):
-        how = f"stopped with {sig}" if sig else "had exited by itself"
-        print(
-            f"arducopter-sitl: instance {sitl.instances[i]} (sysid {sitl.sysids[i]}, pid {pid}) "
-            f"{how} ({describe_exit(code)}); log {sitl.log_paths[i]}",
-            file=sys.stderr,
-        )
+    ready = (
+        f"count={sitl.count} speedup={sitl.speedup:g} instance_base={sitl.instance_base} "
+        f"out_base={sitl.out_base} workdir={sitl.workdir.absolute()} origin={format_home(plan.origin)}"
+    )
+    return serve(sitl, "arducopter-sitl", ready, args.mission, plan.notes)

@@ -1,13 +1,16 @@
-"""What every real-autopilot SITL launcher shares (ArduCopter now, PX4 later).
+"""What every real-autopilot SITL launcher shares (ArduCopter, PX4).
 
 * ``mission_homes``: the mission's start positions (``[initial_positions]``, world ENU) as
   geodetic homes, through the same ``LocalTangentPlane`` that ``fly`` builds its frame with,
-  around the mission's ``[origin]``, else the given home, else ArduPilot's default (CMAC).
+  around the mission's ``[origin]``, else the given home, else the autopilot's default.
 * ``parse_home`` and ``attach_coordinate_values``: ``--home -35.36,149.17,584`` as typed.
 * ``ChildGroup``: N child processes, each in its own working directory and its own session (a
   Ctrl-C at the terminal reaches only the launcher, which stops them), stdout and stderr in a
   log file there; ``poll`` reports one that exited by itself, ``stop`` ends each by its PID:
   SIGTERM, then SIGKILL after a grace period.
+* ``SitlInstances``: the launcher classes' common part (a ``ChildGroup`` started, polled and
+  stopped; the ``fly`` command); ``add_launcher_arguments``, ``parse_launcher_args`` and
+  ``serve``: the subcommands' common options, and their run until Ctrl-C / SIGTERM.
 """
 
 from __future__ import annotations
@@ -20,18 +23,22 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 
 from gcs_formation.errors import UserError
 
 DEFAULT_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default location (CMAC), deg, deg, m AMSL
+DEFAULT_HOME_NAME = "ArduPilot's default home (CMAC)"
 STOP_GRACE_S = 5.0  # wall s between SIGTERM and SIGKILL
+SETTLE_S = 1.0  # wall s a launcher command watches for an instance exiting at once before "ready"
 LOG_TAIL_LINES = 15
 
 _NEGATIVE_START = re.compile(r"^-[0-9.]")
@@ -96,12 +103,20 @@ class StartPlan:
     notes: list[str] = field(default_factory=list)
 
 
-def mission_homes(mission, count: int, home: tuple[float, float, float] | None = None) -> StartPlan:
+def mission_homes(
+    mission,
+    count: int,
+    home: tuple[float, float, float] | None = None,
+    *,
+    default_home: tuple[float, float, float] = DEFAULT_HOME,
+    default_name: str = DEFAULT_HOME_NAME,
+) -> StartPlan:
     """Homes that put ``count`` vehicles at ``mission``'s start positions in its world frame.
 
-    The world origin is the mission's ``[origin]``, else ``home``, else ``DEFAULT_HOME``; a home
-    given for a mission with an ``[origin]`` is an error (``fly`` would use the mission's). A
-    mission without ``[initial_positions]`` starts from the demo's triangle, with a note.
+    The world origin is the mission's ``[origin]``, else ``home``, else ``default_home`` (named
+    ``default_name``); a home given for a mission with an ``[origin]`` is an error (``fly`` would
+    use the mission's). A mission without ``[initial_positions]`` starts from the demo's
+    triangle, with a note.
     """
     from gcs_formation.station.demo import homes_for  # the demo's own placement, one formula
 
@@ -120,7 +135,7 @@ def mission_homes(mission, count: int, home: tuple[float, float, float] | None =
     elif home is not None:
         origin, source = home, "--home"
     else:
-        origin, source = DEFAULT_HOME, "ArduPilot's default home (CMAC)"
+        origin, source = default_home, default_name
     homes, given = homes_for(mission, origin)
     if given:
         start = np.asarray(mission.initial_positions_enu, dtype=float).reshape(n_start, 3)
@@ -211,7 +226,8 @@ class ChildGroup:
     """N child processes: ``commands[i]`` runs in ``workdirs[i]``, output to ``workdirs[i]/log_name``.
 
     Each child has its own session, so a Ctrl-C at the terminal reaches only the launcher;
-    ``stop`` ends each child by its PID. ``labels[i]`` names child i in reports.
+    ``stop`` ends each child by its PID. ``labels[i]`` names child i in reports. The children's
+    environment: ``envs[i]`` (child i's whole environment) if given, else ``env``, else ours.
     """
 
     def __init__(
@@ -221,16 +237,19 @@ class ChildGroup:
         labels: Sequence[str],
         log_name: str,
         *,
-        env: dict[str, str] | None = None,
+        env: Mapping[str, str] | None = None,
+        envs: Sequence[Mapping[str, str]] | None = None,
         stop_grace_s: float = STOP_GRACE_S,
     ) -> None:
         if not len(commands) == len(workdirs) == len(labels):
             raise ValueError("commands, workdirs and labels differ in length")
+        if envs is not None and len(envs) != len(commands):
+            raise ValueError("envs and commands differ in length")
         self.commands = [list(c) for c in commands]
         self.workdirs = [Path(w) for w in workdirs]
         self.labels = list(labels)
         self.log_paths = [w / log_name for w in self.workdirs]
-        self.env = env
+        self.envs = [dict(e) for e in envs] if envs is not None else [env] * len(self.commands)
         self.stop_grace_s = stop_grace_s
         self.procs: list[subprocess.Popen] = []
         self.returncodes: list[int | None] = []
@@ -250,8 +269,8 @@ class ChildGroup:
         self._started_at = time.monotonic()
         preexec = _die_with_parent if die_with_parent and sys.platform.startswith("linux") else None
         try:
-            for cmd, wd, log_path, label in zip(
-                self.commands, self.workdirs, self.log_paths, self.labels, strict=True
+            for cmd, wd, log_path, label, env in zip(
+                self.commands, self.workdirs, self.log_paths, self.labels, self.envs, strict=True
             ):
                 try:
                     wd.mkdir(parents=True, exist_ok=True)
@@ -264,7 +283,7 @@ class ChildGroup:
                 try:
                     p = subprocess.Popen(
                         cmd, cwd=wd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                        env=self.env, start_new_session=True, preexec_fn=preexec,
+                        env=env, start_new_session=True, preexec_fn=preexec,
                     )  # fmt: skip
                 except OSError as e:
                     raise UserError(f"{label}: cannot start {cmd[0]!r}: {e.strerror or e}") from None
@@ -315,3 +334,152 @@ class ChildGroup:
         self._logs = []
         self.returncodes = [p.returncode for p in self.procs]
         return self.returncodes
+
+
+class SitlInstances:
+    """What the launcher classes share: ``self.group`` (a ``ChildGroup``, one child a vehicle),
+    ``self.count``, ``self.instances`` (the autopilot's instance numbers) and ``self.sysids``,
+    set by the subclass, which gives ``vehicles_arg`` (``fly --vehicles``) and ``vehicle_line``.
+    """
+
+    name = "SITL"  # "ArduCopter SITL": starts the command's output lines
+    group: ChildGroup
+    count: int
+    instances: list[int]
+    sysids: list[int]
+    vehicles_arg: str
+
+    @property
+    def log_paths(self) -> list[Path]:
+        return self.group.log_paths
+
+    @property
+    def pids(self) -> list[int]:
+        return self.group.pids
+
+    def fly_command(self, mission_path: Path | str) -> str:
+        return f"gcs-formation fly --vehicles {self.vehicles_arg} --mission {shlex.quote(str(mission_path))}"
+
+    def vehicle_line(self, i: int) -> str:  # pragma: no cover - every subclass has its own
+        raise NotImplementedError
+
+    def start(self, *, settle_s: float = 0.0, die_with_parent: bool = False) -> Self:
+        """Start every instance (not waiting for anything but, for ``settle_s``, an instance that
+        exits at once: ``SitlExitedEarly``, the others stopped). ``die_with_parent``: Linux, each
+        instance gets SIGTERM if this process dies (only for a process that stays in its thread)."""
+        self.group.start(settle_s=settle_s, die_with_parent=die_with_parent)
+        return self
+
+    def poll(self) -> None:
+        """``SitlExitedEarly`` if an instance has exited by itself."""
+        self.group.poll()
+
+    def stop(self) -> list[int | None]:
+        """SIGTERM each instance by its PID, SIGKILL after the grace period; exit codes."""
+        return self.group.stop()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def check_speedup(speedup: float) -> float:
+    if not (isinstance(speedup, int | float) and 0.1 <= speedup <= 100.0):
+        raise UserError(f"--speedup: {speedup!r} not in [0.1, 100]")
+    return float(speedup)
+
+
+def check_homes(homes: Sequence[Sequence[float]]) -> list[tuple[float, ...]]:
+    """Each home as a float tuple, range-checked like ``--home``; UserError if there are none."""
+    if not homes:
+        raise UserError("no homes: nothing to start")
+    out = [tuple(float(v) for v in h) for h in homes]
+    for h in out:
+        parse_home(format_home(h), "home")  # range checks
+    return out
+
+
+def add_launcher_arguments(
+    p, *, log_name: str, workdir_stem: str, instance_help: str, default_home: Sequence[float]
+) -> None:
+    """The options every launcher command has: --mission, --count, --speedup, --workdir,
+    --instance-base, --home."""
+    p.add_argument("--mission", required=True, help="mission file (TOML): [initial_positions], [origin]")
+    p.add_argument("--count", type=int, default=3, help="number of instances (default 3)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time (default 1)")
+    p.add_argument(
+        "--workdir", default=None,
+        help=f"DIR: instance i runs in DIR/i, its output in DIR/i/{log_name} "
+        f"(default: a fresh runs/{workdir_stem}-<time>)",
+    )  # fmt: skip
+    p.add_argument("--instance-base", type=int, default=0, help=instance_help)
+    p.add_argument(
+        "--home", default=None,
+        help="world origin LAT,LON,ALT for a mission without [origin] "
+        f"(default {format_short(default_home)})",
+    )  # fmt: skip
+
+
+def format_short(home: Sequence[float]) -> str:
+    return ",".join(f"{v:g}" if k == 2 else f"{v:.6f}" for k, v in enumerate(home))
+
+
+def parse_launcher_args(parser, argv: Sequence[str], default_home, default_name: str):
+    """(args, mission, StartPlan) from a launcher command line (``add_launcher_arguments``' options)."""
+    from gcs_formation.mission import load_mission
+
+    args = parser.parse_args(attach_coordinate_values(argv, ("--home",)))
+    home = parse_home(args.home, "--home") if args.home is not None else None
+    mission = load_mission(Path(args.mission))
+    plan = mission_homes(mission, args.count, home, default_home=default_home, default_name=default_name)
+    return args, mission, plan
+
+
+def serve(
+    sitl: SitlInstances, prog: str, ready: str, mission_path: Path | str, notes: Sequence[str] = ()
+) -> int:
+    """A launcher command's run: start, print a line per instance, ``NAME ready READY`` and the fly
+    command, run until Ctrl-C / SIGTERM, stop each instance by its PID.
+
+    0 after a signal (like the bundled ``sitl``); 1 when an instance exited by itself (reported
+    with its log's end; the others are stopped).
+    """
+    for note in notes:
+        print(f"{prog}: note: {note}", file=sys.stderr)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            sitl.start(settle_s=SETTLE_S, die_with_parent=True)
+            for i in range(sitl.count):
+                print(sitl.vehicle_line(i))
+            print(f"{sitl.name} ready {ready}")
+            print(f"{sitl.name} fly command: {sitl.fly_command(mission_path)}", flush=True)
+            while not stop.wait(0.2):
+                sitl.poll()
+        except SitlExitedEarly as e:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+            _print_stopped(sitl, prog, sitl.stop())
+            return 1
+        _print_stopped(sitl, prog, sitl.stop())
+        return 0
+    finally:
+        sitl.stop()  # a no-op when stopped; stops them on any other exception
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _print_stopped(sitl: SitlInstances, prog: str, codes: list[int | None]) -> None:
+    for i, (pid, code, sig) in enumerate(zip(sitl.pids, codes, sitl.group.signalled, strict=True)):
+        how = f"stopped with {sig}" if sig else "had exited by itself"
+        print(
+            f"{prog}: instance {sitl.instances[i]} (sysid {sitl.sysids[i]}, pid {pid}) "
+            f"{how} ({describe_exit(code)}); log {sitl.log_paths[i]}",
+            file=sys.stderr,
+        )
