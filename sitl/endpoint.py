@@ -8,6 +8,13 @@ Two sockets per vehicle, as ArduPilot's SITL offers and ground stations expect:
 * the **listen** socket (``127.0.0.1:P+i``) for clients that talk first (MAVSDK
   ``udpout://``, MAVProxy ``udpout:``): it answers whoever talked to it last.
 
+**PX4's layout** (``first_peer=True``, ``--ports px4``): one socket on the listen address
+(18570+i), as PX4's GCS link has. It sends to ``out_addr`` (PX4: 127.0.0.1:14550) until a
+datagram arrives, then to that first sender only for the rest of the run
+(mavlink_receiver.cpp: the partner address is set once). A later sender's messages are still
+handled, as PX4 parses every datagram on the port, but everything goes to the first peer: a
+second peer gets nothing.
+
 Each destination is a *link* with its own sequence number and its own stream intervals
 (SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM act on the link they arrive on, as on a real
 autopilot), so a MAVProxy attached to one port does not slow the ground station's streams.
@@ -175,19 +182,23 @@ class VehicleEndpoint:
         listen_addr: Address | None,
         out_addr: Address | None,
         out_bind_host: str = "127.0.0.1",
+        first_peer: bool = False,
     ) -> None:
+        """``first_peer``: PX4's layout (module docstring); ``out_addr`` is then the address sent
+        to before the first peer talks (None: nowhere), and ``listen_addr`` the only socket."""
         self.autopilot = autopilot
+        self.first_peer = first_peer
+        self.peer: Address | None = None  # first_peer: the locked partner, once one talked
         self.listen_addr_requested = listen_addr
         self.out_addr = out_addr
         self.out_bind_host = out_bind_host
         self.listen_addr: Address | None = None  # actual, after start
         self.out_local_addr: Address | None = None
-        self.out_link = Link("out", self, out_addr) if out_addr is not None else None
+        self.out_link = Link("out", self, out_addr) if out_addr is not None and not first_peer else None
         self.out_reply_link = Link("out-reply", self, None)
-        self.listen_link = Link("listen", self, None)
-        self._links = tuple(
-            link for link in (self.out_link, self.listen_link, self.out_reply_link) if link is not None
-        )
+        self.listen_link = Link("listen", self, out_addr if first_peer else None)
+        links = (self.listen_link,) if first_peer else (self.out_link, self.listen_link, self.out_reply_link)
+        self._links = tuple(link for link in links if link is not None)
         self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
         self._cache: dict[int, object] = {}
         self._next_due = 0.0  # earliest stream due on any active link, simulated s
@@ -207,6 +218,8 @@ class VehicleEndpoint:
             )
             self.listen_link.transport = t
             self.listen_addr = t.get_extra_info("sockname")[:2]
+            if self.first_peer:
+                self.out_local_addr = self.listen_addr  # PX4 sends from its one port
         if self.out_link is not None:
             t, _ = await loop.create_datagram_endpoint(
                 lambda: _Protocol(self, "out"), local_addr=(self.out_bind_host, 0)
@@ -225,6 +238,13 @@ class VehicleEndpoint:
     # inbound -------------------------------------------------------------------------------
     def _link_for(self, kind: str, addr) -> Link:
         addr = (addr[0], addr[1])
+        if self.first_peer:
+            link = self.listen_link
+            if self.peer is None:  # PX4: the first sender becomes the partner for good
+                self.peer = addr
+                link.addr = addr
+                self._next_due = 0.0
+            return link
         if kind == "listen":
             link = self.listen_link
         elif self.out_link is not None and addr == self.out_addr:

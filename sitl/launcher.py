@@ -3,6 +3,9 @@
 Vehicle i (0-based) has system id i+1, sends its telemetry to 127.0.0.1:Q+10i (Q = --out-base,
 default 14550, 0 = off; --gcs HOST:PORT names one address for all instead), and listens on
 127.0.0.1:P+i (P = --base-port, default 15760, 0 = ephemeral ports) for clients that talk first.
+With ``--flavour px4 --ports px4`` it has PX4 SITL's layout instead: one socket on
+127.0.0.1:B+i (B = --px4-port-base, default 18570), sending to --px4-remote (default
+127.0.0.1:14550) until the first peer talks, then to that peer only (sitl.endpoint).
 
 It prints one line per vehicle, then a ``SITL ready`` line, flushes stdout and runs until
 Ctrl-C or SIGTERM; then it prints each vehicle's counters on stderr and exits 0. The lines are
@@ -12,7 +15,7 @@ Ctrl-C or SIGTERM; then it prints each vehicle's counters on stderr and exits 0.
         out_src=127.0.0.1:40211 home=-35.3632610,149.1652300,584.000
 
 (one line each; wrapped here).
-    SITL ready count=3 flavour=ardupilot speedup=1 readiness=fast ready_delay=2
+    SITL ready count=3 flavour=ardupilot ports=emulator speedup=1 readiness=fast ready_delay=2
 
 ``ready_delay`` is the simulated time at which arming in GUIDED/OFFBOARD becomes possible
 (41.44 with ``--readiness arducopter``).
@@ -41,6 +44,9 @@ from sitl.simclock import SimClock
 DEFAULT_HOME = "-35.363261,149.165230,584"  # ArduPilot SITL's default location (CMAC)
 DEFAULT_OUT_BASE = 14550
 DEFAULT_BASE_PORT = 15760  # clear of 14540-14580 (MAVSDK/QGC/MAVProxy defaults)
+PX4_PORT_BASE = 18570  # PX4 SITL: instance i's GCS link listens on 18570+i
+PX4_REMOTE = "127.0.0.1:14550"  # ... and sends there until a peer talks (px4-rc.mavlink)
+PORT_LAYOUTS = ("emulator", "px4")
 
 
 class LaunchError(ValueError):
@@ -144,6 +150,20 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--gcs", default=None, help="HOST:PORT every vehicle sends to (instead of --out-base)")
     p.add_argument(
+        "--ports", choices=PORT_LAYOUTS, default="emulator",
+        help="port layout: emulator (default: --out-base / --base-port) or px4 (--flavour px4: "
+        "vehicle i listens on --px4-port-base + i, sends to --px4-remote until the first peer "
+        "talks, then only to that peer, as PX4 SITL)",
+    )  # fmt: skip
+    p.add_argument(
+        "--px4-port-base", type=int, default=PX4_PORT_BASE,
+        help=f"--ports px4: vehicle i listens on 127.0.0.1:B+i (default {PX4_PORT_BASE}; 0 = ephemeral)",
+    )  # fmt: skip
+    p.add_argument(
+        "--px4-remote", default=PX4_REMOTE,
+        help=f"--ports px4: HOST:PORT sent to until a peer talks (default {PX4_REMOTE}; none = nowhere)",
+    )  # fmt: skip
+    p.add_argument(
         "--readiness",
         choices=PROFILES,
         default="fast",
@@ -195,6 +215,11 @@ class Plan:
         if args.out_base != 0 and not 1 <= args.out_base <= 65535 - 10 * (count - 1):
             raise LaunchError(f"--out-base: {args.out_base} (+10 x {count - 1}) not in 1..65535 (0 = off)")
         gcs = parse_hostport(args.gcs, "--gcs") if args.gcs is not None else None
+        self.ports = args.ports
+        if args.ports == "px4":
+            self.homes = homes
+            self._px4_ports(args, count)
+            return
         self.count = count
         self.flavour = args.flavour
         self.speedup = args.speedup
@@ -218,6 +243,29 @@ class Plan:
             raise LaunchError(
                 f"--base-port {args.base_port} and {sends}: port {min(clash)} would be both a vehicle's "
                 "listen port and where a vehicle sends (choose ports that do not overlap)"
+            )
+
+    def _px4_ports(self, args: argparse.Namespace, count: int) -> None:
+        """--ports px4: one socket per vehicle on B+i, the pre-peer address for all."""
+        if args.flavour != "px4":
+            raise LaunchError(f"--ports px4 needs --flavour px4, not {args.flavour}")
+        if args.gcs is not None:
+            raise LaunchError("--gcs does not apply to --ports px4 (use --px4-remote)")
+        base = args.px4_port_base
+        if base != 0 and not 1 <= base <= 65535 - count + 1:
+            raise LaunchError(f"--px4-port-base: {base} (+{count - 1}) not in 1..65535 (0 = ephemeral)")
+        remote = None if args.px4_remote == "none" else parse_hostport(args.px4_remote, "--px4-remote")
+        self.count = count
+        self.flavour = args.flavour
+        self.speedup = args.speedup
+        self.ready_delay_s = self.readiness.position_s
+        self.out_bind_host = "127.0.0.1"
+        self.listen = [("127.0.0.1", 0 if base == 0 else base + i) for i in range(count)]
+        self.out = [remote] * count
+        if remote is not None and remote[0].startswith("127.") and remote[1] in {a[1] for a in self.listen}:
+            raise LaunchError(
+                f"--px4-port-base {base} and --px4-remote {args.px4_remote}: port {remote[1]} would be "
+                "both a vehicle's port and where the vehicles send"
             )
 
 
@@ -254,7 +302,11 @@ def make_vehicles(plan: Plan, boot_unix_s: float | None = None) -> list[VehicleE
         ap = Autopilot(
             i + 1, make_flavour(plan.flavour), plan.homes[i], boot_unix_s=boot, readiness=plan.readiness
         )
-        eps.append(VehicleEndpoint(ap, plan.listen[i], plan.out[i], plan.out_bind_host))
+        eps.append(
+            VehicleEndpoint(
+                ap, plan.listen[i], plan.out[i], plan.out_bind_host, first_peer=plan.ports == "px4"
+            )
+        )
     return eps
 
 
@@ -277,7 +329,7 @@ async def run(plan: Plan, stop: asyncio.Event | None = None) -> int:
     for ep in eps:
         print(vehicle_line(ep))
     print(
-        f"SITL ready count={plan.count} flavour={plan.flavour} speedup={plan.speedup:g} "
+        f"SITL ready count={plan.count} flavour={plan.flavour} ports={plan.ports} speedup={plan.speedup:g} "
         f"readiness={plan.readiness.name} ready_delay={plan.ready_delay_s:g}",
         flush=True,
     )
