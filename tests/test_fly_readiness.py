@@ -36,7 +36,8 @@ def test_fly_started_at_boot_waits_for_arducopter_like_readiness_then_flies(tmp_
     ready = [float(x) for x in re.findall(r"R\d ready after ([0-9.]+) s", out)]
     assert len(ready) == 3
     # counted in vehicle seconds from the station's start, which came after the vehicles' boot
-    assert all(ARDUCOPTER_READY_S - 12.0 < t <= ARDUCOPTER_READY_S + 2.0 for t in ready), ready
+    hold = FlightConfig.ready_hold_s  # every report good for this long without a break
+    assert all(ARDUCOPTER_READY_S + hold - 12.0 < t <= ARDUCOPTER_READY_S + hold + 2.0 for t in ready), ready
     waiting = [x for x in out.splitlines() if x.startswith("preflight: waiting for readiness")]
     r1 = re.compile(r"R1 needs ([^|]*?)(?:  R2|$)")
     needs = [set(r1.findall(x)[0].split(", ")) for x in waiting if "R1 needs" in x]

@@ -44,7 +44,8 @@ from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
 from gcs_formation.mission import Mission, check_flyable, load_mission
 from gcs_formation.station.clock import MissionClock
-from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, too_close
+from gcs_formation.station.integral import VehicleIntegral
+from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, limit_speed, too_close
 from gcs_formation.station.settle import SettleTolerance, SettleWatch
 from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
 from gcs_formation.station.tick import FormationTick, TickOutput
@@ -63,7 +64,12 @@ EXIT_SIGTERM = 143
 FLIGHT_SPEED_CAP_M_S = 3.0  # flight speed limit when the mission's [flight] gives none (flight_speed_limit)
 # Set before arming, restored after landing. ArduCopter shapes GUIDED velocity targets with a
 # time constant WPNAV_ACCEL / PSC_JERK_XY: 2.5 / 5 = 0.5 s by default, 0.125 s at 20 (MAVLINK.md).
-DEFAULT_VEHICLE_PARAMS: dict[str, dict[str, float]] = {"ardupilot": {"PSC_JERK_XY": 20.0}, "px4": {}}
+# PX4: MPC_XY_VEL_P_ACC 1.8 -> 4 (m/s^2 per m/s): its velocity loop, fed the acceleration
+# feed-forward, then follows 0.08 s late instead of 0.3 s (docs/notes-px4.md, measured on SIH).
+DEFAULT_VEHICLE_PARAMS: dict[str, dict[str, float]] = {
+    "ardupilot": {"PSC_JERK_XY": 20.0},
+    "px4": {"MPC_XY_VEL_P_ACC": 4.0},
+}
 
 
 class PreflightFailed(UserError):
@@ -97,6 +103,14 @@ class FlightConfig:
     lookahead_s: float = 0.1  # sim: each command is computed for t + this (vehicles trail ~0.1 s)
     lead_s: float = 0.0  # sim: MAVLINK.md's simpler variant, v + lead * a (0: use lookahead_s)
     accel_feedforward: bool = True  # type_mask 3079 with the mission's centroid acceleration
+    drag_feedforward: bool = True  # + drag * v where the autopilot reports a drag (PX4 SIH)
+    # 1/s^2 per flavour: integral action on each vehicle's position error (station/integral.py);
+    # PX4's velocity estimate carries a 0.2-0.45 m/s bias for seconds (docs/notes-px4.md).
+    # lambda^2 / 4 = 1.5 for paper.toml: critically damped.
+    integral_gain: dict[str, float] = field(default_factory=lambda: {"px4": 1.5})
+    descent_rate_m_s: float = 0.5  # sim: landing under formation control (flavour.lands_under_control)
+    descent_bottom_m: float = -0.3  # the lowest robot's reference, below the ground: press and disarm
+    descent_timeout_s: float = 20.0  # sim: then LAND to whatever still flies
     # m/s^2: the error corrections follow the square-root braking curve at this deceleration
     # (formation/braking.py, docs/notes-transients.md); None: eq. 21's linear corrections.
     braking_accel_m_s2: float | None = 1.0
@@ -107,6 +121,7 @@ class FlightConfig:
     # home, EKF, pre-arm). ArduCopter SITL needs ~41 s from start, a real GPS cold start up to
     # ~60 s more; 120 s is about three times the measured SITL figure (--ready-timeout).
     ready_timeout_s: float = 120.0
+    ready_hold_s: float = 2.0  # sim: every report good for this long without a break (estimates settle)
     readiness_timeout_s: float = 90.0  # sim: arming retried while pre-arm checks still refuse
     takeoff_timeout_s: float | None = None  # sim: default 20 + 5 x take-off altitude (m)
     land_timeout_s: float = 60.0  # sim: LAND -> disarmed
@@ -180,6 +195,8 @@ class FlightReport:
     events: list[dict] = field(default_factory=list)
     # Before LAND: {"settled": bool, "waited_s" after end_s, "worst_position_m", "worst_speed_m_s"}.
     settle: dict | None = None
+    # Landing under formation control: {"descended": all disarmed on touchdown, "waited_s", "down"}.
+    descent: dict | None = None
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
@@ -263,6 +280,12 @@ class Station:
         self._background: set[asyncio.Task] = set()  # fire-and-forget requests, kept referenced
         self._settle: SettleWatch | None = None  # after end_s: waiting for the formation to settle
         self._x_now = np.zeros((3, 3))  # the latest tick's positions, world ENU m
+        self._drag = [0.0, 0.0, 0.0]  # per vehicle, 1/s: drag * v is added to the acceleration sent
+        self._integral: VehicleIntegral | None = None  # per flavour (station/integral.py), set at launch
+        self._under_control = False  # land by descending under formation control (flavour), at launch
+        self._descent_t0: float | None = None
+        self._down: set[Vehicle] = set()  # disarmed by their land detector during the descent
+        self._integral_t: float | None = None
 
     # ---- top level ---------------------------------------------------------------------------
     async def run(self) -> FlightReport:
@@ -531,7 +554,8 @@ class Station:
         naming each vehicle not ready and what it lacked. Never arms to probe."""
         cfg, vehicles = self.config, self.vehicles
         t0 = time.monotonic()
-        ready_at: dict[Vehicle, float] = {}
+        ready_at: dict[Vehicle, float] = {}  # ready, and so for ready_hold_s without a break
+        since: dict[Vehicle, float] = {}
         asked_home: dict[Vehicle, float] = {}
         asked_checks: dict[Vehicle, float] = {}
         shown: tuple = ()
@@ -541,7 +565,13 @@ class Station:
             waited = (now - t0) * rate
             lacks = {v: v.readiness_missing() for v in vehicles}
             for v, lack in lacks.items():
-                if not lack and v not in ready_at:
+                if lack:
+                    since.pop(v, None)
+                    if ready_at.pop(v, None) is not None:
+                        self.status.message(f"fly: {v.name} no longer ready: needs {', '.join(lack)}")
+                else:
+                    since.setdefault(v, waited)
+                if not lack and v not in ready_at and waited - since[v] >= cfg.ready_hold_s:
                     ready_at[v] = waited
                     self.status.message(f"fly: {v.name} ready after {waited:.1f} s")
                 elif (
@@ -558,15 +588,22 @@ class Station:
                     # its pre-arm failures on request; this is a check, not an arming attempt.
                     asked_checks[v] = now
                     self._in_background(self._ask(v, mavlink2.MAV_CMD_RUN_PREARM_CHECKS))
-            if not any(lacks.values()):
+            if len(ready_at) == len(vehicles):
                 self.report.wall_s["ready"] = round(now - t0, 3)
                 return
             if waited > cfg.ready_timeout_s:
-                what = "; ".join(self._not_ready(v, lack) for v, lack in lacks.items() if lack)
+                what = "; ".join(
+                    self._not_ready(v, lack) for v, lack in lacks.items() if lack or v not in ready_at
+                )
                 raise self._fail(f"not ready after {cfg.ready_timeout_s:g} s (--ready-timeout): {what}")
             # The line names what is missing; the failure message gives the details.
             parts = [
-                f"{v.name} " + ("ready" if not k else "needs " + ", ".join(x.split(" (")[0] for x in k))
+                f"{v.name} "
+                + (
+                    ("ready" if v in ready_at else "steady?")
+                    if not k
+                    else "needs " + ", ".join(x.split(" (")[0] for x in k)
+                )
                 for v, k in lacks.items()
             ]
             fresh_s = now - self.clock.wall_s(10.0)  # texts go stale once the checks pass
@@ -588,6 +625,8 @@ class Station:
     @staticmethod
     def _not_ready(v: Vehicle, lack: list[str]) -> str:
         said = f' (it said "{v.prearm_text.text}")' if v.prearm_text is not None else ""
+        if not lack:
+            return f"{v} was not ready for long enough without a break{said}"
         return f"{v} lacks {', '.join(lack)}{said}"
 
     async def _ask(self, v: Vehicle, command: int, *params: float) -> None:
@@ -640,7 +679,13 @@ class Station:
             )
 
     async def _tune(self, v: Vehicle) -> None:
-        """Set the flight's parameters for this flavour, remembering the old values."""
+        """Set the flight's parameters for this flavour, remembering the old values; read the
+        drag its velocity controller leaves out (PX4 SIH: SIH_KDV / SIH_MASS, fed forward)."""
+        if self.config.drag_feedforward:
+            k = await v.flavour.drag_1_s(v)
+            self._drag[self.vehicles.index(v)] = k
+            if k:
+                self.status.message(f"fly: {v.name}: drag {k:g} 1/s fed forward (SIH_KDV / SIH_MASS)")
         for name, value in self.config.vehicle_params.get(v.flavour.name, {}).items():
             try:
                 old = await v.get_param(name)
@@ -736,6 +781,11 @@ class Station:
         cfg, clock, mission, vehicles = self.config, self.clock, self.mission, self.vehicles
         self._stage = "mission"
         self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
+        self._under_control = all(v.flavour.lands_under_control for v in vehicles)
+        gains = {cfg.integral_gain.get(v.flavour.name) for v in vehicles}
+        if len(gains) == 1 and (gain := gains.pop()):
+            self._integral = VehicleIntegral(gain)
+            self.status.message(f"fly: integral action on each vehicle's position error, {gain:g} 1/s^2")
         try:
             self.csv = FormationCsvWriter(
                 self.log_dir / FORMATION_CSV_NAME, flush_every_s=1.0, on_error=self._log_failed
@@ -782,7 +832,9 @@ class Station:
                     t = clock.mission_time(now)
                     self._event("resume", clock.elapsed(now), t)
                 out = self.fly_tick(t, now)
-                if t >= mission.end_s and self._settled(t, out):
+                if t >= mission.end_s and (
+                    self._descended(t) if self._under_control else self._settled(t, out)
+                ):
                     break
                 self._tick_wall.append(perf() - w0)
                 self._tick_cpu.append(cpu() - c0)
@@ -795,6 +847,34 @@ class Station:
                 self.report.late_ticks += 1
                 next_elapsed = e_now
             await asyncio.sleep(clock.wall_s(next_elapsed - e_now))
+
+    def _descended(self, t: float) -> bool:
+        """After ``end_s``, for autopilots that land under formation control (PX4): the centroid
+        altitude reference ramps down at ``descent_rate_m_s`` to below the ground; each vehicle's
+        own land detector disarms it on touchdown. True once all are disarmed, or after
+        ``descent_timeout_s`` (then LAND goes to what still flies)."""
+        cfg = self.config
+        if self._descent_t0 is None:
+            self._descent_t0 = t
+            self.tick.descend(t, cfg.descent_rate_m_s, cfg.descent_bottom_m)
+            self.status.message(
+                f"fly: mission time {t:.2f} s: descending in formation at {cfg.descent_rate_m_s:g} m/s "
+                "to touchdown (the autopilots disarm on landing)"
+            )
+        waited = t - self._descent_t0
+        done = len(self._down) == len(self.vehicles)
+        if done or waited >= cfg.descent_timeout_s:
+            self.report.descent = {
+                "descended": done,
+                "waited_s": round(waited, 3),
+                "down": sorted(v.name or "?" for v in self._down),
+            }
+            if not done:
+                self.status.message(
+                    f"fly: warning: not all down {waited:.1f} s into the descent: LAND for the others"
+                )
+            return True
+        return False
 
     def _settled(self, t: float, out: TickOutput) -> bool:
         """After ``end_s``: the formation is held on its final reference until it has settled
@@ -835,9 +915,15 @@ class Station:
     def fly_tick(self, t: float, now: float) -> TickOutput:
         """One control tick at mission time ``t`` (s), wall time ``now`` (monotonic s): checks,
         eq. 21 on the positions, three setpoints out, one formation-log row. No awaiting."""
-        vehicles = self.vehicles
+        vehicles, down = self.vehicles, self._down
         for v in vehicles:
             want = v.flavour.offboard_mode
+            if v in down:
+                continue  # landed and disarmed by its land detector during the descent
+            if self._descent_t0 is not None and not v.armed:
+                down.add(v)  # touched down: its land detector disarmed it, as the descent intends
+                self.status.message(f"fly: {v.name} touched down and disarmed at t = {t:.2f} s")
+                continue
             if v.mode != want or not v.armed:
                 state = "armed" if v.armed else "disarmed"
                 raise _Abort(f"{v} left {want} (now {v.mode}, {state}): a pilot or a failsafe took over")
@@ -852,8 +938,23 @@ class Station:
                 raise _Abort(f"geofence breach: {what}")
         cmd = self.tick.command(t, x_cmd.reshape(9), h)
         vel, acc = cmd.velocity_enu, cmd.accel_enu
+        if self._integral is not None:
+            # The integral on each vehicle's own error against the reference formation now.
+            x_ref = inverse(self.tick.reference(t).q_d).reshape(3, 3)
+            dt = t - self._integral_t if self._integral_t is not None else 0.0
+            self._integral_t = t
+            # Only on the braking curve's linear part (every vehicle within a / lambda^2 of its
+            # reference): a transient's error is the braking curve's to remove, not a bias.
+            if cmd.correction_scale < 1.0:
+                dt = 0.0
+            vel = vel + self._integral.update(x_now, x_ref, dt)
+            limit_speed(vel, self.speed_limit_m_s)
+        drag = self._drag
         for i, v in enumerate(vehicles):
-            v.send_velocity_enu(vel[i], acc)
+            if v in down:
+                continue
+            k = drag[i]
+            v.send_velocity_enu(vel[i], acc + k * vel[i] if k and acc is not None else acc)
         # Off the latency path: the formation as of now, for the log and the status line.
         self._x_now = x_now
         x = x_now.reshape(9)
@@ -861,7 +962,8 @@ class Station:
         if self.csv is not None:
             self.csv.write_row(t, x, out.q, out.reference.q_d)
         self._last = out
-        self._phase_last[out.reference.phase_index] = out
+        if self._descent_t0 is None:  # the descent's ticks are logged, not a phase's end
+            self._phase_last[out.reference.phase_index] = out
         self.report.ticks += 1
         self.report.mission_time_s = t
         return out
@@ -905,7 +1007,8 @@ class Station:
         self.status.message(f"fly: mission time {self.report.mission_time_s:.2f} s: landing all")
         if self.csv is not None:
             self.csv.close()
-        results = await asyncio.gather(*(v.land() for v in self.vehicles), return_exceptions=True)
+        flying = [v for v in self.vehicles if v not in self._down]
+        results = await asyncio.gather(*(v.land() for v in flying), return_exceptions=True)
         errors = [r for r in results if isinstance(r, Exception)]
         if errors:
             await self._emergency_land("LAND refused", hold_first=False)
@@ -1045,6 +1148,14 @@ def summary_lines(report: FlightReport) -> list[str]:
             f"before LAND: {how} {st['waited_s']:.2f} s after the end, worst vehicle "
             f"{st['worst_position_m']:.3f} m from its final position, {st['worst_speed_m_s']:.3f} m/s"
         )
+    d = report.descent
+    if d is not None:
+        how = (
+            "all touched down and disarmed"
+            if d["descended"]
+            else f"only {', '.join(d['down']) or 'none'} down"
+        )
+        lines.append(f"descent under formation control: {how} {d['waited_s']:.2f} s after the end")
     for name, row in zip(VEHICLE_NAMES, report.landed_positions_enu_m or [], strict=False):
         lines.append(f"{name} on the ground at ({row[0]:.3f}, {row[1]:.3f}, {row[2]:.3f}) m ENU")
     if report.ticks:

@@ -95,11 +95,30 @@ class FormationTick:
         )
         self._gain = float(max(mission.lambda1.max(), mission.lambda2.max()))
         self._floor = mission.min_altitude_m
+        self._descent: tuple[float, float, float, float] | None = None  # t0, z0, rate, z_end
         self.max_accel_m_s2 = mission.flight_max_accel_m_s2
 
     def reference(self, t_s: float) -> Reference:
-        """The flight's reference at mission time ``t_s``: the mission's, centroid z floored."""
-        return self.mission.reference(t_s, min_altitude_m=self._floor)
+        """The flight's reference at mission time ``t_s``: the mission's, centroid z floored; during
+        a controlled descent (``descend``) the centroid altitude ramps down instead."""
+        ref = self.mission.reference(t_s, min_altitude_m=self._floor)
+        if self._descent is None:
+            return ref
+        t0, z0, rate, z_end = self._descent
+        z = max(z_end, z0 - rate * (t_s - t0))
+        q_d, qdot_d, qddot_d = ref.q_d.copy(), ref.qdot_d.copy(), ref.qddot_d.copy()
+        q_d[2], qdot_d[2], qddot_d[2] = z, (-rate if z > z_end else 0.0), 0.0
+        for a in (q_d, qdot_d, qddot_d):
+            a.flags.writeable = False
+        return Reference(ref.t_s, ref.phase_index, ref.phase_name, q_d, qdot_d, qddot_d)
+
+    def descend(self, t_s: float, rate_m_s: float, lowest_z_m: float) -> None:
+        """From mission time ``t_s`` the centroid altitude reference falls at ``rate_m_s`` from where
+        it is until the lowest robot's would be at ``lowest_z_m`` (world ENU m; below the ground,
+        so that the vehicles press onto it and their land detectors disarm them)."""
+        ref = self.reference(t_s)
+        depth = self.mission.phases[ref.phase_index].depth_below_centroid_m
+        self._descent = (t_s, float(ref.q_d[2]), float(rate_m_s), lowest_z_m + depth)
 
     def command(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> Command:
         """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``

@@ -61,6 +61,9 @@ class Flavour:
     name = "other"
     autopilot = mavlink2.MAV_AUTOPILOT_GENERIC
     offboard_mode: str | None = None  # the mode in which it follows SET_POSITION_TARGET_*
+    # End of the mission: False, settle then the autopilot's LAND; True, descend to touchdown under
+    # formation control (the station's setpoints) and let the autopilot's land detector disarm.
+    lands_under_control = False
 
     def mode_name(self, custom_mode: int) -> str:
         return f"MODE({custom_mode})"
@@ -88,6 +91,11 @@ class Flavour:
 
     async def hold(self, v: Vehicle) -> None:
         raise NotImplementedError(f"{self.name}: no hold sequence")
+
+    async def drag_1_s(self, v: Vehicle) -> float:
+        """Linear drag the vehicle's velocity controller does not model, (m/s^2) per (m/s): the
+        station adds ``drag * v`` to the acceleration it sends. 0 unless the autopilot says."""
+        return 0.0
 
     async def land(self, v: Vehicle) -> None:
         await v.command_long(mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
@@ -139,6 +147,11 @@ class PX4Flavour(Flavour):
     name = "px4"
     autopilot = mavlink2.MAV_AUTOPILOT_PX4
     offboard_mode = "OFFBOARD"
+    # AUTO.LAND holds PX4's estimated position with MPC_XY_P on a velocity estimate that is off
+    # by up to 0.5 m/s (SIH): it lands bias / MPC_XY_P (0.3-0.5 m) off; the station's own loop,
+    # integral included, keeps the formation to touchdown (docs/notes-px4.md). PX4 disarms on its
+    # own after landing (COM_DISARM_LAND) in any mode.
+    lands_under_control = True
     prime_count = 5  # zero-velocity setpoints before DO_SET_MODE OFFBOARD (keep-alive rate)
     _names: ClassVar[dict[int, str]] = {(m << 16) | (s << 24): n for n, (m, s) in PX4_MODES.items()}
 
@@ -199,6 +212,18 @@ class PX4Flavour(Flavour):
 
     async def hold(self, v: Vehicle) -> None:
         await v.set_mode("AUTO.LOITER")
+
+    async def drag_1_s(self, v: Vehicle) -> float:
+        # PX4's SIH quadrotor has a drag force -SIH_KDV v (sih.cpp) that PX4's velocity controller,
+        # acc_sp = acc_ff + PID(v_sp - v) (PositionControl.cpp), does not model: 1 m/s^2 per m/s
+        # by default, twice what the figure-eight asks. Fed forward it tracks at amplitude 1.02
+        # instead of 0.67 (docs/notes-px4.md). A real PX4 has no SIH_KDV: no term.
+        try:
+            kdv = await v.get_param("SIH_KDV", tries=2)  # absent on a real PX4: no answer
+            mass = await v.get_param("SIH_MASS")
+        except VehicleError:
+            return 0.0
+        return kdv / mass if mass > 0 and math.isfinite(kdv / mass) and kdv > 0 else 0.0
 
 
 GENERIC = Flavour()

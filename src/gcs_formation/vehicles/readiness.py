@@ -52,6 +52,17 @@ class ReadinessFacts:
     sensors_present: int | None  # SYS_STATUS.onboard_control_sensors_present
     sensors_health: int | None  # SYS_STATUS.onboard_control_sensors_health
     prearm_text: str | None = None  # the latest STATUSTEXT in PREARM_PREFIXES, for the user
+    # On the ground before arming: GLOBAL_POSITION_INT alt - HOME_POSITION alt (m) and its speed
+    # (m/s); None until both have arrived.
+    height_above_home_m: float | None = None
+    speed_m_s: float | None = None
+
+
+# A vehicle standing on the ground whose estimate puts it higher than this above its home, or
+# moving faster, has not settled its estimate: PX4 SIH passed its pre-arm checks once with its
+# altitude estimates 1.4-2.0 m up, took off on them and the flight failed (docs/notes-px4.md).
+STEADY_HEIGHT_M = 0.5
+STEADY_SPEED_M_S = 0.5
 
 
 def missing(facts: ReadinessFacts, flavour: str) -> list[str]:
@@ -75,6 +86,10 @@ def missing(facts: ReadinessFacts, flavour: str) -> list[str]:
         out.append(f"position (GLOBAL_POSITION_INT lat {f.lat_deg:g}, lon {f.lon_deg:g})")
     if not f.home:
         out.append("home (no HOME_POSITION yet)")
+    elif f.height_above_home_m is not None and f.speed_m_s is not None:
+        h, v = f.height_above_home_m, f.speed_m_s
+        if not (abs(h) <= STEADY_HEIGHT_M and v <= STEADY_SPEED_M_S):
+            out.append(f"a steady position estimate (on the ground at {h:+.2f} m from home, {v:.2f} m/s)")
     if flavour == "ardupilot":
         if f.ekf_flags is None:
             out.append("EKF position estimate (no EKF_STATUS_REPORT yet)")

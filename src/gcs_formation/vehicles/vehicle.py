@@ -331,6 +331,11 @@ class Vehicle:
     def readiness_facts(self) -> ReadinessFacts:
         """The latest readiness reports (GPS fix, position, home, EKF, pre-arm), no awaiting."""
         g, sensors, text = self.global_position.value, self.sensors.value, self.prearm_text
+        home = self.home.value
+        height = speed = None
+        if g is not None and home is not None:
+            height = g.alt_amsl_m - home.alt_amsl_m
+            speed = math.sqrt(sum(c * c for c in g.velocity_ned_mps))
         return ReadinessFacts(
             gps_fix_type=self.gps_fix_type.value,
             lat_deg=None if g is None else g.lat_deg,
@@ -340,6 +345,8 @@ class Vehicle:
             sensors_present=None if sensors is None else sensors[0],
             sensors_health=None if sensors is None else sensors[1],
             prearm_text=None if text is None else text.text,
+            height_above_home_m=height,
+            speed_m_s=speed,
         )
 
     def readiness_missing(self) -> list[str]:
@@ -641,9 +648,12 @@ class Vehicle:
         await self.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, message_id)
 
     # ---- parameters ------------------------------------------------------------------------
-    async def _param_exchange(self, name: str, send, accept, what: str) -> float:
+    async def _param_exchange(
+        self, name: str, send, accept, what: str, tries: int | None = None, retry_s: float | None = None
+    ) -> float:
         loop = asyncio.get_running_loop()
-        tries, retry_s = self.command_tries, self.command_retry_s
+        tries = self.command_tries if tries is None else tries
+        retry_s = self.command_retry_s if retry_s is None else retry_s
         last = None
         for _ in range(tries):
             fut: asyncio.Future[float] = loop.create_future()
@@ -664,15 +674,18 @@ class Vehicle:
             reason="",
         )
 
-    async def get_param(self, name: str) -> float:
-        """PARAM_REQUEST_READ -> the parameter's value (integers decoded per flavour)."""
+    async def get_param(self, name: str, *, tries: int | None = None, retry_s: float | None = None) -> float:
+        """PARAM_REQUEST_READ -> the parameter's value (integers decoded per flavour); an
+        autopilot without the parameter does not answer: CommandTimeout after ``tries``."""
         sid = self._require_bound(f"PARAM_REQUEST_READ {name}")
         enc = name.encode("ascii")
 
         def send() -> None:
             self.link.send(self.link.mav.param_request_read_encode(sid, self.component_id, enc, -1), sid)
 
-        return await self._param_exchange(name, send, lambda v: True, f"PARAM_REQUEST_READ {name}")
+        return await self._param_exchange(
+            name, send, lambda v: True, f"PARAM_REQUEST_READ {name}", tries, retry_s
+        )
 
     async def set_param(self, name: str, value: float, *, param_type: int | None = None) -> float:
         """PARAM_SET ``name`` = ``value``; returns once PARAM_VALUE echoes it (float32 compare).
