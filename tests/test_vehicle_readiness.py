@@ -82,6 +82,6 @@ def test_prearm_texts_in_the_autopilots_own_words():
 def test_an_estimate_that_puts_a_grounded_vehicle_up_high_or_moving_is_not_steady():
     # PX4 SIH once passed its pre-arm checks with its altitude estimates 1.4-2.0 m up
     (lack,) = missing(with_(height_above_home_m=1.995, speed_m_s=0.1), "px4")
-    assert lack == "a steady position estimate (on the ground at +1.99 m from home, 0.10 m/s)"
+    assert lack == "a steady position estimate (on the ground at +2.00 m from home, 0.10 m/s)"
     assert missing(with_(height_above_home_m=0.1, speed_m_s=0.8), "ardupilot")[0].startswith("a steady")
     assert missing(with_(height_above_home_m=-0.45, speed_m_s=0.3), "px4") == []
