@@ -38,6 +38,7 @@ from sitl.flavours import (
 )
 from sitl.frames import Geodetic, TangentPlane
 from sitl.params import ParamSpec, ParamTable
+from sitl.px4_response import SihVelocityResponse
 from sitl.readiness import (
     ReadinessProfile,
     fast_profile,
@@ -257,6 +258,8 @@ class Autopilot:
         self.shaper.reset(self.model.position_enu, (0.0, 0.0, 0.0), y0)
         self._yaw_target: float | None = y0
         self.setpoint: Setpoint | None = None
+        # PX4 flavour, --px4-response sih: SIH's velocity response for velocity setpoints.
+        self._sih = SihVelocityResponse() if getattr(flavour, "response", "paper") == "sih" else None
 
     # ------------------------------------------------------------------ state read-outs
     @property
@@ -545,6 +548,14 @@ class Autopilot:
         ref_v = (sh.v[0], sh.v[1], sh.v[2])
         ref_a = (sh.a[0], sh.a[1], sh.a[2])
         if tg.pos is None:
+            if self._sih is not None:
+                # PX4 SIH: the unshaped setpoint through PX4's velocity loop against SIH's drag
+                # (sitl.px4_response); the tracking controller follows the result.
+                ve, vn, _ = self.model.velocity_enu
+                (vx, vy), (ax, ay) = self._sih.step(
+                    self.t_s, dt, (vel[0], vel[1]), (acc[0], acc[1]), (ve, vn), self.params
+                )
+                ref_v, ref_a = (vx, vy, ref_v[2]), (ax, ay, ref_a[2])
             # Velocity-only: no position reference, so nothing to wind up (issue 3, part 2).
             return Setpoint(None, ref_v, ref_a, sh.yaw, sh.yaw_rate)
         return Setpoint((sh.p[0], sh.p[1], sh.p[2]), ref_v, ref_a, sh.yaw, sh.yaw_rate)

@@ -12,7 +12,8 @@ parameters, limits, timeouts and refusal codes its real autopilot has.
 * ``px4``: ``custom_mode = (main << 16) | (sub << 24)``; NAV_TAKEOFF param7 is AMSL (NaN: use
   MIS_TAKEOFF_ALT above home), flown in AUTO.TAKEOFF then AUTO.LOITER; OFFBOARD only while
   setpoints stream, left for AUTO.LOITER when they stop for COM_OF_LOSS_T; integer parameters
-  bytewise; refusals answer TEMPORARILY_REJECTED.
+  bytewise; refusals answer TEMPORARILY_REJECTED. ``response``: "paper" (default) or "sih"
+  (sitl.px4_response: PX4 SIH's offboard velocity response, with its parameters).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from sitl.params import PARAM_INT8, PARAM_INT32, PARAM_REAL32, ParamSpec, ParamTable
+from sitl.px4_response import RESPONSES, SIH_SPECS, VEL_P_ACC
 from sitl.shaper import ShaperLimits
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -288,7 +290,17 @@ class PX4Flavour(Flavour):
     text_takeoff_disarmed = "Takeoff denied: disarmed"
     text_disarm_in_air = "Disarming denied: not landed"
 
+    def __init__(self, response: str = "paper") -> None:
+        if response not in RESPONSES:
+            raise ValueError(f"unknown PX4 response {response!r}; choose one of {', '.join(RESPONSES)}")
+        self.response = response
+
     def param_specs(self, sysid: int) -> list[ParamSpec]:
+        # MPC_XY_VEL_P_ACC always (a station may PARAM_SET it); it acts with response "sih" only.
+        sih = list(SIH_SPECS) if self.response == "sih" else []
+        return [*self._specs(sysid), VEL_P_ACC, *sih]
+
+    def _specs(self, sysid: int) -> list[ParamSpec]:
         return [
             ParamSpec(
                 "MAV_SYS_ID", sysid, 1, 255, PARAM_INT32, "this vehicle's system id (read-only here)", True
@@ -371,8 +383,12 @@ class PX4Flavour(Flavour):
 FLAVOURS: dict[str, type[Flavour]] = {"ardupilot": ArduPilotFlavour, "px4": PX4Flavour}
 
 
-def make_flavour(name: str) -> Flavour:
-    """The flavour called ``name`` ('ardupilot' or 'px4')."""
+def make_flavour(name: str, px4_response: str = "paper") -> Flavour:
+    """The flavour called ``name`` ('ardupilot' or 'px4'; ``px4_response`` for px4 only)."""
+    if name == "px4":
+        return PX4Flavour(px4_response)
+    if px4_response != "paper":
+        raise ValueError(f"--px4-response {px4_response} needs --flavour px4, not {name}")
     try:
         return FLAVOURS[name]()
     except KeyError:

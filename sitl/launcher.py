@@ -38,6 +38,7 @@ from sitl.autopilot import Autopilot
 from sitl.endpoint import VehicleEndpoint
 from sitl.flavours import FLAVOURS, make_flavour
 from sitl.frames import Geodetic, homes_along_east
+from sitl.px4_response import RESPONSES
 from sitl.readiness import ARDUCOPTER, PROFILES, ReadinessProfile, make_profile
 from sitl.simclock import SimClock
 
@@ -164,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"--ports px4: HOST:PORT sent to until a peer talks (default {PX4_REMOTE}; none = nowhere)",
     )  # fmt: skip
     p.add_argument(
+        "--px4-response", choices=RESPONSES, default="paper",
+        help="--flavour px4: offboard velocity response: paper (default: the paper's dynamics and "
+        "tracking controller) or sih (PX4 SIH's drag and velocity loop, docs/notes-px4.md; "
+        "parameters SIH_KDV, SIH_MASS, MPC_XY_VEL_P_ACC/_I_ACC/_D_ACC)",
+    )  # fmt: skip
+    p.add_argument(
         "--readiness",
         choices=PROFILES,
         default="fast",
@@ -216,6 +223,9 @@ class Plan:
             raise LaunchError(f"--out-base: {args.out_base} (+10 x {count - 1}) not in 1..65535 (0 = off)")
         gcs = parse_hostport(args.gcs, "--gcs") if args.gcs is not None else None
         self.ports = args.ports
+        self.px4_response = args.px4_response
+        if args.px4_response != "paper" and args.flavour != "px4":
+            raise LaunchError(f"--px4-response {args.px4_response} needs --flavour px4, not {args.flavour}")
         if args.ports == "px4":
             self.homes = homes
             self._px4_ports(args, count)
@@ -300,7 +310,11 @@ def make_vehicles(plan: Plan, boot_unix_s: float | None = None) -> list[VehicleE
     eps = []
     for i in range(plan.count):
         ap = Autopilot(
-            i + 1, make_flavour(plan.flavour), plan.homes[i], boot_unix_s=boot, readiness=plan.readiness
+            i + 1,
+            make_flavour(plan.flavour, plan.px4_response),
+            plan.homes[i],
+            boot_unix_s=boot,
+            readiness=plan.readiness,
         )
         eps.append(
             VehicleEndpoint(

@@ -7,6 +7,8 @@ deadline, every figure is taken in simulated time (time_boot_ms).
 
 from __future__ import annotations
 
+import cmath
+import math
 import time
 
 import pytest
@@ -97,3 +99,112 @@ def test_px4_port_layout_as_on_the_command_line():
 def test_px4_port_options_are_checked(args, needle):
     with pytest.raises(LaunchError, match=needle):
         Plan(build_parser().parse_args(args))
+
+
+# --------------------------------------------------------------------------- SIH response
+OMEGA, SPEED = 0.5, 2.0  # the circle of docs/notes-px4.md: 2 m/s at 0.5 rad/s
+LPN = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+FLY_SPEEDUP = 8.0
+
+
+def _param(c: Client, name: str, value: float | None = None) -> float:
+    """PARAM_SET (if ``value``) or PARAM_REQUEST_READ ``name``; its PARAM_VALUE (a float)."""
+    if value is None:
+        c.mav.param_request_read_send(1, 1, name.encode(), -1)
+    else:
+        c.mav.param_set_send(1, 1, name.encode(), value, M.MAV_PARAM_TYPE_REAL32)
+    pv = c.wait_type("PARAM_VALUE", lambda p: p.param_id == name, timeout_s=5.0)
+    assert pv.param_type == M.MAV_PARAM_TYPE_REAL32
+    return pv.param_value
+
+
+def _circle(type_mask: int, params: dict[str, float] | None = None, drag_ff: bool = False):
+    """Fly the circle in OFFBOARD on pymavlink setpoints; (amplitude, lag s) of the vehicle's
+    LOCAL_POSITION_NED velocity against the command, over 5-20 s of simulated time."""
+    args = ["--px4-response", "sih"]
+    with (
+        SitlThread(1, "px4", FLY_SPEEDUP, ready_delay_s=0.5, extra_args=args) as sitl,
+        Client(sitl.listen_ports[0]) as c,
+    ):
+        for name, value in (params or {}).items():
+            assert _param(c, name, value) == pytest.approx(value)
+        k = _param(c, "SIH_KDV") / _param(c, "SIH_MASS") if drag_ff else 0.0
+        assert c.set_message_interval(LPN, 20_000).result == M.MAV_RESULT_ACCEPTED
+        c.wait_armable(10.0)
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+        takeoff = c.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, float("nan"))
+        assert takeoff.result == M.MAV_RESULT_ACCEPTED
+        c.wait_alt(2.5, 0.1, timeout_s=20.0)
+
+        def send(tau: float) -> None:
+            if tau < 0.0:
+                v = a = (0.0, 0.0)
+            else:
+                s, co = math.sin(OMEGA * tau), math.cos(OMEGA * tau)
+                v = (-SPEED * s, SPEED * co)  # north, east
+                a = (-SPEED * OMEGA * co + k * v[0], -SPEED * OMEGA * s + k * v[1])
+            c.target_local(type_mask, vel=(v[0], v[1], 0.0), acc=(a[0], a[1], 0.0))
+
+        t0 = c.t_sim_s + 1.0  # zero-velocity setpoints first (OFFBOARD needs them streaming)
+        send(-1.0)
+        assert c.set_mode(6).result == M.MAV_RESULT_ACCEPTED
+        samples, last_sent = [], -math.inf
+        deadline = time.monotonic() + 60.0
+        while c.t_sim_s < t0 + 20.0:
+            assert time.monotonic() < deadline, "circle did not finish"
+            if c.t_sim_s - last_sent >= 0.05:  # 20 Hz of simulated time
+                last_sent = c.t_sim_s
+                send(c.t_sim_s - t0)
+            m = c.conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.01)
+            if m is not None:
+                c._note(m)
+                samples.append((m.time_boot_ms / 1000.0 - t0, complex(m.vx, m.vy)))
+        assert sitl.call(lambda: sitl.autopilots[0].mode) == 6 << 16  # still OFFBOARD
+    ratios = [
+        v / complex(0.0, SPEED) / cmath.exp(1j * OMEGA * tau) for tau, v in samples if 5.0 <= tau <= 20.0
+    ]
+    assert len(ratios) > 500
+    r = sum(ratios) / len(ratios)
+    return abs(r), -cmath.phase(r) / OMEGA
+
+
+def test_sih_response_velocity_and_acceleration_setpoints_as_measured_on_px4_sih():
+    amp, lag = _circle(3079)
+    print(f"3079 defaults: amplitude {amp:.3f}, lag {lag:.3f} s (PX4 SIH: 0.67, 0.30 s)")
+    assert 0.55 <= amp <= 0.8
+    assert 0.15 <= lag <= 0.5
+
+
+def test_sih_response_velocity_only_setpoints_lag_more():
+    amp, lag = _circle(3527)
+    print(f"3527 defaults: amplitude {amp:.3f}, lag {lag:.3f} s (PX4 SIH: 0.72, 0.81 s)")
+    assert 0.55 <= amp <= 0.85
+    assert 0.5 <= lag <= 1.1
+
+
+def test_sih_response_with_the_drag_fed_forward_and_p_acc_4_tracks_the_circle():
+    amp, lag = _circle(3079, {"MPC_XY_VEL_P_ACC": 4.0}, drag_ff=True)
+    print(
+        f"3079 drag fed forward, MPC_XY_VEL_P_ACC 4: amplitude {amp:.3f}, lag {lag:.3f} s "
+        "(PX4 SIH: 1.02, 0.08 s)"
+    )
+    assert amp > 0.9
+    assert -0.05 <= lag <= 0.2
+
+
+def test_px4_flavour_always_accepts_mpc_xy_vel_p_acc_and_sih_parameters_come_with_the_option():
+    with SitlThread(1, "px4", SPEEDUP) as sitl, Client(sitl.listen_ports[0]) as c:
+        assert _param(c, "MPC_XY_VEL_P_ACC") == pytest.approx(1.8)
+        assert _param(c, "MPC_XY_VEL_P_ACC", 4.0) == pytest.approx(4.0)
+        c.mav.param_request_read_send(1, 1, b"SIH_KDV", -1)
+        c.wait_sim(0.5, timeout_s=5.0)
+        assert "PARAM_VALUE" not in c.last or c.last["PARAM_VALUE"].param_id != "SIH_KDV"
+    with (
+        SitlThread(1, "px4", SPEEDUP, extra_args=["--px4-response", "sih"]) as sitl,
+        Client(sitl.listen_ports[0]) as c,
+    ):
+        for name, default in (("SIH_KDV", 1.0), ("SIH_MASS", 1.0), ("MPC_XY_VEL_P_ACC", 1.8)):
+            assert _param(c, name) == pytest.approx(default)
+        assert _param(c, "SIH_KDV", 0.1) == pytest.approx(0.1)
+    with pytest.raises(LaunchError, match="needs --flavour px4"):
+        Plan(build_parser().parse_args(["--px4-response", "sih"]))
