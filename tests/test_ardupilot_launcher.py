@@ -11,18 +11,17 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import re
 import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from launcher_helpers import LauncherCli
 from test_fly_helpers import PAPER, free_out_base, until
 
 from gcs_formation.autopilots import ArduCopterSitl, SitlExitedEarly
@@ -208,31 +207,17 @@ def test_poll_reports_an_instance_that_exits_while_running(tree, tmp_path, monke
     assert [c for c in sitl.group.returncodes] == [0, 0, 7]
 
 
-class _Cli:
+class _Cli(LauncherCli):
     """`python -m gcs_formation.cli arducopter-sitl ...` as a user runs it; stdout read line by line."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "gcs_formation.cli", "arducopter-sitl", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})},
-        )  # fmt: skip
-        self.lines: queue.Queue[str | None] = queue.Queue()
-
-        def pump() -> None:
-            for line in self.proc.stdout:
-                self.lines.put(line.rstrip("\n"))
-            self.lines.put(None)
-
-        threading.Thread(target=pump, daemon=True).start()
+        super().__init__("arducopter-sitl", *args, env=env)
 
     def until_fly_line(self) -> tuple[list[dict], str, str]:
         """(vehicle lines, ready line, fly command line)."""
         vehicles, ready = [], ""
         while True:
-            line = self.lines.get(timeout=20)
-            if line is None:
-                self.proc.wait(5)
-                raise AssertionError(f"exited {self.proc.returncode}: {self.proc.stderr.read()}")
+            line = self.next_line()
             if line.startswith("ArduCopter SITL fly command: "):
                 return vehicles, ready, line.removeprefix("ArduCopter SITL fly command: ")
             if line.startswith("ArduCopter SITL ready"):
@@ -241,14 +226,6 @@ class _Cli:
             m = LINE.match(line)
             assert m, f"unparseable line {line!r}"
             vehicles.append(m.groupdict())
-
-    def finish(self, timeout: float = 20) -> tuple[int, str]:
-        try:
-            _, err = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
-        return self.proc.returncode, err
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

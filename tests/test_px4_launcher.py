@@ -13,18 +13,17 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import random
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from launcher_helpers import LauncherCli
 from test_fly_helpers import PAPER, until
 
 from gcs_formation.autopilots import Px4Sitl, SitlExitedEarly
@@ -286,31 +285,17 @@ def test_an_instance_that_exits_at_start_is_reported_with_its_log_and_the_others
     assert all(_gone(p) for p in sitl.pids)  # start() stopped the others
 
 
-class _Cli:
+class _Cli(LauncherCli):
     """`python -m gcs_formation.cli px4-sitl ...` as a user runs it; stdout read line by line."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "gcs_formation.cli", "px4-sitl", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})},
-        )  # fmt: skip
-        self.lines: queue.Queue[str | None] = queue.Queue()
-
-        def pump() -> None:
-            for line in self.proc.stdout:
-                self.lines.put(line.rstrip("\n"))
-            self.lines.put(None)
-
-        threading.Thread(target=pump, daemon=True).start()
+        super().__init__("px4-sitl", *args, env=env)
 
     def until_fly_line(self) -> tuple[list[dict], dict, str]:
         """(vehicle lines as key=value dicts, the ready line's, the fly command)."""
         vehicles, ready = [], {}
         while True:
-            line = self.lines.get(timeout=20)
-            if line is None:
-                self.proc.wait(5)
-                raise AssertionError(f"exited {self.proc.returncode}: {self.proc.stderr.read()}")
+            line = self.next_line()
             head, _, rest = line.partition(": ")
             if head == "PX4 SITL fly command":
                 return vehicles, ready, rest
@@ -321,14 +306,6 @@ class _Cli:
                     break
             else:
                 raise AssertionError(f"unexpected line {line!r}")
-
-    def finish(self, timeout: float = 20) -> tuple[int, str]:
-        try:
-            _, err = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
-        return self.proc.returncode, err
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

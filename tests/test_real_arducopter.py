@@ -23,16 +23,15 @@ import contextlib
 import json
 import os
 import socket
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY, wellknown_ports_lock
+from launcher_helpers import fly_paper
+from test_fly_helpers import PAPER, SPEC6_FINAL_XY, wellknown_ports_lock
 
 from gcs_formation.autopilots import ArduCopterSitl
 from gcs_formation.autopilots.ardupilot import ardupilot_ports
-from gcs_formation.autopilots.common import log_tail, mission_homes
+from gcs_formation.autopilots.common import mission_homes
 from gcs_formation.figures import figures, table_header, table_row
 from gcs_formation.mission import load_mission
 
@@ -85,17 +84,7 @@ def test_paper_mission_on_three_real_arducopter_sitl_meets_the_issues_figures(tm
     log_dir = tmp_path / "fly"
     sitl = ArduCopterSitl(BINARY, DEFAULTS, plan.homes, 1.0, tmp_path / "sitl", OUT_BASE, INSTANCE_BASE)
     with ports_for_us(sitl.out_ports, sitl.instances), sitl:
-        try:
-            fly = subprocess.run(
-                [
-                    sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", sitl.vehicles_arg,
-                    "--mission", str(PAPER), "--log", str(log_dir),
-                ],
-                cwd=ROOT, capture_output=True, text=True, timeout=FLY_TIMEOUT_S,
-            )  # fmt: skip
-        finally:
-            tails = "\n".join(f"--- {p}:\n{log_tail(p, 8)}" for p in sitl.log_paths)
-        sitl.poll()  # no instance exited by itself during the flight
+        fly, tails = fly_paper(sitl, log_dir, FLY_TIMEOUT_S)
     assert fly.returncode == 0, f"fly exited {fly.returncode}:\n{fly.stderr[-3000:]}\n{tails}"
 
     f = figures(log_dir)

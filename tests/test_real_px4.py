@@ -19,15 +19,14 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY, wellknown_ports_lock
+from launcher_helpers import fly_paper
+from test_fly_helpers import PAPER, SPEC6_FINAL_XY, wellknown_ports_lock
 
 from gcs_formation.autopilots import Px4Sitl
-from gcs_formation.autopilots.common import log_tail, mission_homes
+from gcs_formation.autopilots.common import mission_homes
 from gcs_formation.autopilots.px4 import DEFAULT_HOME, DEFAULT_HOME_NAME
 from gcs_formation.errors import UserError
 from gcs_formation.figures import figures, table_header, table_row
@@ -66,17 +65,7 @@ def test_paper_mission_on_three_real_px4_sih_instances_meets_the_issues_figures(
                 raise
             pytest.skip(f"{e} (or set GCS_FORMATION_PX4_INSTANCE_BASE)")  # instance or ports in use
         with sitl:
-            try:
-                fly = subprocess.run(
-                    [
-                        sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", sitl.vehicles_arg,
-                        "--mission", str(PAPER), "--log", str(log_dir),
-                    ],
-                    cwd=ROOT, capture_output=True, text=True, timeout=FLY_TIMEOUT_S,
-                )  # fmt: skip
-            finally:
-                tails = "\n".join(f"--- {p}:\n{log_tail(p, 8)}" for p in sitl.log_paths)
-            sitl.poll()  # no instance exited by itself during the flight
+            fly, tails = fly_paper(sitl, log_dir, FLY_TIMEOUT_S)
     assert fly.returncode == 0, f"fly exited {fly.returncode}:\n{fly.stderr[-3000:]}\n{tails}"
 
     f = figures(log_dir)
