@@ -43,6 +43,7 @@ from sitl.readiness import (
     ReadinessProfile,
     fast_profile,
     prearm_failures,
+    px4_prearm_failures,
     px4_profile,
     stage_texts,
 )
@@ -300,7 +301,7 @@ class Autopilot:
         ArduCopter: sitl.readiness.prearm_failures (a mode without GPS, e.g. STABILIZE, passes
         before the position estimate is good). PX4: the flavour's one reason until ready."""
         if self.flavour.name != "ardupilot":
-            return [] if self.ready else [self.flavour.text_not_ready]
+            return px4_prearm_failures(self.readiness, self.t_s)
         info = self.mode_info
         return prearm_failures(self.readiness, self.t_s, info is not None and info.requires_gps)
 
@@ -418,6 +419,10 @@ class Autopilot:
                     self.outbox.append(_MSG_HEARTBEAT)  # at once: now MAV_STATE_STANDBY
                 if stage == "origin":  # ArduPilot sends both at once when home is set
                     self.outbox += [_MSG_HOME_POSITION, _MSG_GPS_GLOBAL_ORIGIN]
+            elif stage == "boot" and self.readiness.boot_s > 0.0:
+                self.outbox.append(_MSG_HEARTBEAT)  # PX4's first message
+                for reason in self.prearm_failures():  # PX4 reports its failing checks at start-up
+                    self.statustext(reason, MAV_SEVERITY_CRITICAL)
             elif stage == "gps_fix":
                 self.statustext("GPS 1: detected as u-blox at 230400 baud")
             elif stage == "position":
@@ -736,7 +741,7 @@ class Autopilot:
 
     def _cmd_run_prearm_checks(self, p, frame, out, link) -> int:
         """MAV_CMD_RUN_PREARM_CHECKS: say each failing check (ArduCopter "PreArm: ...", as its
-        ``pre_arm_checks(true)``); refused while armed, as ArduPilot's handler does."""
+        ``pre_arm_checks(true)``; PX4 "Preflight Fail: ..."); refused while armed."""
         if self.armed:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         if self.params.values.get("ARMING_CHECK", 1.0):

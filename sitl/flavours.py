@@ -24,6 +24,7 @@ from typing import ClassVar
 
 from sitl.params import PARAM_INT8, PARAM_INT32, PARAM_REAL32, ParamSpec, ParamTable
 from sitl.px4_response import RESPONSES, SIH_SPECS, VEL_P_ACC
+from sitl.readiness import PX4_NOT_READY
 from sitl.shaper import ShaperLimits
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -285,7 +286,7 @@ class PX4Flavour(Flavour):
         | _CAP_MAVLINK2
     )
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 release
-    text_not_ready = "Preflight Fail: No valid position estimate"
+    text_not_ready = PX4_NOT_READY
     text_mode_not_armable = "Arming denied: not possible in this flight mode"
     text_takeoff_disarmed = "Takeoff denied: disarmed"
     text_disarm_in_air = "Disarming denied: not landed"

@@ -39,7 +39,7 @@ from sitl.endpoint import VehicleEndpoint
 from sitl.flavours import FLAVOURS, make_flavour
 from sitl.frames import Geodetic, homes_along_east
 from sitl.px4_response import RESPONSES
-from sitl.readiness import ARDUCOPTER, PROFILES, ReadinessProfile, make_profile
+from sitl.readiness import ARDUCOPTER, PROFILES, PX4_SIH, ReadinessProfile, make_profile
 from sitl.simclock import SimClock
 
 DEFAULT_HOME = "-35.363261,149.165230,584"  # ArduPilot SITL's default location (CMAC)
@@ -124,7 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
             f"{a.prearm_s:g} in modes without GPS, 'EKF3 IMU0 is using GPS' and arming in GUIDED "
             f"{a.position_s:g}. --readiness fast (default): the same stages in --ready-delay "
             "seconds (default 2), no boot phase. PX4 flavour: position valid at half "
-            "--ready-delay, arming at --ready-delay. Details: docs/notes-sitl-readiness.md."
+            "--ready-delay, arming at --ready-delay; --readiness px4, as measured on PX4 SITL (SIH): "
+            f"HEARTBEAT from {PX4_SIH.boot_s:g} (nothing before), HOME_POSITION {PX4_SIH.gps_fix_s:g}, "
+            f"GLOBAL_POSITION_INT {PX4_SIH.origin_s:g}, pre-arm healthy and arming {PX4_SIH.position_s:g}. "
+            "Details: docs/notes-sitl-readiness.md."
         ),
     )
     p.add_argument(
@@ -174,8 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--readiness",
         choices=PROFILES,
         default="fast",
-        help="readiness timeline: fast (default, scaled by --ready-delay) or arducopter "
-        "(ArduCopter SITL's measured stage times; ardupilot flavour only)",
+        help="readiness timeline: fast (default, scaled by --ready-delay), arducopter "
+        "(ArduCopter SITL's measured stage times; ardupilot flavour only) or px4 (PX4 SITL's; "
+        "px4 flavour only)",
     )
     p.add_argument(
         "--ready-delay",

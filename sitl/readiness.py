@@ -34,6 +34,14 @@ stages scaled so that ``position`` is at ``--ready-delay`` (2 s by default), wit
 phase (telemetry at once, no mode reset). The PX4 flavour keeps its own two-step profile
 (``px4_profile``): position valid (GLOBAL_POSITION_INT, HOME_POSITION) at half the delay,
 pre-arm checks pass at the delay.
+
+``px4`` (``--readiness px4``, PX4 flavour only): PX4 SITL's (SIH) measured times
+(/work/shared/AUTOPILOTS.md, PX4 section), mapped onto the stages as the PX4 flavour reads
+them: nothing at all before ``boot`` (HEARTBEAT first at 1.5 s), HOME_POSITION and the GPS fix
+at ``gps_fix`` (2.5 s), GLOBAL_POSITION_INT and LOCAL_POSITION_NED once the position is valid
+at ``origin`` (3.5 s), SYS_STATUS pre-arm healthy, arming and "Ready for takeoff!" at
+``position`` (6.5 s; measured 5-8 s). Before that PX4's "Preflight Fail: ..." reasons
+(``px4_prearm_failures``) are sent once at boot and answer MAV_CMD_RUN_PREARM_CHECKS.
 """
 
 from __future__ import annotations
@@ -97,8 +105,13 @@ ARDUCOPTER = ReadinessProfile(
     position_s=41.44,
 )
 
+PX4_SIH = ReadinessProfile(
+    "px4", boot_s=1.5, ekf_init_s=1.5, ekf_align_s=1.5, gps_detect_s=2.5, gps_fix_s=2.5,
+    accels_ok_s=2.5, origin_s=3.5, prearm_s=6.5, position_s=6.5, prearm_display_s=math.inf,
+)  # fmt: skip
+
 DEFAULT_READY_DELAY_S = 2.0
-PROFILES = ("fast", "arducopter")
+PROFILES = ("fast", "arducopter", "px4")
 
 
 def fast_profile(ready_delay_s: float = DEFAULT_READY_DELAY_S) -> ReadinessProfile:
@@ -110,19 +123,21 @@ def px4_profile(ready_delay_s: float = DEFAULT_READY_DELAY_S) -> ReadinessProfil
     """PX4 flavour: a valid position at half the delay, pre-arm checks pass at the delay."""
     d = ready_delay_s
     return ReadinessProfile(
-        "px4", boot_s=0.0, ekf_init_s=0.0, ekf_align_s=0.0, gps_detect_s=0.5 * d, gps_fix_s=0.5 * d,
+        "fast", boot_s=0.0, ekf_init_s=0.0, ekf_align_s=0.0, gps_detect_s=0.5 * d, gps_fix_s=0.5 * d,
         accels_ok_s=0.5 * d, origin_s=0.5 * d, prearm_s=d, position_s=d, prearm_display_s=math.inf,
     )  # fmt: skip
 
 
 def make_profile(name: str, flavour: str, ready_delay_s: float | None) -> ReadinessProfile:
     """The profile a launch asks for; ValueError naming the problem otherwise."""
-    if name == "arducopter":
-        if flavour != "ardupilot":
-            raise ValueError(f"--readiness arducopter needs --flavour ardupilot, not {flavour}")
+    measured = {"arducopter": ("ardupilot", ARDUCOPTER), "px4": ("px4", PX4_SIH)}  # fixed times
+    if name in measured:
+        needs, profile = measured[name]
+        if flavour != needs:
+            raise ValueError(f"--readiness {name} needs --flavour {needs}, not {flavour}")
         if ready_delay_s is not None:
-            raise ValueError("--ready-delay scales --readiness fast only (arducopter has fixed times)")
-        return ARDUCOPTER
+            raise ValueError(f"--ready-delay scales --readiness fast only ({name} has fixed times)")
+        return profile
     if name != "fast":
         raise ValueError(f"--readiness: unknown profile {name!r}; choose one of {', '.join(PROFILES)}")
     d = DEFAULT_READY_DELAY_S if ready_delay_s is None else ready_delay_s
@@ -174,4 +189,19 @@ def prearm_failures(p: ReadinessProfile, t_s: float, requires_gps: bool) -> list
         out.append("AHRS: not using configured AHRS type")  # DCM until EKF3 starts
     elif t_s < p.ekf_align_s:
         out.append("AHRS: EKF3 still initialising")
+    return out
+
+
+PX4_NOT_READY = "Preflight Fail: No valid position estimate"
+
+
+def px4_prearm_failures(p: ReadinessProfile, t_s: float) -> list[str]:
+    """The PX4 flavour's failing pre-arm checks at ``t_s``, as PX4's STATUSTEXTs ([] = ready)."""
+    out = []
+    if t_s < p.gps_fix_s:
+        out.append("Preflight Fail: GPS fix too low")
+    if t_s < p.origin_s:
+        out.append("Preflight Fail: height estimate not stable")
+    if t_s < p.position_s:
+        out.append(PX4_NOT_READY)
     return out

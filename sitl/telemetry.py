@@ -284,7 +284,8 @@ def vfr_hud(ap: Autopilot):
 
 
 def home_position(ap: Autopilot):
-    if not ap.origin_set:
+    # PX4 sets home from the GPS fix, before its global position is valid (PX4 SITL: 2.5 s, 3-4 s).
+    if not (ap.origin_set if _ardupilot(ap) else ap.gps_fixed):
         return None
     h = ap.home
     return ap._codec.home_position_encode(
@@ -376,7 +377,7 @@ def build_message(msg_id: int, ap: Autopilot, requested: bool = False):
         return None
     if msg_id == M.MAVLINK_MSG_ID_EKF_STATUS_REPORT and ap.flavour.name != "ardupilot":
         return None
-    if msg_id != M.MAVLINK_MSG_ID_HEARTBEAT and not ap.booted:
+    if not ap.booted and (msg_id != M.MAVLINK_MSG_ID_HEARTBEAT or not _ardupilot(ap)):  # PX4: nothing
         return None  # ArduCopter's boot phase: HEARTBEAT only
     b = BUILDERS.get(msg_id)
     return None if b is None else b(ap)

@@ -13,9 +13,11 @@ import time
 
 import pytest
 from test_sitl_mavlink_helpers import Client, M
+from test_sitl_readiness import record
 
 from sitl.harness import SitlThread
 from sitl.launcher import LaunchError, Plan, build_parser
+from sitl.readiness import PX4_NOT_READY, PX4_SIH
 
 SPEEDUP = 10.0
 
@@ -208,3 +210,78 @@ def test_px4_flavour_always_accepts_mpc_xy_vel_p_acc_and_sih_parameters_come_wit
         assert _param(c, "SIH_KDV", 0.1) == pytest.approx(0.1)
     with pytest.raises(LaunchError, match="needs --flavour px4"):
         Plan(build_parser().parse_args(["--px4-response", "sih"]))
+
+
+# --------------------------------------------------------------------------- readiness
+PX4_LOITER = (4 << 16) | (3 << 24)
+PREFLIGHT = ["Preflight Fail: GPS fix too low", "Preflight Fail: height estimate not stable", PX4_NOT_READY]
+
+
+def _timed(tl) -> list[tuple[float, object]]:
+    """The messages that carry the vehicle's time (time_boot_ms, or GPS_RAW_INT's time_usec)."""
+    return [(t, m) for t, m in tl.msgs if hasattr(m, "time_boot_ms") or m.get_type() == "GPS_RAW_INT"]
+
+
+def test_px4_readiness_on_the_wire_in_px4_sitl_order_and_times():
+    p = PX4_SIH
+    assert (p.boot_s, p.gps_fix_s, p.origin_s, p.position_s) == (1.5, 2.5, 3.5, 6.5)
+    with SitlThread(1, "px4", 10.0, readiness="px4") as sitl:
+        tl = record(sitl.listen_ports[0], p.position_s + 1.5, mode=PX4_LOITER, arm_every_s=0.5)
+    # Nothing before boot; the HEARTBEAT first, then the start-up "Preflight Fail" texts.
+    assert tl.msgs[0][1].get_type() == "HEARTBEAT"
+    timed = _timed(tl)
+    assert p.boot_s <= timed[0][0] <= p.boot_s + 0.25  # the first stream due after the HEARTBEAT
+    texts = [m.text for _, m in tl.of("STATUSTEXT")]
+    assert texts[: len(PREFLIGHT)] == PREFLIGHT
+    # HOME_POSITION at the GPS fix, GLOBAL_POSITION_INT only once the position is valid.
+    home_t = tl.first("HOME_POSITION")
+    assert p.gps_fix_s - 0.05 <= home_t <= p.gps_fix_s + 1.05  # 1 Hz stream
+    assert not [t for t, m in tl.of("HOME_POSITION") if t < p.gps_fix_s - 1e-6]
+    gpi = tl.of("GLOBAL_POSITION_INT")
+    assert p.origin_s - 1e-6 <= gpi[0][0] <= p.origin_s + 0.1
+    assert all(m.lat != 0 and m.lon != 0 for _, m in gpi)
+    assert home_t < gpi[0][0]
+    # SYS_STATUS pre-arm healthy, "Ready for takeoff!" and arming at the position stage.
+    prearm = tl.first(
+        "SYS_STATUS", lambda m: m.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
+    )
+    assert p.position_s - 0.05 <= prearm <= p.position_s + 0.45  # 2.5 Hz stream
+    assert not [
+        t
+        for t, m in tl.of("SYS_STATUS")
+        if t < p.position_s - 0.05 and m.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
+    ]
+    assert "Ready for takeoff!" in texts and texts.index("Ready for takeoff!") > len(PREFLIGHT) - 1
+    refused = [a for a in tl.attempts if a.result == M.MAV_RESULT_TEMPORARILY_REJECTED]
+    accepted = [a.t_s for a in tl.attempts if a.result == M.MAV_RESULT_ACCEPTED]
+    assert refused and all(a.t_s < p.position_s + 0.05 for a in refused)
+    assert all(a.texts and a.texts[0].startswith("Preflight Fail: ") for a in refused)
+    assert any("GPS fix too low" in x for a in refused for x in a.texts)  # the early reasons too
+    assert accepted and p.position_s <= accepted[0] <= p.position_s + 0.6
+
+
+def test_px4_run_prearm_checks_answers_with_preflight_fail_reasons():
+    with SitlThread(1, "px4", 2.0, readiness="px4") as sitl, Client(sitl.listen_ports[0]) as c:
+        c.wait_type("SYS_STATUS", timeout_s=10.0)  # booted (1.5 s), before the GPS fix (2.5 s)
+        c.texts.clear()
+        ack = c.command(M.MAV_CMD_RUN_PREARM_CHECKS)
+        assert ack.result == M.MAV_RESULT_ACCEPTED
+        assert c.t_sim_s < PX4_SIH.gps_fix_s - 0.2
+        c.wait_type("STATUSTEXT", lambda m: m.text == PX4_NOT_READY, timeout_s=5.0)
+        assert c.texts[-3:] == PREFLIGHT  # the reasons of that moment, in order
+        c.wait_type("STATUSTEXT", lambda m: m.text == "Ready for takeoff!", timeout_s=10.0)
+        c.texts.clear()
+        assert c.command(M.MAV_CMD_RUN_PREARM_CHECKS).result == M.MAV_RESULT_ACCEPTED
+        c.wait_sim(0.5, timeout_s=5.0)
+        assert not [t for t in c.texts if t.startswith("Preflight Fail")]
+        assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+
+
+def test_px4_readiness_profile_options():
+    assert Plan(build_parser().parse_args(["--flavour", "px4", "--readiness", "px4"])).readiness == PX4_SIH
+    for args, needle in (
+        (["--readiness", "px4"], "needs --flavour px4"),
+        (["--flavour", "px4", "--readiness", "px4", "--ready-delay", "3"], "fast only"),
+    ):
+        with pytest.raises(LaunchError, match=needle):
+            Plan(build_parser().parse_args(args))

@@ -172,7 +172,7 @@ def test_launcher_refuses_readiness_options_that_do_not_go_together(args, needle
 
 def test_launcher_help_documents_the_readiness_profiles():
     text = build_parser().format_help()
-    assert "--readiness {fast,arducopter}" in text
+    assert "--readiness {fast,arducopter,px4}" in text
     assert "41.44" in text and "--ready-delay" in text
     assert Plan(build_parser().parse_args(["--readiness", "arducopter"])).ready_delay_s == 41.44
 
