@@ -96,6 +96,93 @@ def figures(run_dir: Path | str) -> dict:
     return out
 
 
+def truth_figures(run_dir: Path | str, truth_csvs: Sequence[Path | str]) -> dict:
+    """The same figures from a simulator's ground truth (``autopilots/truth.py``'s CSVs, one per
+    vehicle, R1 first) instead of the positions the station flew on: each log row at mission time
+    t takes vehicle i's true position at its clock ``mission_start_time_boot_s[i] + t``
+    (summary.json; valid while no link was lost), in the flight's world frame (``origin``). The
+    truth's receipt stamps (UNIX s) are put on each vehicle's clock by a straight-line fit of the
+    flight's tlog, which stamps every GLOBAL_POSITION_INT (time_boot_ms) the same way. The landed
+    x-y is each vehicle's last true position."""
+    from gcs_formation.formation import direct
+    from gcs_formation.frames import LocalTangentPlane
+
+    d = Path(run_dir)
+    log = read_formation_csv(d / FORMATION_CSV_NAME)
+    try:
+        summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+        plane = LocalTangentPlane(*summary["origin"])
+        starts = summary["mission_start_time_boot_s"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(
+            f"{d / 'summary.json'}: no origin / mission_start_time_boot_s for the truth: {e}"
+        ) from None
+    clocks = _tlog_clocks(d / "flight.tlog", [v["system_id"] for v in summary.get("vehicles", [])])
+    tracks = []
+    for path, (b, a0) in zip(truth_csvs, clocks, strict=False):
+        try:
+            a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        except (OSError, ValueError) as e:
+            raise UserError(f"{path}: cannot read the ground truth: {e}") from None
+        if a.shape[0] < 2:
+            raise UserError(f"{path}: no ground truth samples")
+        enu = np.array([plane.point_to_enu(lat, lon, alt) for _, lat, lon, alt in a])
+        tracks.append((a0 + b * a[:, 0], enu))
+    if len(tracks) != 3 or any(s is None for s in starts):
+        raise UserError(f"{d}: need 3 truth tracks and every vehicle's mission start time")
+    x = np.hstack(
+        [
+            np.column_stack([np.interp(t0 + log.t, tt, enu[:, k]) for k in range(3)])
+            for (tt, enu), t0 in zip(tracks, starts, strict=True)
+        ]
+    )
+    out: dict = {"run": f"{d} (truth)", "outcome": summary.get("outcome")}
+    errs = []
+    for row in range(len(log.t)):
+        e = log.q_d[row] - direct(x[row])
+        e[6:9] = wrap_angle(e[6:9])
+        errs.append(e)
+    errs = np.array(errs)
+    for phase, boundary in PHASE_ENDS_S.items():
+        before = np.flatnonzero(log.t < boundary)
+        k = phase.lower()
+        s, o, c = _norms(errs[before[-1]]) if before.size else (None, None, None)
+        out[f"{k}_end_shape"], out[f"{k}_end_orientation_rad"], out[f"{k}_end_centroid_m"] = s, o, c
+    lo, hi = B_RMS_WINDOW_S
+    rows = (log.t >= lo) & (log.t <= hi)
+    err = np.linalg.norm(errs[rows, 0:3], axis=1)
+    out["b_rms_centroid_m"] = float(np.sqrt(np.mean(err**2))) if err.size else None
+    landed = np.array([enu[-1] for _, enu in tracks])
+    xy = np.linalg.norm(landed[:, :2] - SPEC6_FINAL_XY, axis=1)
+    out["landed_xy_m"] = [float(v) for v in xy]
+    out["landed_xy_max_m"] = float(xy.max())
+    return out
+
+
+def _tlog_clocks(tlog: Path, system_ids: Sequence[int]) -> list[tuple[float, float]]:
+    """Per vehicle (slope, offset) with time_boot_s = offset + slope * unix_s, fitted over its
+    GLOBAL_POSITION_INT in the tlog (8-byte big-endian UNIX us before each packet)."""
+    from pymavlink import mavutil
+
+    pairs: dict[int, list[tuple[float, float]]] = {s: [] for s in system_ids}
+    try:
+        m = mavutil.mavlink_connection(str(tlog))
+    except OSError as e:
+        raise UserError(f"{tlog}: cannot read it: {e}") from None
+    while (msg := m.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+        sid = msg.get_srcSystem()
+        if sid in pairs:
+            pairs[sid].append((msg._timestamp, msg.time_boot_ms * 1e-3))
+    out = []
+    for sid in system_ids:
+        p = np.array(pairs[sid])
+        if len(p) < 10:
+            raise UserError(f"{tlog}: too few GLOBAL_POSITION_INT from system {sid} to time its clock")
+        b, a0 = np.polyfit(p[:, 0] - p[0, 0], p[:, 1], 1)
+        out.append((b, a0 - b * p[0, 0]))
+    return out
+
+
 def table_header() -> str:
     names = ["run", *(h for _, h in COLUMNS)]
     return "| " + " | ".join(names) + " |\n|" + "---|" * len(names)
@@ -113,13 +200,25 @@ def table_row(fig: dict) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help"):
-        print("usage: python -m gcs_formation.figures RUN_DIR...  (directories with formation.csv)")
+        print(
+            "usage: python -m gcs_formation.figures [--truth SITL_DIR] RUN_DIR...  (directories with "
+            "formation.csv; SITL_DIR: px4-sitl --truth's working directory, a row from i/truth.csv too)"
+        )
         return 0 if args else 2
+    truth_dir = None
+    if args[0] == "--truth":
+        if len(args) < 3:
+            print("figures: error: --truth SITL_DIR RUN_DIR", file=sys.stderr)
+            return 2
+        truth_dir, args = Path(args[1]), args[2:]
     print(table_header())
     code = 0
     for run in args:
         try:
             print(table_row(figures(run)), flush=True)
+            if truth_dir is not None:
+                csvs = [truth_dir / str(i) / "truth.csv" for i in range(3)]
+                print(table_row(truth_figures(run, csvs)), flush=True)
         except UserError as e:
             print(f"figures: error: {e}", file=sys.stderr)
             code = 2

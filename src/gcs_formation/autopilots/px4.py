@@ -56,6 +56,7 @@ from gcs_formation.autopilots.common import (
     parse_launcher_args,
     serve,
 )
+from gcs_formation.autopilots.truth import TRUTH_CSV_NAME, TruthRecorder
 from gcs_formation.errors import UserError
 from gcs_formation.frames import LocalTangentPlane
 
@@ -195,6 +196,7 @@ class Px4Sitl(SitlInstances):
         params: Mapping[str, float | int | str] | None = None,
         env: Mapping[str, str] | None = None,
         stop_grace_s: float = STOP_GRACE_S,
+        record_truth: bool = False,
     ) -> None:
         self.build = check_build(build)
         self.binary = self.build / "bin" / "px4"
@@ -212,6 +214,12 @@ class Px4Sitl(SitlInstances):
         self.ports = [18570 + n for n in self.instances]
         self.truth_ports = [(19450 + n, 19410 + n) for n in self.instances]
         self.workdirs = [(self.workdir / str(i)).absolute() for i in range(self.count)]
+        # SIH's ground truth, one CSV per vehicle in its run directory (autopilots/truth.py).
+        self.truth = (
+            TruthRecorder([dst for _, dst in self.truth_ports], [wd / TRUTH_CSV_NAME for wd in self.workdirs])
+            if record_truth
+            else None
+        )
         self.commands = [self.command(i) for i in range(self.count)]
         base_env = dict(os.environ if env is None else env)
         for k in OWN_ENV:
@@ -282,12 +290,21 @@ class Px4Sitl(SitlInstances):
             for name in STALE_FILES:
                 with contextlib.suppress(FileNotFoundError, IsADirectoryError):
                     (wd / name).unlink()
-        return super().start(settle_s=settle_s, die_with_parent=die_with_parent)
+        if self.truth is not None:
+            self.truth.start()  # listening before PX4 sends
+        try:
+            return super().start(settle_s=settle_s, die_with_parent=die_with_parent)
+        except BaseException:
+            if self.truth is not None:
+                self.truth.stop()
+            raise
 
     def stop(self) -> list[int | None]:
         """``SitlInstances.stop``, then remove the command socket each of our instances leaves in
         /tmp (unless another px4 runs as that instance by now)."""
         codes = super().stop()
+        if self.truth is not None:
+            self.truth.stop()
         for n, code in zip(self.instances, codes, strict=False):
             if code is not None and instance_running(n) is None:
                 with contextlib.suppress(OSError):
@@ -329,6 +346,10 @@ def build_parser() -> argparse.ArgumentParser:
         p, log_name=LOG_NAME, workdir_stem="px4-sitl", default_home=DEFAULT_HOME,
         instance_help="instance i is PX4's -i N+i: it listens on UDP 18570+N+i (default 0)",
     )  # fmt: skip
+    p.add_argument(
+        "--truth", action="store_true",
+        help=f"record SIH's ground truth (HIL_STATE_QUATERNION on 19410+N+i) to DIR/i/{TRUTH_CSV_NAME}",
+    )  # fmt: skip
     return p
 
 
@@ -341,7 +362,13 @@ def run_cli(argv: Sequence[str]) -> int:
     args, mission, plan = parse_launcher_args(build_parser(), argv, DEFAULT_HOME, DEFAULT_HOME_NAME)
     fly_origin = plan.origin if mission.origin is not None else None
     sitl = Px4Sitl(
-        args.build, plan.homes, args.speedup, args.workdir, args.instance_base, fly_origin=fly_origin
+        args.build,
+        plan.homes,
+        args.speedup,
+        args.workdir,
+        args.instance_base,
+        fly_origin=fly_origin,
+        record_truth=args.truth,
     )
     worst = float(np.max(np.linalg.norm(sitl.home_offsets_enu(), axis=1)))
     ready = (

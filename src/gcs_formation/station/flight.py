@@ -186,7 +186,11 @@ class FlightReport:
     tick_cpu_us_mean: float | None = None
     mission_time_s: float = 0.0
     phase_ends: list[PhaseEnd] = field(default_factory=list)
-    landed_positions_enu_m: list[list[float]] | None = None
+    landed_positions_enu_m: list[list[float]] | None = None  # each where it disarmed
+    final_positions_enu_m: list[list[float]] | None = None  # each as last reported (estimates drift)
+    # Each vehicle's clock (time_boot, s) when mission time was 0: mission time t is that + t on
+    # every vehicle while no link was lost (maps the log onto a simulator's ground truth).
+    mission_start_time_boot_s: list[float | None] | None = None
     wall_s: dict[str, float] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
     log_errors: list[str] = field(default_factory=list)  # a log file given up mid-flight (disk full...)
@@ -796,6 +800,9 @@ class Station:
         period = 1.0 / cfg.rate_hz
         mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
         clock.start(mono())
+        t0_wall = mono()
+        starts = [vc.now(t0_wall) for vc in clock.vehicles]
+        self.report.mission_start_time_boot_s = [None if x is None else round(x, 4) for x in starts]
         next_elapsed = 0.0
         while True:
             w0, c0 = perf(), cpu()
@@ -949,6 +956,19 @@ class Station:
                 dt = 0.0
             vel = vel + self._integral.update(x_now, x_ref, dt)
             limit_speed(vel, self.speed_limit_m_s)
+        if self._descent_t0 is not None:
+            # The descent's vertical command is the rate itself, not a correction on altitude
+            # estimates that wander by decimetres on the ground (PX4 SIH): a vehicle whose estimate
+            # reads low would be lifted again and never detected as landed. On the ground (its
+            # land detector says so) no horizontal command either: it would slide.
+            vel = vel.copy()
+            vel[:, 2] = -self.config.descent_rate_m_s
+            for i, v in enumerate(vehicles):
+                if v.landed_state.value == "ON_GROUND":
+                    vel[i, :2] = 0.0
+            if acc is not None:
+                acc = acc.copy()
+                acc[2] = 0.0
         drag = self._drag
         for i, v in enumerate(vehicles):
             if v in down:
@@ -1075,10 +1095,15 @@ class Station:
         self.status.message(f"fly: {self._landing_summary}")
 
     def _record_landed(self) -> None:
+        """Landed: each vehicle's position when it disarmed (else its latest); final: the latest."""
         with contextlib.suppress(VehicleError, ValueError):
-            self.report.landed_positions_enu_m = [
-                [round(c, 4) for c in r] for r in self._positions().tolist()
+            latest = self._positions()
+            self.report.final_positions_enu_m = [[round(c, 4) for c in r] for r in latest.tolist()]
+            landed = [
+                v.disarmed_snapshot.position_enu_m if v.disarmed_snapshot is not None else tuple(row)
+                for v, row in zip(self.vehicles, latest, strict=True)
             ]
+            self.report.landed_positions_enu_m = [[round(float(c), 4) for c in r] for r in landed]
 
     # ---- closing -----------------------------------------------------------------------------
     async def _close(self) -> None:

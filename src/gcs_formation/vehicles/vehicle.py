@@ -149,6 +149,7 @@ class Vehicle:
         self._rate_anchor: tuple[int, float] | None = None
 
         self._snapshot: Snapshot | None = None
+        self.disarmed_snapshot: Snapshot | None = None  # the position when it last disarmed
         self._param_types: dict[str, int] = {}
         self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
         # Command id -> queue of its COMMAND_ACKs (a queue: IN_PROGRESS and the final ack may
@@ -211,6 +212,11 @@ class Vehicle:
             fl = self.flavour = flavour_for(m.autopilot)
         base = m.base_mode
         mode = fl.mode_name(m.custom_mode) if base & _CUSTOM else f"BASE({base})"
+        was, armed = self.heartbeat.value, bool(base & _ARMED)
+        if was is not None and was.armed != armed:
+            # Where it was when it disarmed (landed): on the ground it no longer moves, while its
+            # position estimate may go on wandering (PX4 SIH: decimetres).
+            self.disarmed_snapshot = None if armed else self._snapshot
         self.heartbeat.set(
             Heartbeat(
                 received_s=time.monotonic(),
