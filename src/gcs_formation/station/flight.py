@@ -943,6 +943,12 @@ class Station:
             if breaches:
                 what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
                 raise _Abort(f"geofence breach: {what}")
+        if self._descent_t0 is not None:
+            # The descent's vertical is its rate (below); a centroid altitude error must not shrink
+            # the x-y corrections through the braking curve (PX4 SIH's altitude estimates read
+            # 0.7-1.2 m on the ground), so the command sees the formation at the reference height.
+            x_cmd = x_cmd.copy()
+            x_cmd[:, 2] += self.tick.reference(t + h).q_d[2] - x_cmd[:, 2].mean()
         cmd = self.tick.command(t, x_cmd.reshape(9), h)
         vel, acc = cmd.velocity_enu, cmd.accel_enu
         if self._integral is not None:
