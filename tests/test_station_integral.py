@@ -62,3 +62,22 @@ def test_the_descent_ramps_the_centroid_down_to_below_the_ground_and_stays():
     np.testing.assert_array_equal(r.q_d[:2], before.q_d[:2])
     end = tick.reference(30.0)
     assert end.q_d[2] == pytest.approx(-0.3) and end.qdot_d[2] == 0.0
+
+
+def test_nothing_is_integrated_until_every_vehicle_has_been_near_for_settle_s():
+    w = VehicleIntegral(1.5, window_m=0.3, gate_m=0.5, settle_s=1.0)
+    near = REF + np.array([0.2, 0.0, 0.0])
+    one_far = near.copy()
+    one_far[2, 1] += 0.6  # R3 still arriving: the transient is not over
+    for _ in range(40):
+        w.update(one_far, REF, 0.05)
+    assert np.all(w.value == 0.0)
+    for _ in range(19):  # 0.95 s near: not yet
+        w.update(near, REF, 0.05)
+    assert np.all(w.value == 0.0)
+    w.update(near, REF, 0.05)
+    w.update(near, REF, 0.05)
+    assert w.value[0, 0] > 0.0
+    held = w.value.copy()
+    w.update(one_far, REF, 0.05)  # a new transient: frozen again, not reset
+    np.testing.assert_array_equal(w.value, held)

@@ -956,10 +956,6 @@ class Station:
             x_ref = inverse(self.tick.reference(t).q_d).reshape(3, 3)
             dt = t - self._integral_t if self._integral_t is not None else 0.0
             self._integral_t = t
-            # Only on the braking curve's linear part (every vehicle within a / lambda^2 of its
-            # reference): a transient's error is the braking curve's to remove, not a bias.
-            if cmd.correction_scale < 1.0:
-                dt = 0.0
             vel = vel + self._integral.update(x_now, x_ref, dt)
             limit_speed(vel, self.speed_limit_m_s)
         if self._descent_t0 is not None:
