@@ -77,7 +77,7 @@ def test_nothing_is_integrated_until_every_vehicle_has_been_near_for_settle_s():
     assert np.all(w.value == 0.0)
     w.update(near, REF, 0.05)
     w.update(near, REF, 0.05)
-    assert w.value[0, 0] > 0.0
+    assert w.value[0, 0] < 0.0  # toward the reference (x_ref - x = -0.2 m)
     held = w.value.copy()
     w.update(one_far, REF, 0.05)  # a new transient: frozen again, not reset
     np.testing.assert_array_equal(w.value, held)
