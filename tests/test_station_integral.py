@@ -81,3 +81,14 @@ def test_nothing_is_integrated_until_every_vehicle_has_been_near_for_settle_s():
     held = w.value.copy()
     w.update(one_far, REF, 0.05)  # a new transient: frozen again, not reset
     np.testing.assert_array_equal(w.value, held)
+
+
+def test_past_the_end_the_reference_holds_where_the_mission_ended_with_zero_rates():
+    mission = load_mission(PAPER)
+    tick = FormationTick(mission, max_speed_m_s=3.0)
+    end = tick.reference(mission.end_s)
+    for t in (mission.end_s + 0.5, mission.end_s + 9.0):
+        r = tick.reference(t)
+        np.testing.assert_array_equal(r.q_d, end.q_d)
+        assert not r.qdot_d.any() and not r.qddot_d.any()
+        assert not r.q_d.flags.writeable and not r.qdot_d.flags.writeable

@@ -83,5 +83,7 @@ def test_an_estimate_that_puts_a_grounded_vehicle_up_high_or_moving_is_not_stead
     # PX4 SIH once passed its pre-arm checks with its altitude estimates 1.4-2.0 m up
     (lack,) = missing(with_(height_above_home_m=1.995, speed_m_s=0.1), "px4")
     assert lack == "a steady position estimate (on the ground at +2.00 m from home, 0.10 m/s)"
-    assert missing(with_(height_above_home_m=0.1, speed_m_s=0.8), "ardupilot")[0].startswith("a steady")
+    assert missing(with_(height_above_home_m=0.1, speed_m_s=0.8), "px4")[0].startswith("a steady")
+    # not asked of ArduPilot (its EKF flags gate arming; a real barometer may drift that much)
+    assert missing(with_(height_above_home_m=0.9, speed_m_s=0.1), "ardupilot") == []
     assert missing(with_(height_above_home_m=-0.45, speed_m_s=0.3), "px4") == []

@@ -109,6 +109,8 @@ def truth_figures(run_dir: Path | str, truth_csvs: Sequence[Path | str]) -> dict
 
     d = Path(run_dir)
     log = read_formation_csv(d / FORMATION_CSV_NAME)
+    if len(log.t) == 0:
+        raise UserError(f"{d / FORMATION_CSV_NAME}: no ticks to compare with the truth")
     try:
         summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
         plane = LocalTangentPlane(*summary["origin"])

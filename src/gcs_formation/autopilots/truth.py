@@ -67,7 +67,7 @@ class TruthRecorder:
                 parser.robust_parsing = True
                 try:
                     msgs = parser.parse_buffer(s.recv(65536)) or []
-                except (OSError, mavlink2.MAVError):
+                except Exception:  # any datagram the codec chokes on: counted, never the thread
                     self.dropped += 1
                     continue
                 if not msgs:

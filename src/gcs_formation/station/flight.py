@@ -106,8 +106,8 @@ class FlightConfig:
     drag_feedforward: bool = True  # + drag * v where the autopilot reports a drag (PX4 SIH)
     # 1/s^2 per flavour: integral action on each vehicle's position error (station/integral.py);
     # PX4's velocity estimate carries a 0.2-0.45 m/s bias for seconds (docs/notes-px4.md).
-    # lambda^2 / 4 = 1.5 for paper.toml: critically damped.
-    integral_gain: dict[str, float] = field(default_factory=lambda: {"px4": 1.5})
+    # None: lambda^2 / 4 with the mission's largest gain (1.56 for paper.toml): critically damped.
+    integral_gain: dict[str, float | None] = field(default_factory=lambda: {"px4": None})
     descent_rate_m_s: float = 0.5  # sim: landing under formation control (flavour.lands_under_control)
     descent_bottom_m: float = -0.3  # the lowest robot's reference, below the ground: press and disarm
     descent_timeout_s: float = 20.0  # sim: then LAND to whatever still flies
@@ -557,7 +557,8 @@ class Station:
         vehicle seconds (wall seconds x the vehicles' measured clock rate), PreflightFailed
         naming each vehicle not ready and what it lacked. Never arms to probe."""
         cfg, vehicles = self.config, self.vehicles
-        t0 = time.monotonic()
+        t0 = prev = time.monotonic()
+        waited = 0.0  # vehicle s, accumulated at each step's rate (a new rate estimate rescales nothing)
         ready_at: dict[Vehicle, float] = {}  # ready, and so for ready_hold_s without a break
         since: dict[Vehicle, float] = {}
         asked_home: dict[Vehicle, float] = {}
@@ -565,8 +566,9 @@ class Station:
         shown: tuple = ()
         while True:
             now = time.monotonic()
-            rate = float(np.median([max(v.sim_rate, 1e-3) for v in vehicles]))
-            waited = (now - t0) * rate
+            rate = float(np.median([min(max(v.sim_rate, 1.0), 1000.0) for v in vehicles]))
+            waited += (now - prev) * rate  # a vehicle is never slower than real time here
+            prev = now
             lacks = {v: v.readiness_missing() for v in vehicles}
             for v, lack in lacks.items():
                 if lack:
@@ -595,9 +597,12 @@ class Station:
             if len(ready_at) == len(vehicles):
                 self.report.wall_s["ready"] = round(now - t0, 3)
                 return
+            fresh_s = now - self.clock.wall_s(10.0)  # texts go stale once the checks pass
             if waited > cfg.ready_timeout_s:
                 what = "; ".join(
-                    self._not_ready(v, lack) for v, lack in lacks.items() if lack or v not in ready_at
+                    self._not_ready(v, lack, fresh_s)
+                    for v, lack in lacks.items()
+                    if lack or v not in ready_at
                 )
                 raise self._fail(f"not ready after {cfg.ready_timeout_s:g} s (--ready-timeout): {what}")
             # The line names what is missing; the failure message gives the details.
@@ -610,7 +615,6 @@ class Station:
                 )
                 for v, k in lacks.items()
             ]
-            fresh_s = now - self.clock.wall_s(10.0)  # texts go stale once the checks pass
             said = [
                 f"{v.name}: {v.prearm_text.text}"
                 for v in vehicles
@@ -627,8 +631,9 @@ class Station:
             await asyncio.sleep(0.1)  # a poll of the reports, not a synchronisation
 
     @staticmethod
-    def _not_ready(v: Vehicle, lack: list[str]) -> str:
-        said = f' (it said "{v.prearm_text.text}")' if v.prearm_text is not None else ""
+    def _not_ready(v: Vehicle, lack: list[str], fresh_s: float) -> str:
+        t = v.prearm_text
+        said = f' (it said "{t.text}")' if t is not None and t.received_s >= fresh_s else ""
         if not lack:
             return f"{v} was not ready for long enough without a break{said}"
         return f"{v} lacks {', '.join(lack)}{said}"
@@ -786,7 +791,13 @@ class Station:
         self._stage = "mission"
         self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
         self._under_control = all(v.flavour.lands_under_control for v in vehicles)
-        gains = {cfg.integral_gain.get(v.flavour.name) for v in vehicles}
+        lam = float(max(mission.lambda1.max(), mission.lambda2.max()))
+        gains = {
+            (lam * lam / 4.0 if g is None else g)
+            if (g := cfg.integral_gain.get(v.flavour.name, 0.0)) != 0.0
+            else 0.0
+            for v in vehicles
+        }
         if len(gains) == 1 and (gain := gains.pop()):
             self._integral = VehicleIntegral(gain)
             self.status.message(f"fly: integral action on each vehicle's position error, {gain:g} 1/s^2")
@@ -870,7 +881,9 @@ class Station:
             )
         waited = t - self._descent_t0
         done = len(self._down) == len(self.vehicles)
-        if done or waited >= cfg.descent_timeout_s:
+        _, z0, rate, z_end = self.tick._descent
+        timeout = max(cfg.descent_timeout_s, (z0 - z_end) / rate + 15.0)
+        if done or waited >= timeout:
             self.report.descent = {
                 "descended": done,
                 "waited_s": round(waited, 3),
@@ -927,7 +940,7 @@ class Station:
             want = v.flavour.offboard_mode
             if v in down:
                 continue  # landed and disarmed by its land detector during the descent
-            if self._descent_t0 is not None and not v.armed:
+            if self._descent_t0 is not None and not v.armed and v.landed_state.value == "ON_GROUND":
                 down.add(v)  # touched down: its land detector disarmed it, as the descent intends
                 self.status.message(f"fly: {v.name} touched down and disarmed at t = {t:.2f} s")
                 continue
@@ -937,6 +950,14 @@ class Station:
         h = self.config.lookahead_s
         # Every position as of now (ages <= one telemetry period), and as of now + h for eq. 21.
         x_now, x_cmd = self._predicted(now, h)
+        if down:
+            # Landed and disarmed: it stays where it touched down, whatever its estimate does now
+            # (PX4 SIH's wanders by decimetres on the ground); the others must not chase that.
+            x_cmd = x_cmd.copy() if x_cmd is not x_now else x_cmd
+            for i, v in enumerate(vehicles):
+                if v in down and v.disarmed_snapshot is not None:
+                    x_now[i] = v.disarmed_snapshot.position_enu_m
+                    x_cmd[i] = v.disarmed_snapshot.position_enu_m
         fence = self.mission.geofence
         if fence is not None:
             breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
@@ -956,6 +977,8 @@ class Station:
             x_ref = inverse(self.tick.reference(t).q_d).reshape(3, 3)
             dt = t - self._integral_t if self._integral_t is not None else 0.0
             self._integral_t = t
+            if self._descent_t0 is not None:
+                dt = 0.0  # the descent's vertical is its rate, and on the ground nothing moves
             vel = vel + self._integral.update(x_now, x_ref, dt)
             limit_speed(vel, self.speed_limit_m_s)
         if self._descent_t0 is not None:

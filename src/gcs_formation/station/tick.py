@@ -30,6 +30,11 @@ from gcs_formation.mission import Mission, Reference
 from gcs_formation.station.safety import limit_speed
 
 
+def _ro(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    a.flags.writeable = False
+    return a
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class Command:
     """What goes on the wire, world ENU: ``velocity_enu`` (3, 3) m/s rows R1..R3 and ``accel_enu``
@@ -101,16 +106,18 @@ class FormationTick:
     def reference(self, t_s: float) -> Reference:
         """The flight's reference at mission time ``t_s``: the mission's, centroid z floored; during
         a controlled descent (``descend``) the centroid altitude ramps down instead."""
-        ref = self.mission.reference(t_s, min_altitude_m=self._floor)
+        end = self.mission.end_s
+        ref = self.mission.reference(min(t_s, end), min_altitude_m=self._floor)
+        if t_s > end:  # past the end the formation holds where the mission ended, not its last path
+            z = np.zeros(9)
+            ref = Reference(ref.t_s, ref.phase_index, ref.phase_name, ref.q_d, _ro(z), _ro(z.copy()))
         if self._descent is None:
             return ref
         t0, z0, rate, z_end = self._descent
         z = max(z_end, z0 - rate * (t_s - t0))
         q_d, qdot_d, qddot_d = ref.q_d.copy(), ref.qdot_d.copy(), ref.qddot_d.copy()
         q_d[2], qdot_d[2], qddot_d[2] = z, (-rate if z > z_end else 0.0), 0.0
-        for a in (q_d, qdot_d, qddot_d):
-            a.flags.writeable = False
-        return Reference(ref.t_s, ref.phase_index, ref.phase_name, q_d, qdot_d, qddot_d)
+        return Reference(ref.t_s, ref.phase_index, ref.phase_name, _ro(q_d), _ro(qdot_d), _ro(qddot_d))
 
     def descend(self, t_s: float, rate_m_s: float, lowest_z_m: float) -> None:
         """From mission time ``t_s`` the centroid altitude reference falls at ``rate_m_s`` from where

@@ -217,9 +217,15 @@ class PX4Flavour(Flavour):
         # PX4's SIH quadrotor has a drag force -SIH_KDV v (sih.cpp) that PX4's velocity controller,
         # acc_sp = acc_ff + PID(v_sp - v) (PositionControl.cpp), does not model: 1 m/s^2 per m/s
         # by default, twice what the figure-eight asks. Fed forward it tracks at amplitude 1.02
-        # instead of 0.67 (docs/notes-px4.md). A real PX4 has no SIH_KDV: no term.
+        # instead of 0.67 (docs/notes-px4.md). The SIH_* parameters exist wherever the SIH module is
+        # built in, so only a vehicle that runs SIH gets the term: SYS_HITL 2 (SIH on hardware)
+        # or a SITL SIH airframe (SYS_AUTOSTART 10040-10049, e.g. sihsim_quadx).
         try:
-            kdv = await v.get_param("SIH_KDV", tries=2)  # absent on a real PX4: no answer
+            autostart = await v.get_param("SYS_AUTOSTART", tries=2)
+            hitl = await v.get_param("SYS_HITL", tries=2)
+            if not (hitl == 2 or 10040 <= autostart <= 10049):
+                return 0.0
+            kdv = await v.get_param("SIH_KDV", tries=2)
             mass = await v.get_param("SIH_MASS")
         except VehicleError:
             return 0.0

@@ -58,9 +58,10 @@ class ReadinessFacts:
     speed_m_s: float | None = None
 
 
-# A vehicle standing on the ground whose estimate puts it higher than this above its home, or
-# moving faster, has not settled its estimate: PX4 SIH passed its pre-arm checks once with its
-# altitude estimates 1.4-2.0 m up, took off on them and the flight failed (docs/notes-px4.md).
+# A PX4 standing on the ground whose estimate puts it higher than this above its home, or moving
+# faster, has not settled its estimate: PX4 SIH passed its pre-arm checks once with its altitude
+# estimates 1.4-2.0 m up, took off on them and the flight failed (docs/notes-px4.md). Not asked of
+# ArduPilot: its EKF flags gate arming, and a real vehicle's barometer may drift that much.
 STEADY_HEIGHT_M = 0.5
 STEADY_SPEED_M_S = 0.5
 
@@ -86,7 +87,7 @@ def missing(facts: ReadinessFacts, flavour: str) -> list[str]:
         out.append(f"position (GLOBAL_POSITION_INT lat {f.lat_deg:g}, lon {f.lon_deg:g})")
     if not f.home:
         out.append("home (no HOME_POSITION yet)")
-    elif f.height_above_home_m is not None and f.speed_m_s is not None:
+    elif flavour == "px4" and f.height_above_home_m is not None and f.speed_m_s is not None:
         h, v = f.height_above_home_m, f.speed_m_s
         if not (abs(h) <= STEADY_HEIGHT_M and v <= STEADY_SPEED_M_S):
             out.append(f"a steady position estimate (on the ground at {h:+.2f} m from home, {v:.2f} m/s)")
