@@ -23,16 +23,12 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from gcs_formation.figures import SPEC6_FINAL_XY  # noqa: F401 - SPEC §6's final x-y, for the tests
+from gcs_formation.station.status import error_norms as norms  # noqa: F401 - likewise
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "configs" / "paper.toml"
 ORIGIN = (-35.363261, 149.165230, 584.0)
-SPEC6_FINAL_XY = np.array(
-    [
-        [1.8477590650225735, 0.0],
-        [-0.9238795325112867, 1.1480502970952693],
-        [-0.9238795325112867, -1.1480502970952693],
-    ]
-)
 SPEEDUP = 10.0
 
 
@@ -337,11 +333,6 @@ def phase_end_errors(csv_path: Path, boundaries=(5.0, 15.0, 20.0)) -> list[tuple
         e[6:9] = wrap_angle(e[6:9])
         out.append((float(log.t[k]), e))
     return out
-
-
-def norms(e: np.ndarray) -> tuple[float, float, float]:
-    """(|[d1, d2, beta]|, |[phi, theta, psi]|, |[x, y, z]|)."""
-    return float(np.linalg.norm(e[3:6])), float(np.linalg.norm(e[6:9])), float(np.linalg.norm(e[0:3]))
 
 
 def enu_of(history_row, origin=ORIGIN) -> np.ndarray:

@@ -26,6 +26,7 @@ import numpy as np
 from gcs_formation.errors import UserError
 from gcs_formation.formation.geometry import wrap_angle
 from gcs_formation.logs import FORMATION_CSV_NAME, read_formation_csv
+from gcs_formation.station.status import error_norms
 
 # SPEC §6: the exact final formation of configs/paper.toml (centroid 0, d1 = d2 = 3, beta = pi/4).
 SPEC6_FINAL_XY = np.array(
@@ -49,9 +50,25 @@ COLUMNS = (
 )
 
 
-def _norms(e: np.ndarray) -> tuple[float, float, float]:
-    """(|[d1, d2, beta]|, |[phi, theta, psi]|, |[x, y, z]|) of an error q_d - q (SPEC order)."""
-    return float(np.linalg.norm(e[3:6])), float(np.linalg.norm(e[6:9])), float(np.linalg.norm(e[0:3]))
+def _error(q_d: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """q_d - q with the angles wrapped (SPEC order)."""
+    e = q_d - q
+    e[..., 6:9] = wrap_angle(e[..., 6:9])
+    return e
+
+
+def _b_rms(t: np.ndarray, centroid_err_m: np.ndarray) -> float | None:
+    """RMS of the finite centroid errors (m) over the phase-B window, None without any."""
+    lo, hi = B_RMS_WINDOW_S
+    err = centroid_err_m[(t >= lo) & (t <= hi)]
+    err = err[np.isfinite(err)]
+    return float(np.sqrt(np.mean(err**2))) if err.size else None
+
+
+def _landed(positions_enu_m) -> dict:
+    """Each vehicle's landed x-y distance from SPEC §6's final formation, and the worst."""
+    xy = np.linalg.norm(np.asarray(positions_enu_m, dtype=float)[:, :2] - SPEC6_FINAL_XY, axis=1)
+    return {"landed_xy_m": [float(v) for v in xy], "landed_xy_max_m": float(xy.max())}
 
 
 def figures(run_dir: Path | str) -> dict:
@@ -76,23 +93,13 @@ def figures(run_dir: Path | str) -> dict:
             if summary is not None or before.size == 0 or log.t[-1] < boundary - 0.5:
                 s = o = c = None  # a flight that never got there
             else:
-                e = log.q_d[before[-1]] - log.q[before[-1]]
-                e[6:9] = wrap_angle(e[6:9])
-                s, o, c = _norms(e)
+                s, o, c = error_norms(_error(log.q_d[before[-1]], log.q[before[-1]]))
         out[f"{k}_end_shape"], out[f"{k}_end_orientation_rad"], out[f"{k}_end_centroid_m"] = s, o, c
-    lo, hi = B_RMS_WINDOW_S
-    rows = (log.t >= lo) & (log.t <= hi)
-    err = np.linalg.norm(log.q_d[rows, 0:3] - log.q[rows, 0:3], axis=1)
-    err = err[np.isfinite(err)]
-    out["b_rms_centroid_m"] = float(np.sqrt(np.mean(err**2))) if err.size and log.t[-1] >= hi else None
+    reached_b_end = log.t.size > 0 and log.t[-1] >= B_RMS_WINDOW_S[1]
+    centroid = np.linalg.norm(log.q_d[:, 0:3] - log.q[:, 0:3], axis=1)
+    out["b_rms_centroid_m"] = _b_rms(log.t, centroid) if reached_b_end else None
     landed = (summary or {}).get("landed_positions_enu_m")
-    if landed:
-        xy = np.linalg.norm(np.asarray(landed, dtype=float)[:, :2] - SPEC6_FINAL_XY, axis=1)
-        out["landed_xy_m"] = [float(v) for v in xy]
-        out["landed_xy_max_m"] = float(xy.max())
-    else:
-        out["landed_xy_m"] = None
-        out["landed_xy_max_m"] = None
+    out.update(_landed(landed) if landed else {"landed_xy_m": None, "landed_xy_max_m": None})
     return out
 
 
@@ -139,25 +146,14 @@ def truth_figures(run_dir: Path | str, truth_csvs: Sequence[Path | str]) -> dict
         ]
     )
     out: dict = {"run": f"{d} (truth)", "outcome": summary.get("outcome")}
-    errs = []
-    for row in range(len(log.t)):
-        e = log.q_d[row] - direct(x[row])
-        e[6:9] = wrap_angle(e[6:9])
-        errs.append(e)
-    errs = np.array(errs)
+    errs = _error(log.q_d, np.array([direct(row) for row in x]))
     for phase, boundary in PHASE_ENDS_S.items():
         before = np.flatnonzero(log.t < boundary)
         k = phase.lower()
-        s, o, c = _norms(errs[before[-1]]) if before.size else (None, None, None)
+        s, o, c = error_norms(errs[before[-1]]) if before.size else (None, None, None)
         out[f"{k}_end_shape"], out[f"{k}_end_orientation_rad"], out[f"{k}_end_centroid_m"] = s, o, c
-    lo, hi = B_RMS_WINDOW_S
-    rows = (log.t >= lo) & (log.t <= hi)
-    err = np.linalg.norm(errs[rows, 0:3], axis=1)
-    out["b_rms_centroid_m"] = float(np.sqrt(np.mean(err**2))) if err.size else None
-    landed = np.array([enu[-1] for _, enu in tracks])
-    xy = np.linalg.norm(landed[:, :2] - SPEC6_FINAL_XY, axis=1)
-    out["landed_xy_m"] = [float(v) for v in xy]
-    out["landed_xy_max_m"] = float(xy.max())
+    out["b_rms_centroid_m"] = _b_rms(log.t, np.linalg.norm(errs[:, 0:3], axis=1))
+    out.update(_landed([enu[-1] for _, enu in tracks]))
     return out
 
 
