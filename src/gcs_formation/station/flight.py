@@ -288,6 +288,7 @@ class Station:
         self._integral: VehicleIntegral | None = None  # per flavour (station/integral.py), set at launch
         self._under_control = False  # land by descending under formation control (flavour), at launch
         self._descent_t0: float | None = None
+        self._descent_timeout_s = math.inf  # set when the descent starts: its ramp + 15 s, or more
         self._down: set[Vehicle] = set()  # disarmed by their land detector during the descent
         self._integral_t: float | None = None
 
@@ -792,12 +793,12 @@ class Station:
         self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
         self._under_control = all(v.flavour.lands_under_control for v in vehicles)
         lam = float(max(mission.lambda1.max(), mission.lambda2.max()))
-        gains = {
-            (lam * lam / 4.0 if g is None else g)
-            if (g := cfg.integral_gain.get(v.flavour.name, 0.0)) != 0.0
-            else 0.0
-            for v in vehicles
-        }
+
+        def integral_gain(v: Vehicle) -> float:  # 0: none; None in the config: lambda^2 / 4
+            g = cfg.integral_gain.get(v.flavour.name, 0.0)
+            return lam * lam / 4.0 if g is None else g
+
+        gains = {integral_gain(v) for v in vehicles}
         if len(gains) == 1 and (gain := gains.pop()):
             self._integral = VehicleIntegral(gain)
             self.status.message(f"fly: integral action on each vehicle's position error, {gain:g} 1/s^2")
@@ -810,9 +811,9 @@ class Station:
         policy = LinkLossPolicy(cfg.lost_after_s, cfg.land_after_s)
         period = 1.0 / cfg.rate_hz
         mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
-        clock.start(mono())
-        t0_wall = mono()
-        starts = [vc.now(t0_wall) for vc in clock.vehicles]
+        start = mono()
+        clock.start(start)
+        starts = [vc.now(start) for vc in clock.vehicles]
         self.report.mission_start_time_boot_s = [None if x is None else round(x, 4) for x in starts]
         next_elapsed = 0.0
         while True:
@@ -874,16 +875,15 @@ class Station:
         cfg = self.config
         if self._descent_t0 is None:
             self._descent_t0 = t
-            self.tick.descend(t, cfg.descent_rate_m_s, cfg.descent_bottom_m)
+            ramp_s = self.tick.descend(t, cfg.descent_rate_m_s, cfg.descent_bottom_m)
+            self._descent_timeout_s = max(cfg.descent_timeout_s, ramp_s + 15.0)
             self.status.message(
                 f"fly: mission time {t:.2f} s: descending in formation at {cfg.descent_rate_m_s:g} m/s "
                 "to touchdown (the autopilots disarm on landing)"
             )
         waited = t - self._descent_t0
         done = len(self._down) == len(self.vehicles)
-        _, z0, rate, z_end = self.tick._descent
-        timeout = max(cfg.descent_timeout_s, (z0 - z_end) / rate + 15.0)
-        if done or waited >= timeout:
+        if done or waited >= self._descent_timeout_s:
             self.report.descent = {
                 "descended": done,
                 "waited_s": round(waited, 3),
@@ -909,8 +909,8 @@ class Station:
                 f"{tol.drift_m_s:g} m/s for {tol.hold_s:g} s; at most {tol.timeout_s:g} s)"
             )
         x_ref = inverse(out.reference.q_d).reshape(3, 3)
-        v = np.array([v.snapshot().velocity_enu_mps for v in self.vehicles], dtype=float)
-        st = self._settle.update(t, self._x_now, x_ref, v)
+        vel = np.array([v.snapshot().velocity_enu_mps for v in self.vehicles], dtype=float)
+        st = self._settle.update(t, self._x_now, x_ref, vel)
         if not (st.settled or st.timed_out):
             return False
         waited = t - self._settle.start_s
@@ -936,11 +936,12 @@ class Station:
         """One control tick at mission time ``t`` (s), wall time ``now`` (monotonic s): checks,
         eq. 21 on the positions, three setpoints out, one formation-log row. No awaiting."""
         vehicles, down = self.vehicles, self._down
+        descending = self._descent_t0 is not None
         for v in vehicles:
             want = v.flavour.offboard_mode
             if v in down:
                 continue  # landed and disarmed by its land detector during the descent
-            if self._descent_t0 is not None and not v.armed and v.landed_state.value == "ON_GROUND":
+            if descending and not v.armed and v.landed_state.value == "ON_GROUND":
                 down.add(v)  # touched down: its land detector disarmed it, as the descent intends
                 self.status.message(f"fly: {v.name} touched down and disarmed at t = {t:.2f} s")
                 continue
@@ -950,26 +951,23 @@ class Station:
         h = self.config.lookahead_s
         # Every position as of now (ages <= one telemetry period), and as of now + h for eq. 21.
         x_now, x_cmd = self._predicted(now, h)
-        if down:
+        if descending:
+            x_cmd = x_cmd.copy()
             # Landed and disarmed: it stays where it touched down, whatever its estimate does now
             # (PX4 SIH's wanders by decimetres on the ground); the others must not chase that.
-            x_cmd = x_cmd.copy() if x_cmd is not x_now else x_cmd
             for i, v in enumerate(vehicles):
                 if v in down and v.disarmed_snapshot is not None:
-                    x_now[i] = v.disarmed_snapshot.position_enu_m
-                    x_cmd[i] = v.disarmed_snapshot.position_enu_m
+                    x_now[i] = x_cmd[i] = v.disarmed_snapshot.position_enu_m
+            # The descent's vertical is its rate (below); a centroid altitude error must not shrink
+            # the x-y corrections through the braking curve (PX4 SIH's altitude estimates read
+            # 0.7-1.2 m on the ground), so the command sees the formation at the reference height.
+            x_cmd[:, 2] += self.tick.reference(t + h).q_d[2] - x_cmd[:, 2].mean()
         fence = self.mission.geofence
         if fence is not None:
             breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
             if breaches:
                 what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
                 raise _Abort(f"geofence breach: {what}")
-        if self._descent_t0 is not None:
-            # The descent's vertical is its rate (below); a centroid altitude error must not shrink
-            # the x-y corrections through the braking curve (PX4 SIH's altitude estimates read
-            # 0.7-1.2 m on the ground), so the command sees the formation at the reference height.
-            x_cmd = x_cmd.copy()
-            x_cmd[:, 2] += self.tick.reference(t + h).q_d[2] - x_cmd[:, 2].mean()
         cmd = self.tick.command(t, x_cmd.reshape(9), h)
         vel, acc = cmd.velocity_enu, cmd.accel_enu
         if self._integral is not None:
@@ -977,11 +975,11 @@ class Station:
             x_ref = inverse(self.tick.reference(t).q_d).reshape(3, 3)
             dt = t - self._integral_t if self._integral_t is not None else 0.0
             self._integral_t = t
-            if self._descent_t0 is not None:
+            if descending:
                 dt = 0.0  # the descent's vertical is its rate, and on the ground nothing moves
             vel = vel + self._integral.update(x_now, x_ref, dt)
             limit_speed(vel, self.speed_limit_m_s)
-        if self._descent_t0 is not None:
+        if descending:
             # The descent's vertical command is the rate itself, not a correction on altitude
             # estimates that wander by decimetres on the ground (PX4 SIH): a vehicle whose estimate
             # reads low would be lifted again and never detected as landed. On the ground (its
@@ -1007,7 +1005,7 @@ class Station:
         if self.csv is not None:
             self.csv.write_row(t, x, out.q, out.reference.q_d)
         self._last = out
-        if self._descent_t0 is None:  # the descent's ticks are logged, not a phase's end
+        if not descending:  # the descent's ticks are logged, not a phase's end
             self._phase_last[out.reference.phase_index] = out
         self.report.ticks += 1
         self.report.mission_time_s = t

@@ -119,13 +119,16 @@ class FormationTick:
         q_d[2], qdot_d[2], qddot_d[2] = z, (-rate if z > z_end else 0.0), 0.0
         return Reference(ref.t_s, ref.phase_index, ref.phase_name, _ro(q_d), _ro(qdot_d), _ro(qddot_d))
 
-    def descend(self, t_s: float, rate_m_s: float, lowest_z_m: float) -> None:
+    def descend(self, t_s: float, rate_m_s: float, lowest_z_m: float) -> float:
         """From mission time ``t_s`` the centroid altitude reference falls at ``rate_m_s`` from where
         it is until the lowest robot's would be at ``lowest_z_m`` (world ENU m; below the ground,
-        so that the vehicles press onto it and their land detectors disarm them)."""
+        so that the vehicles press onto it and their land detectors disarm them). Returns the
+        seconds the reference takes to get there."""
         ref = self.reference(t_s)
         depth = self.mission.phases[ref.phase_index].depth_below_centroid_m
-        self._descent = (t_s, float(ref.q_d[2]), float(rate_m_s), lowest_z_m + depth)
+        z0, z_end = float(ref.q_d[2]), lowest_z_m + depth
+        self._descent = (t_s, z0, float(rate_m_s), z_end)
+        return (z0 - z_end) / rate_m_s
 
     def command(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> Command:
         """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``

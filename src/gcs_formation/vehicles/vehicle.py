@@ -346,7 +346,7 @@ class Vehicle:
             gps_fix_type=self.gps_fix_type.value,
             lat_deg=None if g is None else g.lat_deg,
             lon_deg=None if g is None else g.lon_deg,
-            home=self.home.value is not None,
+            home=home is not None,
             ekf_flags=self.ekf_flags.value,
             sensors_present=None if sensors is None else sensors[0],
             sensors_health=None if sensors is None else sensors[1],
