@@ -84,6 +84,19 @@ def wellknown_ports_lock(wait_s: float = 120.0, what: str = "ports 14550-14570")
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def skip_if_bound(port: int, what: str, kind: int = socket.SOCK_DGRAM) -> None:
+    """Skip the test if anything is bound to 127.0.0.1:``port`` (``what`` names its use)."""
+    import pytest
+
+    s = socket.socket(socket.AF_INET, kind)
+    try:
+        s.bind(("127.0.0.1", port))  # no SO_REUSEADDR: fails if anyone is bound there
+    except OSError as e:
+        pytest.skip(f"{what} port {port} is taken ({e.strerror}): another SITL or ground station runs here")
+    finally:
+        s.close()
+
+
 def free_out_base() -> int:
     """A base port Q with Q, Q+10, Q+20 free for UDP (outside 14540-14580)."""
     rng = random.Random()

@@ -14,13 +14,19 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
-import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-from test_fly_helpers import PAPER, SPEC6_FINAL_XY, SitlProcess, paper_homes, wellknown_ports_lock
+from test_fly_helpers import (
+    PAPER,
+    SPEC6_FINAL_XY,
+    SitlProcess,
+    paper_homes,
+    skip_if_bound,
+    wellknown_ports_lock,
+)
 
 PORTS = (14550, 14560, 14570)
 COMMAND = [
@@ -37,13 +43,7 @@ def exclusive_ports():
     """Hold the lock (waiting up to 120 s), then make sure no one is bound to the ports."""
     with wellknown_ports_lock(what=f"ports {PORTS}"):
         for port in PORTS:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                s.bind(("127.0.0.1", port))  # no SO_REUSEADDR: fails if anyone is bound there
-            except OSError as e:
-                pytest.skip(f"UDP port {port} is taken ({e.strerror}): a ground station or SITL runs here")
-            finally:
-                s.close()
+            skip_if_bound(port, "UDP")
         yield
 
 

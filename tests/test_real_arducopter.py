@@ -27,7 +27,7 @@ import socket
 import numpy as np
 import pytest
 from launcher_helpers import fly_paper
-from test_fly_helpers import PAPER, SPEC6_FINAL_XY, wellknown_ports_lock
+from test_fly_helpers import PAPER, SPEC6_FINAL_XY, skip_if_bound, wellknown_ports_lock
 
 from gcs_formation.autopilots import ArduCopterSitl
 from gcs_formation.autopilots.ardupilot import ardupilot_ports
@@ -66,14 +66,7 @@ def ports_for_us(out_ports: list[int], instances: list[int]):
         wanted = [(p, "fly's") for p in out_ports]
         wanted += [(p, f"instance {n}'s {use}") for n in instances for p, use in ardupilot_ports(n).items()]
         for port, what in wanted:
-            kind = socket.SOCK_STREAM if "TCP" in what else socket.SOCK_DGRAM
-            s = socket.socket(socket.AF_INET, kind)
-            try:
-                s.bind(("127.0.0.1", port))  # no SO_REUSEADDR: fails if anyone is bound there
-            except OSError as e:
-                pytest.skip(f"port {port} ({what}) is taken ({e.strerror}): another SITL or GCS runs")
-            finally:
-                s.close()
+            skip_if_bound(port, what, socket.SOCK_STREAM if "TCP" in what else socket.SOCK_DGRAM)
         yield
 
 
