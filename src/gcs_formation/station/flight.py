@@ -103,7 +103,8 @@ class FlightConfig:
     lookahead_s: float = 0.1  # sim: each command is computed for t + this (vehicles trail ~0.1 s)
     lead_s: float = 0.0  # sim: MAVLINK.md's simpler variant, v + lead * a (0: use lookahead_s)
     accel_feedforward: bool = True  # type_mask 3079 with the mission's centroid acceleration
-    drag_feedforward: bool = True  # + drag * v where the autopilot reports a drag (PX4 SIH)
+    # PX4 SIH: + drag * v fed forward, EKF2's IMU noise set to SIH's (flavour.simulator_compensation)
+    simulator_compensation: bool = True
     # 1/s^2 per flavour: integral action on each vehicle's position error (station/integral.py);
     # PX4's velocity estimate carries a 0.2-0.45 m/s bias for seconds (docs/notes-px4.md).
     # None: lambda^2 / 4 with the mission's largest gain (1.56 for paper.toml): critically damped.
@@ -691,12 +692,16 @@ class Station:
     async def _tune(self, v: Vehicle) -> None:
         """Set the flight's parameters for this flavour, remembering the old values; read the
         drag its velocity controller leaves out (PX4 SIH: SIH_KDV / SIH_MASS, fed forward)."""
-        if self.config.drag_feedforward:
-            k = await v.flavour.drag_1_s(v)
-            self._drag[self.vehicles.index(v)] = k
-            if k:
-                self.status.message(f"fly: {v.name}: drag {k:g} 1/s fed forward (SIH_KDV / SIH_MASS)")
-        for name, value in self.config.vehicle_params.get(v.flavour.name, {}).items():
+        params = dict(self.config.vehicle_params.get(v.flavour.name, {}))
+        if self.config.simulator_compensation:
+            sim = await v.flavour.simulator_compensation(v)
+            self._drag[self.vehicles.index(v)] = sim.drag_1_s
+            if sim.drag_1_s:
+                self.status.message(
+                    f"fly: {v.name}: drag {sim.drag_1_s:g} 1/s fed forward (SIH_KDV / SIH_MASS)"
+                )
+            params.update(sim.params)
+        for name, value in params.items():
             try:
                 old = await v.get_param(name)
                 if float(np.float32(old)) != float(np.float32(value)):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import struct
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -47,6 +48,25 @@ PX4_MODES: dict[str, tuple[int, int]] = {
     "AUTO.LAND": (4, 6), "AUTO.FOLLOW_TARGET": (4, 8), "AUTO.PRECLAND": (4, 9), "ACRO": (5, 0),
     "OFFBOARD": (6, 0), "STABILIZED": (7, 0),
 }  # fmt: skip
+
+# PX4 SIH's simulated sensors, armed (sih.cpp, sensor_gps_sim): accelerometer noise 0.5 / 1.7 /
+# 1.4 m/s^2 (x / y / z), gyro 0.14 / 0.07 / 0.03 rad/s, GPS 0.2 m white, reported as eph 0.9 m.
+# EKF2 assumes 0.35 m/s^2 and 0.015 rad/s: it trusts that IMU four to nine times too much and
+# the GPS too little, and its estimate wandered 0.2-0.9 m off SIH's truth. Set to the noise
+# (the documented maxima 1.0 and 0.1) the true formation's errors roughly halved
+# (docs/notes-px4.md, flights px21-).
+SIH_ESTIMATOR_PARAMS: dict[str, float] = {"EKF2_ACC_NOISE": 1.0, "EKF2_GYR_NOISE": 0.1}
+
+
+@dataclass(frozen=True)
+class SimulatorCompensation:
+    """For a simulated vehicle: ``drag_1_s``, (m/s^2) per (m/s), that its velocity controller
+    leaves out (the station sends ``acc + drag * v``); ``params`` set for the flight and
+    restored after."""
+
+    drag_1_s: float = 0.0
+    params: dict[str, float] = field(default_factory=dict)
+
 
 _INT_PARAM_TYPES = {
     mavlink2.MAV_PARAM_TYPE_UINT8: "<B", mavlink2.MAV_PARAM_TYPE_INT8: "<b",
@@ -92,10 +112,11 @@ class Flavour:
     async def hold(self, v: Vehicle) -> None:
         raise NotImplementedError(f"{self.name}: no hold sequence")
 
-    async def drag_1_s(self, v: Vehicle) -> float:
-        """Linear drag the vehicle's velocity controller does not model, (m/s^2) per (m/s): the
-        station adds ``drag * v`` to the acceleration it sends. 0 unless the autopilot says."""
-        return 0.0
+    async def simulator_compensation(self, v: Vehicle) -> SimulatorCompensation:
+        """What a simulated vehicle's own controller and estimator leave out of its simulator:
+        a drag the station feeds forward and estimator parameters for the flight. None of it
+        for a real vehicle, nor unless the autopilot says it runs that simulator."""
+        return SimulatorCompensation()
 
     async def land(self, v: Vehicle) -> None:
         await v.command_long(mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
@@ -213,23 +234,25 @@ class PX4Flavour(Flavour):
     async def hold(self, v: Vehicle) -> None:
         await v.set_mode("AUTO.LOITER")
 
-    async def drag_1_s(self, v: Vehicle) -> float:
-        # PX4's SIH quadrotor has a drag force -SIH_KDV v (sih.cpp) that PX4's velocity controller,
-        # acc_sp = acc_ff + PID(v_sp - v) (PositionControl.cpp), does not model: 1 m/s^2 per m/s
-        # by default, twice what the figure-eight asks. Fed forward it tracks at amplitude 1.02
-        # instead of 0.67 (docs/notes-px4.md). The SIH_* parameters exist wherever the SIH module is
-        # built in, so only a vehicle that runs SIH gets the term: SYS_HITL 2 (SIH on hardware)
-        # or a SITL SIH airframe (SYS_AUTOSTART 10040-10049, e.g. sihsim_quadx).
+    async def simulator_compensation(self, v: Vehicle) -> SimulatorCompensation:
+        # Only a vehicle that runs SIH gets anything: SYS_HITL 2 (SIH on hardware) or a SITL SIH
+        # airframe (SYS_AUTOSTART 10040-10049, e.g. sihsim_quadx); the SIH_* parameters exist
+        # wherever the module is built in, so they alone say nothing.
         try:
             autostart = await v.get_param("SYS_AUTOSTART", tries=2)
             hitl = await v.get_param("SYS_HITL", tries=2)
             if not (hitl == 2 or 10040 <= autostart <= 10049):
-                return 0.0
+                return SimulatorCompensation()
             kdv = await v.get_param("SIH_KDV", tries=2)
             mass = await v.get_param("SIH_MASS")
         except VehicleError:
-            return 0.0
-        return kdv / mass if mass > 0 and math.isfinite(kdv / mass) and kdv > 0 else 0.0
+            return SimulatorCompensation()
+        # SIH's drag force -SIH_KDV v (sih.cpp) is not in PX4's velocity controller,
+        # acc_sp = acc_ff + PID(v_sp - v) (PositionControl.cpp): 1 m/s^2 per m/s by default,
+        # twice what the figure-eight asks. Fed forward it tracks at amplitude 1.02 instead of
+        # 0.67 (docs/notes-px4.md).
+        drag = kdv / mass if mass > 0 and math.isfinite(kdv / mass) and kdv > 0 else 0.0
+        return SimulatorCompensation(drag, dict(SIH_ESTIMATOR_PARAMS))
 
 
 GENERIC = Flavour()
