@@ -26,7 +26,7 @@ any link (DURATION may be ``inf``); ``--time-scale`` applies to the jitter only.
 
 Stdout, one line each, flushed::
 
-    link=1 listen=127.0.0.1:PORT vehicle=127.0.0.1:VPORT     (one per link)
+    link=1 listen=127.0.0.1:PORT via=127.0.0.1:VIA vehicle=127.0.0.1:VPORT   (one per link)
     relay ready links=N loss_up=P loss_down=P jitter_ms=J time_scale=S seed=N
     ok cut 1 2.5                                             (one reply per command, in order)
     error: ...                                               (a command it could not do)
@@ -185,6 +185,8 @@ class Link:
         self.station_transport: asyncio.DatagramTransport | None = None
         self.vehicle_transport: asyncio.DatagramTransport | None = None
         self.listen_port = 0
+        self.via_port = 0  # the port the relay talks to the vehicle from
+        self.raw: dict[asyncio.DatagramTransport, socket.socket] = {}
 
     async def open(self, loop: asyncio.AbstractEventLoop, host: str) -> None:
         for side in ("station", "vehicle"):
@@ -194,11 +196,13 @@ class Link:
             s.setblocking(False)
             handler = self._from_station if side == "station" else self._from_vehicle
             transport, _ = await loop.create_datagram_endpoint(lambda h=handler: _Side(h), sock=s)
+            self.raw[transport] = s
             if side == "station":
                 self.station_transport = transport
                 self.listen_port = s.getsockname()[1]
             else:
                 self.vehicle_transport = transport
+                self.via_port = s.getsockname()[1]
 
     def _from_station(self, data: bytes, addr) -> None:
         self.station = addr
@@ -233,18 +237,29 @@ class Link:
             c["pending"] += 1
             relay.loop.call_later(delay, self._send, c, transport, data, addr, True)
 
-    @staticmethod
-    def _send(c: dict, transport, data: bytes, addr, pending: bool) -> None:
+    def _send(self, c: dict, transport, data: bytes, addr, pending: bool) -> None:
         if pending:
             c["pending"] -= 1
         c["forwarded"] += 1
-        if not transport.is_closing():
+        if transport.is_closing():
+            return
+        if data:
             transport.sendto(data, addr)
+        else:  # asyncio's sendto silently skips an empty datagram; UDP carries it
+            with contextlib.suppress(OSError):
+                self.raw[transport].sendto(data, addr)
 
-    def cut(self, duration_s: float, directions: tuple[str, ...]) -> None:
+    def cut(self, duration_s: float, directions: tuple[str, ...]) -> float:
         until = time.monotonic() + duration_s
         for w in directions:
             self.dirs[w].cut_until = until
+        return until
+
+    def end_cut(self, until: float, directions: tuple[str, ...]) -> None:
+        """End the cut that was to last until ``until`` (not a later one)."""
+        for w in directions:
+            if self.dirs[w].cut_until == until:
+                self.dirs[w].cut_until = -math.inf
 
     def restore(self) -> None:
         for d in self.dirs.values():
@@ -255,6 +270,7 @@ class Link:
         out = {
             "link": self.number,
             "listen": self.listen_port,
+            "via": self.via_port,
             "vehicle": f"{self.vehicle[0]}:{self.vehicle[1]}",
         }
         for w, d in self.dirs.items():
@@ -294,13 +310,16 @@ class Relay:
 
     def _start_cut(self, c: ScheduledCut) -> None:
         link = self.links[c.link - 1]
-        link.cut(c.duration_s, c.directions)
+        until = link.cut(c.duration_s, c.directions)
         dirs = "both" if c.directions == DIRECTIONS else c.directions[0]
         self.out(f"event cut-start link={c.link} dir={dirs} t={self.t()}")
+
+        def end() -> None:  # the link is whole again once this line is out
+            link.end_cut(until, c.directions)
+            self.out(f"event cut-end link={c.link} dir={dirs} t={self.t()}")
+
         if math.isfinite(c.duration_s):
-            self.loop.call_later(
-                c.duration_s, lambda: self.out(f"event cut-end link={c.link} dir={dirs} t={self.t()}")
-            )
+            self.loop.call_later(c.duration_s, end)
 
     def stats(self, event: str) -> str:
         return json.dumps(
@@ -371,7 +390,10 @@ class Relay:
             self.loop.add_signal_handler(sig, self.stop.set)
         for k in self.links:
             host, port = k.vehicle
-            self.out(f"link={k.number} listen={self.args.listen_host}:{k.listen_port} vehicle={host}:{port}")
+            self.out(
+                f"link={k.number} listen={self.args.listen_host}:{k.listen_port} via=127.0.0.1:{k.via_port} "
+                f"vehicle={host}:{port}"
+            )
         a = self.args
         self.out(
             f"relay ready links={len(self.links)} loss_up={a.loss_up:g} loss_down={a.loss_down:g} "
@@ -460,6 +482,7 @@ class LossyRelayProcess:
         self.start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen | None = None
         self.ports: list[int] = []
+        self.via_ports: list[int] = []  # where the relay sends to the vehicles from
         self.events: list[str] = []
         self.final_stats: dict | None = None
         self.stderr = ""
@@ -491,7 +514,9 @@ class LossyRelayProcess:
         while True:
             line = self._next(self.start_timeout_s, "the relay's ready line")
             if line.startswith("link="):
-                self.ports.append(int(line.split()[1].rpartition(":")[2]))
+                fields = dict(w.split("=", 1) for w in line.split())
+                self.ports.append(int(fields["listen"].rpartition(":")[2]))
+                self.via_ports.append(int(fields["via"].rpartition(":")[2]))
             elif line.startswith("relay ready"):
                 return self
 
