@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import re
 import socket
 import struct
 import time
@@ -239,18 +240,66 @@ async def test_arm_gives_up_after_the_readiness_timeout_with_the_last_reason():
 
 
 @async_test
-async def test_unanswered_command_times_out_after_its_retries():
+async def test_unanswered_command_is_resent_for_its_budget_then_times_out():
     async with vehicle_with_peer(6, script=lambda peer, m: None) as (v, peer):
+        v.command_budget_s = 1.0
+        t0 = time.monotonic()
         with pytest.raises(CommandTimeout) as e:
             await v.command_long(mav2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+        waited = time.monotonic() - t0
         msg = str(e.value)
         assert "NAV_TAKEOFF to vehicle R1 (system id 6, udpin:127.0.0.1:0)" in msg
-        assert "no COMMAND_ACK after 3 tries 0.2 s apart" in msg
+        sends = int(re.search(r"no COMMAND_ACK after (\d+) tries 0.2 s apart", msg).group(1))
+        assert 3 <= sends <= 6 and waited >= 1.0  # 1 s of retries 0.2 s apart, not a fixed count
         got = await asyncio.to_thread(
-            peer.wait, lambda rs: sum(r.msg.get_type() == "COMMAND_LONG" for r in rs) >= 3
+            peer.wait, lambda rs: sum(r.msg.get_type() == "COMMAND_LONG" for r in rs) >= sends
         )
         tries = [r.msg for r in got if r.msg.get_type() == "COMMAND_LONG"]
-        assert [c.confirmation for c in tries] == [0, 1, 2]
+        assert [c.confirmation for c in tries] == list(range(sends))
+
+
+@async_test
+async def test_a_mode_change_whose_ack_is_lost_is_confirmed_by_the_heartbeat():
+    def script(peer, m):
+        default_script(peer, m)  # the vehicle changes mode ...
+        return None  # ... and its ack is lost, every time
+
+    async with vehicle_with_peer(1, script=script) as (v, _):
+        assert await v.command_long(mav2.MAV_CMD_DO_SET_MODE, 1, 4, done=lambda: v.mode == "GUIDED") is None
+        await v.set_mode("BRAKE")
+        assert v.mode == "BRAKE"
+        await v.arm()
+        assert v.armed
+
+
+@async_test
+async def test_a_refused_retry_of_a_takeoff_that_worked_counts_as_done():
+    sent = {"n": 0}
+
+    def script(peer, m):
+        if m.command != mav2.MAV_CMD_NAV_TAKEOFF:
+            return default_script(peer, m)
+        sent["n"] += 1
+        if sent["n"] == 1:
+            return None  # it climbs, but the ack is lost
+        peer.state.relative_alt_mm = 1200  # the climb shows in its telemetry only now
+        return mav2.MAV_RESULT_FAILED, "Takeoff: already flying"  # Mode::do_user_takeoff
+
+    async with vehicle_with_peer(1, script=script, position_hz=10.0) as (v, peer):
+        peer.state.armed, peer.state.custom_mode = True, 4
+        await v.wait_armed(True)
+        await v.wait_position()
+        await v.flavour.takeoff(v, 2.0)
+        assert sent["n"] == 2
+
+
+@async_test
+async def test_a_refused_first_takeoff_still_raises():
+    script = refusing(mav2.MAV_CMD_NAV_TAKEOFF, mav2.MAV_RESULT_FAILED, "Takeoff: not armed")
+    async with vehicle_with_peer(1, script=script) as (v, peer):
+        with pytest.raises(CommandDenied, match="Takeoff: not armed"):
+            await v.flavour.takeoff(v, 2.0)
+        assert len(commands_received(peer, mav2.MAV_CMD_NAV_TAKEOFF)) == 1
 
 
 @async_test

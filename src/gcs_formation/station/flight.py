@@ -771,7 +771,7 @@ class Station:
         cfg, clock = self.config, self.clock
         alt = self.mission.takeoff_altitude_m
         # Wall-clock budgets from simulated ones (rounded: they appear in error messages).
-        mode_s = round(clock.wall_s(5.0) + 1.0, 1)
+        mode_s = round(clock.wall_s(v.command_budget_s) + 1.0, 1)
         await v.start_offboard(timeout_s=mode_s)  # ArduPilot GUIDED; PX4 setpoints, then OFFBOARD
         self._armed_any = True
         ready_s = round(clock.wall_s(cfg.readiness_timeout_s) + 1.0, 1)

@@ -118,8 +118,25 @@ class Flavour:
         for a real vehicle, nor unless the autopilot says it runs that simulator."""
         return SimulatorCompensation()
 
+    land_mode = "LAND"
+
+    def landing(self, v: Vehicle) -> bool:
+        """The vehicle's own state says it lands (or has): its land mode, LANDING, or down."""
+        state = v.landed_state.value
+        return v.mode == self.land_mode or state == "LANDING" or (state == "ON_GROUND" and not v.armed)
+
     async def land(self, v: Vehicle) -> None:
-        await v.command_long(mavlink2.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+        await v.command_long(
+            mavlink2.MAV_CMD_NAV_LAND,
+            0,
+            0,
+            0,
+            math.nan,
+            math.nan,
+            math.nan,
+            math.nan,
+            done=lambda: self.landing(v),
+        )
 
 
 class ArduPilotFlavour(Flavour):
@@ -147,7 +164,17 @@ class ArduPilotFlavour(Flavour):
         # (an idempotent mode change costs one ack).
         v.stop_setpoint_keepalive()
         await v.set_mode("GUIDED")
-        await v.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, altitude_m)
+        g0 = v.global_position.value
+        h0 = g0.relative_alt_m if g0 is not None else 0.0
+
+        def climbing() -> bool:
+            # A retry of a take-off whose ack was lost is refused ("Takeoff: already flying",
+            # Mode::do_user_takeoff): the first one worked if it is armed and off the ground.
+            g = v.global_position.value
+            up = g is not None and g.relative_alt_m > h0 + min(0.5, 0.25 * altitude_m)
+            return v.armed and (v.landed_state.value in ("TAKEOFF", "IN_AIR") or up)
+
+        await v.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, altitude_m, done=climbing)
 
     async def hold(self, v: Vehicle) -> None:
         await v.set_mode("BRAKE")
@@ -168,6 +195,7 @@ class PX4Flavour(Flavour):
     name = "px4"
     autopilot = mavlink2.MAV_AUTOPILOT_PX4
     offboard_mode = "OFFBOARD"
+    land_mode = "AUTO.LAND"
     # AUTO.LAND holds PX4's estimated position with MPC_XY_P on a velocity estimate that is off
     # by up to 0.5 m/s (SIH): it lands bias / MPC_XY_P (0.3-0.5 m) off; the station's own loop,
     # integral included, keeps the formation to touchdown (docs/notes-px4.md). PX4 disarms on its

@@ -11,9 +11,10 @@
     snap = v.snapshot()                              # position ENU + vehicle time, no await
     await v.land(); await v.wait_disarmed(timeout=60)
 
-Commands return when COMMAND_ACK says ACCEPTED, or raise ``CommandDenied`` (result name and
-the vehicle's STATUSTEXT reason) or ``CommandTimeout`` (after ``command_tries`` sends
-``command_retry_s`` apart). Every error names the vehicle, its system id and the connection.
+Commands return when COMMAND_ACK says ACCEPTED or the vehicle's state shows them done (an ack
+lost on a bad link), or raise ``CommandDenied`` (result name and the vehicle's STATUSTEXT
+reason) or ``CommandTimeout`` (resent every ``command_retry_s`` for ``command_budget_s``, both
+vehicle seconds). Every error names the vehicle, its system id and the connection.
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ __all__ = [
 _ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _FORCE_ARM_MAGIC = 21196
+_DONE = object()  # command_long: the vehicle's state showed the command done
 # Refusals that pre-arm checks give and that may clear with time (GPS, EKF settling).
 _RETRYABLE_ARM = frozenset({"FAILED", "DENIED", "TEMPORARILY_REJECTED"})
 
@@ -111,8 +113,9 @@ class Vehicle:
         component_id: int = 1,
         name: str | None = None,
         frame: LocalTangentPlane | None = None,
-        command_tries: int = 3,
-        command_retry_s: float = 0.7,
+        command_budget_s: float = 10.0,
+        command_retry_s: float = 0.5,
+        command_state_grace_s: float = 3.0,
         command_progress_timeout_s: float = 10.0,
         setpoint_keepalive_hz: float = 10.0,
     ) -> None:
@@ -122,8 +125,12 @@ class Vehicle:
         self.name = name
         self.frame = frame
         self.flavour: Flavour = GENERIC
-        self.command_tries = command_tries
+        # Vehicle seconds: a command is resent every command_retry_s for up to command_budget_s
+        # (at 30 % loss each way an exchange fails half the time: 20 sends fail 1 in 10^6), and a
+        # refused retry waits command_state_grace_s for the state to show the first send's effect.
+        self.command_budget_s = command_budget_s
         self.command_retry_s = command_retry_s
+        self.command_state_grace_s = command_state_grace_s
         self.command_progress_timeout_s = command_progress_timeout_s
         self.setpoint_keepalive_hz = setpoint_keepalive_hz
 
@@ -156,6 +163,7 @@ class Vehicle:
         # arrive in one loop iteration, before the waiter runs).
         self._acks: dict[int, asyncio.Queue[MAVLinkMessage]] = {}
         self._cmd_lock = asyncio.Lock()
+        self._state_changed = asyncio.Event()
         self._t0 = time.monotonic()
         self._last_setpoint_s = -math.inf
         self._keepalive_task: asyncio.Task[None] | None = None
@@ -203,6 +211,7 @@ class Vehicle:
         f = self._dispatch.get(m._type)
         if f is not None:
             f(m)
+            self._state_changed.set()  # a command waiting on the state looks again
 
     def _on_heartbeat(self, m: MAVLinkMessage) -> None:
         if not _is_autopilot(m):
@@ -461,44 +470,56 @@ class Vehicle:
             raise VehicleError(f"{self}: cannot send {what} before the vehicle's first HEARTBEAT")
         return self.system_id
 
+    def _wall_s(self, vehicle_s: float) -> float:
+        """Vehicle seconds as monotonic seconds at the vehicle's measured ``sim_rate``."""
+        return vehicle_s / max(self.sim_rate, 1e-3)
+
     async def command_long(
         self,
         command: int,
         *params: float,
         tries: int | None = None,
         retry_s: float | None = None,
-    ) -> MAVLinkMessage:
-        """Send COMMAND_LONG ``command`` with up to 7 params; return the ACCEPTED COMMAND_ACK.
+        done: Callable[[], bool] | None = None,
+    ) -> MAVLinkMessage | None:
+        """Send COMMAND_LONG ``command`` with up to 7 params; return its ACCEPTED COMMAND_ACK, or
+        None when ``done`` (the vehicle's own state: mode, armed bit, landed state) shows that
+        it did what was asked although no ack came back (lost on the way).
 
-        Resends (confirmation 1, 2, ...) every ``retry_s`` until an ack, ``tries`` sends in all;
-        an IN_PROGRESS ack extends the wait by ``command_progress_timeout_s`` without resending.
-        Raises ``CommandTimeout`` or ``CommandDenied``.
+        Resends (confirmation 1, 2, ...) every ``retry_s`` vehicle seconds within a budget of
+        ``command_budget_s`` vehicle seconds (at most ``tries`` sends when given: probes); an
+        IN_PROGRESS ack extends the wait by ``command_progress_timeout_s`` without resending. A
+        retry the vehicle refuses because the first send, whose ack was lost, already did it
+        ("Takeoff: already flying") counts as done once ``done`` says so. Raises
+        ``CommandTimeout`` or ``CommandDenied`` (a refusal that the state does not contradict).
         """
         name = command_name(command)
         sid = self._require_bound(name)
         if len(params) > 7:
             raise ValueError(f"{name}: {len(params)} params, COMMAND_LONG has 7")
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        tries = self.command_tries if tries is None else tries
         retry_s = self.command_retry_s if retry_s is None else retry_s
+        max_tries = math.inf if tries is None else tries
         async with self._cmd_lock:
             t0 = time.monotonic()
+            deadline = t0 + self._wall_s(self.command_budget_s)
             acks: asyncio.Queue[MAVLinkMessage] = asyncio.Queue()
             self._acks[command] = acks
             try:
-                ack = None
-                for attempt in range(tries):
+                ack, attempt = None, 0
+                while ack is None:
+                    if attempt >= max_tries or (attempt > 0 and time.monotonic() >= deadline):
+                        raise CommandTimeout(
+                            f"{name} to {self}: no COMMAND_ACK after {attempt} tries "
+                            f"{retry_s:g} s apart{self._hint()}"
+                        )
                     self.link.send(
                         self.link.mav.command_long_encode(sid, self.component_id, command, attempt, *p), sid
                     )
-                    with contextlib.suppress(TimeoutError):
-                        ack = await asyncio.wait_for(acks.get(), retry_s)
-                        break
-                if ack is None:
-                    raise CommandTimeout(
-                        f"{name} to {self}: no COMMAND_ACK after {tries} tries {retry_s:g} s apart"
-                        f"{self._hint()}"
-                    )
+                    attempt += 1
+                    ack = await self._ack_or_done(acks, done, self._wall_s(retry_s))
+                    if ack is _DONE:
+                        return None
                 while ack.result == mavlink2.MAV_RESULT_IN_PROGRESS:
                     try:
                         ack = await asyncio.wait_for(acks.get(), self.command_progress_timeout_s)
@@ -507,6 +528,12 @@ class Vehicle:
                             f"{name} to {self}: IN_PROGRESS, then no final COMMAND_ACK within "
                             f"{self.command_progress_timeout_s:g} s"
                         ) from None
+                if ack.result != mavlink2.MAV_RESULT_ACCEPTED and attempt > 1 and done is not None:
+                    # A refused retry: did the first send do it? The state may show it a
+                    # telemetry period or two after the refusal.
+                    grace = self._wall_s(self.command_state_grace_s)
+                    if await self._ack_or_done(asyncio.Queue(), done, grace) is _DONE:
+                        return None
             finally:
                 self._acks.pop(command, None)
         if ack.result != mavlink2.MAV_RESULT_ACCEPTED:
@@ -517,6 +544,36 @@ class Vehicle:
                 f"{name} refused by {self}: {result}{why}", command=name, result=result, reason=reason
             )
         return ack
+
+    async def _ack_or_done(
+        self, acks: asyncio.Queue[MAVLinkMessage], done: Callable[[], bool] | None, timeout_s: float
+    ) -> MAVLinkMessage | object | None:
+        """The next ack within ``timeout_s`` (monotonic s), ``_DONE`` as soon as ``done()``
+        holds (checked on each message from the vehicle), else None."""
+        if done is None:
+            with contextlib.suppress(TimeoutError):
+                return await asyncio.wait_for(acks.get(), timeout_s)
+            return None
+        end = time.monotonic() + timeout_s
+        while True:
+            if done():
+                return _DONE
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            if not acks.empty():
+                return acks.get_nowait()
+            self._state_changed.clear()
+            get = asyncio.ensure_future(acks.get())
+            changed = asyncio.ensure_future(self._state_changed.wait())
+            try:
+                await asyncio.wait((get, changed), timeout=left, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                changed.cancel()
+                if not get.done():
+                    get.cancel()
+            if get.done() and not get.cancelled():
+                return get.result()
 
     async def _reason_since(self, t0: float, grace_s: float = 0.3) -> str:
         """STATUSTEXTs received since ``t0`` joined; waits ``grace_s`` for one if none came yet
@@ -530,7 +587,9 @@ class Vehicle:
     async def set_mode(self, mode: str) -> None:
         """DO_SET_MODE to the flavour's ``mode`` name ("GUIDED", "BRAKE", "OFFBOARD", "AUTO.LOITER")."""
         self._require_bound(f"DO_SET_MODE {mode}")
-        await self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, *self.flavour.mode_params(mode))
+        await self.command_long(
+            mavlink2.MAV_CMD_DO_SET_MODE, *self.flavour.mode_params(mode), done=lambda: self.mode == mode
+        )
 
     async def arm(
         self, *, readiness_timeout_s: float = 60.0, retry_s: float = 1.0, force: bool = False
@@ -544,7 +603,10 @@ class Vehicle:
             tries += 1
             try:
                 await self.command_long(
-                    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1, _FORCE_ARM_MAGIC if force else 0
+                    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                    1,
+                    _FORCE_ARM_MAGIC if force else 0,
+                    done=lambda: self.armed,
                 )
                 break
             except CommandDenied as e:
@@ -559,10 +621,15 @@ class Vehicle:
                         reason=e.reason,
                     ) from None
             await asyncio.sleep(retry_s)
-        await self.wait_armed(True, timeout=max(3.0, 3 * self.command_retry_s))
+        await self.wait_armed(True, timeout=self._wall_s(self.command_budget_s))
 
     async def disarm(self, *, force: bool = False) -> None:
-        await self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, _FORCE_ARM_MAGIC if force else 0)
+        await self.command_long(
+            mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+            0,
+            _FORCE_ARM_MAGIC if force else 0,
+            done=lambda: not self.armed,
+        )
 
     async def start_offboard(self, *, timeout_s: float = 5.0) -> None:
         """Before arming, make the vehicle follow setpoints: ArduPilot GUIDED; PX4 zero-velocity
@@ -657,22 +724,26 @@ class Vehicle:
     async def _param_exchange(
         self, name: str, send, accept, what: str, tries: int | None = None, retry_s: float | None = None
     ) -> float:
+        """Send until a PARAM_VALUE for ``name`` that ``accept`` takes, every ``retry_s`` vehicle
+        seconds within ``command_budget_s`` (at most ``tries`` sends when given: probes)."""
         loop = asyncio.get_running_loop()
-        tries = self.command_tries if tries is None else tries
         retry_s = self.command_retry_s if retry_s is None else retry_s
-        last = None
-        for _ in range(tries):
+        max_tries = math.inf if tries is None else tries
+        deadline = time.monotonic() + self._wall_s(self.command_budget_s)
+        last, sent = None, 0
+        while sent < max_tries and (sent == 0 or time.monotonic() < deadline):
             fut: asyncio.Future[float] = loop.create_future()
             self._param_waiters.setdefault(name, []).append(fut)
             send()
+            sent += 1
             try:
-                last = await asyncio.wait_for(fut, retry_s)
+                last = await asyncio.wait_for(fut, self._wall_s(retry_s))
             except TimeoutError:
                 continue
             if accept(last):
                 return last
         if last is None:
-            raise CommandTimeout(f"{what} to {self}: no PARAM_VALUE after {tries} tries {retry_s:g} s apart")
+            raise CommandTimeout(f"{what} to {self}: no PARAM_VALUE after {sent} tries {retry_s:g} s apart")
         raise CommandDenied(
             f"{what} refused by {self}: it kept {name} = {last:g}",
             command=what,
