@@ -19,6 +19,7 @@ runs, and everything as JSON in OUT/results.json.
 
     .venv/bin/python benchmarks/loss_sweep.py --loss 0.3 [--runs 5] [--jitter-ms 50]
         [--speedup 1] [--seed 1] [--out runs/loss-sweep-<time>] [--tree DIR]
+    .venv/bin/python benchmarks/loss_sweep.py --table OUT/results.json   # the table again
 
 ``--tree DIR`` flies another checkout's code (its ``sitl`` and ``src``; e.g. a ``git archive`` of
 a commit), the relay always from this one. Every port is ephemeral (32768-60999 on Linux), so
@@ -264,6 +265,13 @@ def print_run(res: dict, runs: int) -> None:
     sys.stdout.flush()
 
 
+def short_reason(reason: str, width: int = 200) -> str:
+    """The reason without connection details, '|'-free, at most ``width`` characters."""
+    r = re.sub(r" \(system id \d+, [^()]*\)", "", reason).replace("|", "/").replace("\n", " ")
+    r = r.removeprefix("before the formation moved: ")
+    return r if len(r) <= width else r[: width - 3] + "..."
+
+
 def table(results: list[dict]) -> str:
     head = [
         "run",
@@ -282,9 +290,7 @@ def table(results: list[dict]) -> str:
             f"{100 * tot[w]['dropped'] / tot[w]['received']:.1f}" if tot[w]["received"] else "-"
             for w in ("up", "down")
         ]
-        reason = (r["reason"] or "").replace("|", "/").replace("\n", " ")
-        if len(reason) > 160:
-            reason = reason[:157] + "..."
+        reason = short_reason(r["reason"] or "")
         cells = [str(r["run"]), str(r["seed"]), str(r["exit"]), str(r["outcome"])]
         cells += [fmt(r["figures"].get(k)) for k, _ in FIGURE_KEYS]
         rows.append("| " + " | ".join([*cells, *lost, reason]) + " |")
@@ -293,7 +299,7 @@ def table(results: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--loss", type=float, required=True, help="loss probability each way, 0..1")
+    p.add_argument("--loss", type=float, default=None, help="loss probability each way, 0..1")
     p.add_argument("--jitter-ms", type=float, default=50.0, help="uniform 0..J ms per datagram (default 50)")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up; the jitter is divided by it")
@@ -302,7 +308,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tree", type=Path, default=ROOT, help="checkout whose sitl and gcs_formation fly")
     p.add_argument("--timeout-s", type=float, default=None, help="wall s per flight (default 60 + 240 / S)")
     p.add_argument("--tail", type=int, default=6, help="lines of fly's stderr shown when it failed")
+    p.add_argument("--table", type=Path, default=None, metavar="RESULTS_JSON",
+                   help="only print the table of an earlier sweep's results.json")  # fmt: skip
     args = p.parse_args(argv)
+    if args.table is not None:
+        print(table(json.loads(args.table.read_text(encoding="utf-8"))["results"]))
+        return 0
+    if args.loss is None:
+        p.error("--loss is required (or --table)")
     if not 0.0 <= args.loss <= 1.0:
         p.error("--loss must be in [0, 1]")
     args.tree = args.tree.resolve()
