@@ -81,6 +81,7 @@ def test_paper_mission_ends_each_phase_in_tolerance_and_lands_on_the_spec_format
         armed_ever = [watcher.views[i].armed_ever for i in (1, 2, 3)]
 
     assert report.outcome == "landed" and report.exit_code == 0, report.reason
+    assert report.verdict["in_formation"] and max(report.verdict["landed_xy_m"]) <= FINAL_XY_TOL_M
     assert all(armed_ever)
     log = read_formation_csv(tmp_path / "formation.csv")
     assert len(log.t) >= 0.9 * 20 * mission.end_s  # 20 Hz of mission time

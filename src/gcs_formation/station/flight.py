@@ -12,7 +12,8 @@ Failures and their exit codes: bad input 2 (``UserError``); anything before armi
 (``FlightAborted``, what flew lands); geofence breach 3 (all brake and land); a vehicle silent
 > 1 s: the others hold (zero-velocity setpoints, mission time paused), still silent 3 s later:
 all land, 3; back in time: resume. Ctrl-C / SIGTERM: all brake and land, wait (bounded), 130 /
-143 (``Interrupted``); a second Ctrl-C stops waiting for the landing.
+143 (``Interrupted``); a second Ctrl-C stops waiting for the landing. Landed, but off the final
+formation or its positions: 5 (station/verdict.py).
 
 The station composes: maths in ``tick`` (and ``formation``), rules in ``safety``, mission time
 in ``station.clock``, bytes in ``mavlink`` and ``vehicles``. docs/notes-station.md has the why.
@@ -49,6 +50,7 @@ from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_br
 from gcs_formation.station.settle import SettleTolerance, SettleWatch
 from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
 from gcs_formation.station.tick import FormationTick, TickOutput
+from gcs_formation.station.verdict import EXIT_OFF_FORMATION, FormationTolerance, judge
 from gcs_formation.vehicles.vehicle import Vehicle, VehicleError
 
 VEHICLE_NAMES = ("R1", "R2", "R3")
@@ -118,6 +120,15 @@ class FlightConfig:
     telemetry_hz: float = 50.0  # sim: GLOBAL_POSITION_INT rate asked of every vehicle
     lost_after_s: float = 1.0  # sim: a vehicle silent for longer is lost; the others hold
     land_after_s: float = 3.0  # sim: still lost after this much holding -> all land
+    # Each autopilot's own ground-station-loss failsafe, set for the flight and restored after:
+    # land when no station HEARTBEAT for gcs_loss_timeout_s (ArduCopter FS_GCS_ENABLE 5, PX4
+    # NAV_DLL_ACT 3). At heartbeat_hz x the timeout = 20 heartbeats, 30 % loss trips it with odds
+    # 0.3^20 = 3.5e-11 per window (docs/notes-lossy-links.md). None: the vehicles' own settings.
+    gcs_loss_timeout_s: float | None = 5.0
+    heartbeat_hz: float = 4.0  # sim: the station's HEARTBEAT to each vehicle
+    # sim: a vehicle that stops hearing setpoints brakes after this (ArduCopter GUID_TIMEOUT;
+    # PX4 COM_OF_LOSS_T with COM_OBL_RC_ACT Hold); None: the vehicles' own settings.
+    setpoint_timeout_s: float | None = 0.5
     # sim: how long preflight waits for every vehicle to report it can fly (GPS fix, position,
     # home, EKF, pre-arm). ArduCopter SITL needs ~41 s from start, a real GPS cold start up to
     # ~60 s more; 120 s is about three times the measured SITL figure (--ready-timeout).
@@ -127,6 +138,8 @@ class FlightConfig:
     takeoff_timeout_s: float | None = None  # sim: default 20 + 5 x take-off altitude (m)
     land_timeout_s: float = 60.0  # sim: LAND -> disarmed
     settle: SettleTolerance = field(default_factory=SettleTolerance)  # before LAND (station/settle.py)
+    # A landed flight off its final formation exits 5, not 0 (station/verdict.py).
+    formation_tolerance: FormationTolerance = field(default_factory=FormationTolerance)
     speedup_timeout_s: float = 5.0  # wall: to measure the vehicles' clock rate
     min_separation_m: float = 0.5  # preflight: vehicles closer than this are refused
     origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL); else mission/R1 home
@@ -202,6 +215,8 @@ class FlightReport:
     settle: dict | None = None
     # Landing under formation control: {"descended": all disarmed on touchdown, "waited_s", "down"}.
     descent: dict | None = None
+    # Landed: in formation at the end and on the ground? (station/verdict.py Verdict.as_dict)
+    verdict: dict | None = None
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
@@ -292,6 +307,7 @@ class Station:
         self._descent_timeout_s = math.inf  # set when the descent starts: its ramp + 15 s, or more
         self._down: set[Vehicle] = set()  # disarmed by their land detector during the descent
         self._integral_t: float | None = None
+        self._final_out: TickOutput | None = None  # the formation when the landing began (verdict)
 
     # ---- top level ---------------------------------------------------------------------------
     async def run(self) -> FlightReport:
@@ -311,6 +327,7 @@ class Station:
         try:
             await self._guarded(self._flight())
             r.outcome = "landed"
+            self._judge()
             return r
         except (UserError, FlightAborted) as e:
             r.exit_code, r.reason = e.exit_code, str(e)
@@ -331,6 +348,25 @@ class Station:
             await self._close()
             r.wall_s["total"] = round(time.monotonic() - t0, 3)
             self._finish_report()
+
+    def _judge(self) -> None:
+        """A landed flight: in formation at the end, and landed on the final positions? Else
+        exit 5 and the reasons (``report.verdict``)."""
+        r, m = self.report, self.mission
+        final = inverse(self.tick.reference(m.end_s).q_d).reshape(3, 3)
+        out = self._final_out
+        verdict = judge(
+            None if out is None else out.error,
+            r.landed_positions_enu_m,
+            final,
+            self.config.formation_tolerance,
+            tuple(v.name or f"R{i + 1}" for i, v in enumerate(self.vehicles)),
+        )
+        r.verdict = verdict.as_dict()
+        if not verdict.in_formation:
+            r.outcome, r.exit_code = "landed off formation", EXIT_OFF_FORMATION
+            r.reason = "; ".join(verdict.reasons)
+            self.status.message(f"fly: landed, but off the formation: {r.reason}")
 
     def _event(self, what: str, elapsed_s: float, mission_time_s: float) -> None:
         self.report.events.append(
@@ -481,7 +517,7 @@ class Station:
         s = self.clock.speedup or 1.0
         self.report.speedup = round(s, 4)
         for link in self.links:
-            link.set_heartbeat_rate(s)  # 1 Hz of the vehicles' time
+            link.set_heartbeat_rate(cfg.heartbeat_hz * s)  # of the vehicles' time: their failsafes count it
         self.status.message(
             f"fly: vehicle clocks run at {s:.3g} x wall time; {cfg.rate_hz:g} ticks per vehicle second; "
             f"speed limit {self.speed_limit_m_s:g} m/s ({self.speed_limit_source})"
@@ -692,7 +728,9 @@ class Station:
     async def _tune(self, v: Vehicle) -> None:
         """Set the flight's parameters for this flavour, remembering the old values; read the
         drag its velocity controller leaves out (PX4 SIH: SIH_KDV / SIH_MASS, fed forward)."""
-        params = dict(self.config.vehicle_params.get(v.flavour.name, {}))
+        cfg = self.config
+        params = dict(cfg.vehicle_params.get(v.flavour.name, {}))
+        params.update(v.flavour.failsafe_params(cfg.gcs_loss_timeout_s, cfg.setpoint_timeout_s))
         if self.config.simulator_compensation:
             sim = await v.flavour.simulator_compensation(v)
             self._drag[self.vehicles.index(v)] = sim.drag_1_s
@@ -701,7 +739,8 @@ class Station:
                     f"fly: {v.name}: drag {sim.drag_1_s:g} 1/s fed forward (SIH_KDV / SIH_MASS)"
                 )
             params.update(sim.params)
-        for name, value in params.items():
+
+        async def one(name: str, value: float) -> None:
             try:
                 old = await v.get_param(name)
                 if float(np.float32(old)) != float(np.float32(value)):
@@ -710,6 +749,9 @@ class Station:
                     self.status.message(f"fly: {v.name}: {name} = {value:g} for the flight (was {old:g})")
             except VehicleError as e:
                 self.status.message(f"fly: note: {v.name}: {name} not set ({e}); flying with its own value")
+
+        # At once: an autopilot without one of them does not answer, for the whole retry budget.
+        await asyncio.gather(*(one(n, x) for n, x in params.items()))
 
     async def _restore_params(self) -> None:
         """Put back what ``_tune`` changed (the vehicles are on the ground, disarmed)."""
@@ -856,6 +898,8 @@ class Station:
                     t = clock.mission_time(now)
                     self._event("resume", clock.elapsed(now), t)
                 out = self.fly_tick(t, now)
+                if t >= mission.end_s and self._descent_t0 is None:
+                    self._final_out = out  # the latest before LAND or the descent: the verdict's
                 if t >= mission.end_s and (
                     self._descended(t) if self._under_control else self._settled(t, out)
                 ):
@@ -1211,6 +1255,13 @@ def summary_lines(report: FlightReport) -> list[str]:
         lines.append(f"descent under formation control: {how} {d['waited_s']:.2f} s after the end")
     for name, row in zip(VEHICLE_NAMES, report.landed_positions_enu_m or [], strict=False):
         lines.append(f"{name} on the ground at ({row[0]:.3f}, {row[1]:.3f}, {row[2]:.3f}) m ENU")
+    vd = report.verdict
+    if vd is not None:
+        if vd["in_formation"]:
+            worst = max(vd["landed_xy_m"] or [0.0])
+            lines.append(f"verdict: in formation (landed within {worst:.3f} m of the final positions)")
+        else:
+            lines.append(f"verdict: OFF FORMATION (exit {EXIT_OFF_FORMATION}): {'; '.join(vd['reasons'])}")
     if report.ticks:
         lines.append(
             f"{report.ticks} ticks over {report.mission_time_s:.2f} s of mission time at speed-up "
@@ -1267,4 +1318,4 @@ def run_fly_cli(args) -> int:
         if station.log_dir.exists():
             print(f"logs: {station.log_dir}")
         sys.stdout.flush()
-    return EXIT_OK
+    return station.report.exit_code  # 0, or 5 landed off the formation (station/verdict.py)

@@ -120,6 +120,11 @@ class Flavour:
 
     land_mode = "LAND"
 
+    def failsafe_params(self, gcs_loss_s: float | None, setpoint_loss_s: float | None) -> dict[str, float]:
+        """Parameters for the flight: land after ``gcs_loss_s`` without the station's HEARTBEAT,
+        brake after ``setpoint_loss_s`` without a setpoint (None: leave that one alone)."""
+        return {}
+
     def landing(self, v: Vehicle) -> bool:
         """The vehicle's own state says it lands (or has): its land mode, LANDING, or down."""
         state = v.landed_state.value
@@ -178,6 +183,17 @@ class ArduPilotFlavour(Flavour):
 
     async def hold(self, v: Vehicle) -> None:
         await v.set_mode("BRAKE")
+
+    def failsafe_params(self, gcs_loss_s: float | None, setpoint_loss_s: float | None) -> dict[str, float]:
+        # Copter::failsafe_gcs_check (events.cpp): armed, a HEARTBEAT from SYSID_MYGCS seen once,
+        # none for FS_GCS_TIMEOUT (2-120 s) -> FS_GCS_ENABLE's action, 5 = LAND. ModeGuided zeroes
+        # its velocity and acceleration targets GUID_TIMEOUT (0.1-5 s) after the last one.
+        p: dict[str, float] = {}
+        if gcs_loss_s is not None:
+            p |= {"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": min(max(gcs_loss_s, 2.0), 120.0)}
+        if setpoint_loss_s is not None:
+            p["GUID_TIMEOUT"] = min(max(setpoint_loss_s, 0.1), 5.0)
+        return p
 
     async def land(self, v: Vehicle) -> None:
         try:
@@ -261,6 +277,19 @@ class PX4Flavour(Flavour):
 
     async def hold(self, v: Vehicle) -> None:
         await v.set_mode("AUTO.LOITER")
+
+    def failsafe_params(self, gcs_loss_s: float | None, setpoint_loss_s: float | None) -> dict[str, float]:
+        # commander_params.c: NAV_DLL_ACT 3 = Land after COM_DL_LOSS_T (an integer, 5-300 s) without
+        # a GCS HEARTBEAT; COM_OBL_RC_ACT 5 = Hold after COM_OF_LOSS_T (0-60 s) without offboard
+        # setpoints. PX4 leaves OFFBOARD for Hold there, which the station undoes when the link is
+        # back; at 1 s (PX4's default) 30 % loss trips it with odds 0.3^20 per window at 20 Hz,
+        # so it is never set shorter than that.
+        p: dict[str, float] = {}
+        if gcs_loss_s is not None:
+            p |= {"NAV_DLL_ACT": 3, "COM_DL_LOSS_T": float(min(max(round(gcs_loss_s), 5), 300))}
+        if setpoint_loss_s is not None:
+            p |= {"COM_OBL_RC_ACT": 5, "COM_OF_LOSS_T": min(max(setpoint_loss_s, 1.0), 60.0)}
+        return p
 
     async def simulator_compensation(self, v: Vehicle) -> SimulatorCompensation:
         # Only a vehicle that runs SIH gets anything: SYS_HITL 2 (SIH on hardware) or a SITL SIH
