@@ -7,7 +7,9 @@ for every link (STATUSTEXT), and sitl.endpoint moves bytes.
 
 Frames: ENU inside, origin at the vehicle's own home; every NED or geodetic quantity from the
 wire goes through sitl.frames. Time: ``t_s`` is simulated seconds since boot, and every timer
-here (readiness stages, auto-disarm, setpoint timeouts) runs on it. The readiness stages (GPS
+here (readiness stages, auto-disarm, setpoint timeouts, link-loss failsafes) runs on it. The
+link-loss failsafes (GCS heartbeats, offboard setpoints) are sitl.failsafes; they act through
+the ``failsafe_*`` methods here. The readiness stages (GPS
 fix, EKF origin and home, pre-arm checks, position estimate) come from a
 sitl.readiness.ReadinessProfile.
 
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl import frames
+from sitl.failsafes import make_failsafes
 from sitl.flavours import (
     GUIDED,
     HOLD,
@@ -246,6 +249,8 @@ class Autopilot:
         self._hold_pos = (0.0, 0.0, 0.0)
         self._takeoff_alt = 0.0
         self._landed_after_flight = False
+        self._land_pause_until = -math.inf  # a failsafe LAND hovers until then (ArduCopter)
+        self._land_start_t = 0.0
         self._ground_since = 0.0
         self._airborne = False
         self.target: Target | None = None
@@ -261,6 +266,7 @@ class Autopilot:
         self.setpoint: Setpoint | None = None
         # PX4 flavour, --px4-response sih: SIH's velocity response for velocity setpoints.
         self._sih = SihVelocityResponse() if getattr(flavour, "response", "paper") == "sih" else None
+        self.failsafes = make_failsafes(flavour)
 
     # ------------------------------------------------------------------ state read-outs
     @property
@@ -300,10 +306,11 @@ class Autopilot:
 
         ArduCopter: sitl.readiness.prearm_failures (a mode without GPS, e.g. STABILIZE, passes
         before the position estimate is good). PX4: the flavour's one reason until ready."""
+        link = self.failsafes.prearm_failures(self.params)  # ArduCopter checks these first
         if self.flavour.name != "ardupilot":
-            return px4_prearm_failures(self.readiness, self.t_s)
+            return px4_prearm_failures(self.readiness, self.t_s) + link
         info = self.mode_info
-        return prearm_failures(self.readiness, self.t_s, info is not None and info.requires_gps)
+        return link + prearm_failures(self.readiness, self.t_s, info is not None and info.requires_gps)
 
     @property
     def prearm_ok(self) -> bool:
@@ -331,6 +338,11 @@ class Autopilot:
         if self.nav == NAV_LAND:
             return MAV_LANDED_STATE_LANDING
         return MAV_LANDED_STATE_IN_AIR
+
+    @property
+    def failsafe_active(self) -> bool:
+        """A link-loss failsafe is in force (HEARTBEAT system_status MAV_STATE_CRITICAL)."""
+        return self.failsafes.active(self)
 
     @property
     def time_boot_ms(self) -> int:
@@ -391,6 +403,7 @@ class Autopilot:
         dt = self.dt_s
         fresh = False
         if self._steps % NAV_DIVIDER == 0:
+            self.failsafes.update(self)  # armed or not: ArduCopter latches its GCS failsafe anyway
             self.setpoint = self._flight_logic(dt * NAV_DIVIDER) if self.armed else None
             fresh = True
         self.model.step(self.setpoint, dt, fresh)
@@ -455,7 +468,6 @@ class Autopilot:
             if self.t_s - self._ground_since >= delay:
                 self._disarm("auto")
                 return None
-        self._failsafes()
         if self.nav == NAV_GROUND:
             if self.behaviour == OFFBOARD and self._offboard_wants_up():
                 self._start_flying(NAV_TARGET)
@@ -489,6 +501,8 @@ class Autopilot:
                 if sh.speed() < 0.05:
                     self._braking = False
                     self._hold_pos = (sh.p[0], sh.p[1], sh.p[2])
+            elif self.t_s < self._land_pause_until:
+                sh.step(dt, (hp[0], hp[1]), zero2, zero2, hp[2], zero, zero)  # ModeLand's land_pause
             else:
                 vz = -self.flavour.land_speed_m_s(self.params)
                 # Faster while high, as both autopilots do; never wind the reference below ground.
@@ -526,10 +540,11 @@ class Autopilot:
             return self._flight_logic(dt)
         vel = tg.vel if tg.vel is not None else (0.0, 0.0, 0.0)
         acc = tg.acc if tg.acc is not None else (0.0, 0.0, 0.0)
-        timeout = self.flavour.velocity_timeout_s
+        timeout = self.flavour.guided_timeout_s(self.params)
         if timeout is not None and (tg.vel is not None or tg.acc is not None) and self.t_s - tg.t_s > timeout:
-            # ArduCopter (GUIDED_POSVEL_TIMEOUT_MS): the velocity and acceleration parts of a
-            # target expire; a velocity-only target becomes a stop.
+            # ArduCopter (ModeGuided, GUID_TIMEOUT): the velocity and acceleration targets are
+            # zeroed and the position controller brings the vehicle to a stop; a velocity-only
+            # target becomes a stop (brake, then hold), a position target stays.
             if tg.pos is None:
                 self.statustext("Guided: velocity target timed out, stopping", MAV_SEVERITY_NOTICE)
                 self._start_hold()
@@ -575,11 +590,34 @@ class Autopilot:
             return True
         return tg.pos is not None and tg.pos[2] > self.model.position_enu[2] + 0.1
 
-    def _failsafes(self) -> None:
-        loss = self.flavour.offboard_loss_s(self.params)
-        if self.behaviour == OFFBOARD and loss is not None and self.t_s - self._last_setpoint_t > loss:
-            self.statustext("Failsafe: no offboard signal, switching to Hold", MAV_SEVERITY_WARNING)
-            self._set_mode(self.flavour.hold_mode)
+    # ------------------------------------------------------------------ failsafe host (sitl.failsafes)
+    def on_ground(self) -> bool:
+        """Armed and on the ground (ArduCopter's land_complete)."""
+        return self.armed and self.landed_state == MAV_LANDED_STATE_ON_GROUND
+
+    def is_landing(self) -> bool:
+        """In a landing descent: LAND, or RTL's final stage (ArduCopter's Mode::is_landing)."""
+        return self.behaviour == LAND or (self.behaviour == RTL and self.nav == NAV_LAND)
+
+    def offboard_signal_age_s(self) -> float | None:
+        """Seconds since the last SET_POSITION_TARGET_* while in OFFBOARD, else None."""
+        return self.t_s - self._last_setpoint_t if self.behaviour == OFFBOARD else None
+
+    def failsafe_mode(self, mode: int) -> None:
+        """Enter ``mode`` for a failsafe; already in it, nothing restarts (Copter::set_mode)."""
+        if mode != self.mode:
+            self._set_mode(mode)
+
+    def failsafe_land_with_pause(self, pause_s: float) -> None:
+        """Copter::set_mode_land_with_pause: LAND, the descent starting ``pause_s`` after LAND
+        began (already landing: counted from then, so a long landing does not stop again)."""
+        self.failsafe_mode(self.flavour.land_mode)
+        self._land_pause_until = self._land_start_t + pause_s
+
+    def failsafe_disarm(self) -> None:
+        """Motors off now (a failsafe's Disarm / Terminate, or ArduCopter's on-ground disarm)."""
+        if self.armed:
+            self._disarm("failsafe")
 
     def _start_flying(self, nav: str) -> None:
         m = self.model
@@ -614,6 +652,8 @@ class Autopilot:
         self.mode = custom_mode
         beh = self.behaviour
         airborne = self.nav != NAV_GROUND
+        self._land_pause_until = -math.inf  # ModeLand::init clears land_pause
+        self._land_start_t = self.t_s
         if beh == HOLD:
             if airborne:
                 self._start_hold()
@@ -663,6 +703,8 @@ class Autopilot:
         elif why == "auto":
             landed = self._landed_after_flight
             self.statustext("Disarmed by landing" if landed else "Disarmed by auto preflight disarming")
+        elif why == "failsafe":
+            self.statustext("Disarmed by failsafe")
         else:
             self.statustext("Disarmed by external command")
 
@@ -685,6 +727,8 @@ class Autopilot:
         return True
 
     def _on_heartbeat(self, msg, link) -> list:
+        # The link-loss failsafes' liveness signal (which sender counts is the flavour's rule).
+        self.failsafes.heartbeat(self.t_s, msg.get_srcSystem(), msg.type, self.params)
         return []
 
     def _on_command_long(self, msg, link) -> list:
@@ -773,16 +817,19 @@ class Autopilot:
                     f"Takeoff: not possible in {self.flavour.mode_name(self.mode)}", MAV_SEVERITY_WARNING
                 )
                 return self.flavour.refused
+        self.failsafes.user_mode_change()
         self._begin_takeoff(alt)
         return MAV_RESULT_ACCEPTED
 
     def _cmd_land(self, p, frame, out, link) -> int:
+        self.failsafes.user_mode_change()
         if self.mode == self.flavour.land_mode and self.nav in (NAV_LAND, NAV_GROUND):
             return MAV_RESULT_ACCEPTED  # a resend: already landing
         self._set_mode(self.flavour.land_mode)
         return MAV_RESULT_ACCEPTED
 
     def _cmd_rtl(self, p, frame, out, link) -> int:
+        self.failsafes.user_mode_change()
         self._set_mode(self.flavour.rtl_mode)
         return MAV_RESULT_ACCEPTED
 
@@ -808,6 +855,7 @@ class Autopilot:
             if self.t_s - self._last_setpoint_t > min(loss, 1.0):
                 self.statustext("Switching to Offboard is currently not available", MAV_SEVERITY_WARNING)
                 return self.flavour.refused
+        self.failsafes.user_mode_change()  # PX4: a new user intention ends a failsafe's mode
         if canonical != self.mode:
             self._set_mode(canonical)
         return MAV_RESULT_ACCEPTED
@@ -894,6 +942,7 @@ class Autopilot:
         tg = self._checked_target((e, n, u), None, None, None, None)
         if tg is None:
             return MAV_RESULT_DENIED
+        self.failsafes.user_mode_change()
         if self.flavour.name == "px4":
             self._set_mode(self.flavour.hold_mode)
             self.nav, self._braking, self._hold_pos = NAV_HOLD, False, tg.pos

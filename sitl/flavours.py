@@ -6,13 +6,16 @@ parameters, limits, timeouts and refusal codes its real autopilot has.
 
 * ``ardupilot``: ArduCopter mode numbers (STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 6,
   LAND 9, POSHOLD 16, BRAKE 17); take-off only from GUIDED/LOITER/ALT_HOLD/POSHOLD with
-  NAV_TAKEOFF param7 = altitude above home; a velocity target expires 3 s after the last one;
-  refusals answer MAV_RESULT_FAILED with "Arm: ..." STATUSTEXTs (the failing pre-arm checks,
-  sitl.readiness), as ArduCopter does.
+  NAV_TAKEOFF param7 = altitude above home; a velocity target expires GUID_TIMEOUT (3 s) after
+  the last one; refusals answer MAV_RESULT_FAILED with "Arm: ..." STATUSTEXTs (the failing
+  pre-arm checks, sitl.readiness), as ArduCopter does. GCS failsafe: FS_GCS_ENABLE (off),
+  FS_GCS_TIMEOUT, FS_OPTIONS, MAV_GCS_SYSID (sitl.failsafes).
 * ``px4``: ``custom_mode = (main << 16) | (sub << 24)``; NAV_TAKEOFF param7 is AMSL (NaN: use
   MIS_TAKEOFF_ALT above home), flown in AUTO.TAKEOFF then AUTO.LOITER; OFFBOARD only while
-  setpoints stream, left for AUTO.LOITER when they stop for COM_OF_LOSS_T; integer parameters
-  bytewise; refusals answer TEMPORARILY_REJECTED. ``response``: "paper" (default) or "sih"
+  setpoints stream, left as COM_OBL_RC_ACT says (default: AUTO.LOITER) when they stop for
+  COM_OF_LOSS_T; GCS connection loss: NAV_DLL_ACT (off), COM_DL_LOSS_T, COM_FAIL_ACT_T,
+  COM_DLL_EXCEPT (sitl.failsafes); integer parameters bytewise; refusals answer
+  TEMPORARILY_REJECTED. ``response``: "paper" (default) or "sih"
   (sitl.px4_response: PX4 SIH's offboard velocity response, with its parameters).
 """
 
@@ -22,7 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar
 
-from sitl.params import PARAM_INT8, PARAM_INT32, PARAM_REAL32, ParamSpec, ParamTable
+from sitl.params import PARAM_INT8, PARAM_INT16, PARAM_INT32, PARAM_REAL32, ParamSpec, ParamTable
 from sitl.px4_response import RESPONSES, SIH_SPECS, VEL_P_ACC
 from sitl.readiness import PX4_NOT_READY
 from sitl.shaper import ShaperLimits
@@ -81,7 +84,6 @@ class Flavour:
     takeoff_mode: int | None  # mode entered by NAV_TAKEOFF (None: stay in the current mode)
     after_takeoff_mode: int | None  # mode entered when the take-off altitude is reached
     refused: int  # MAV_RESULT for "not now" refusals (not ready, wrong state)
-    velocity_timeout_s: float | None = None  # guided velocity target expiry
     bytewise_params: bool = False
     capabilities: int = 0
     flight_sw_version: int = 0
@@ -126,6 +128,10 @@ class Flavour:
         """Setpoint silence after which OFFBOARD is left (and the freshness needed to enter), s."""
         return None
 
+    def guided_timeout_s(self, p: ParamTable) -> float | None:
+        """How long a guided velocity/acceleration target is flown without a new one, s (None: forever)."""
+        return None
+
     # STATUSTEXT wording (ArduPilot's not-ready reasons come from sitl.readiness)
     text_not_ready: str = ""
     text_mode_not_armable: str = ""
@@ -156,7 +162,6 @@ class ArduPilotFlavour(Flavour):
     takeoff_mode = None
     after_takeoff_mode = None
     refused = MAV_RESULT_FAILED
-    velocity_timeout_s = 3.0  # GUIDED_POSVEL_TIMEOUT_MS
     bytewise_params = False
     capabilities = (
         _CAP_PARAM_FLOAT
@@ -194,6 +199,28 @@ class ArduPilotFlavour(Flavour):
             ParamSpec("DISARM_DELAY", 10.0, 0.0, 127.0, PARAM_INT8, "auto-disarm on the ground, s"),
             ParamSpec("ARMING_CHECK", 1.0, 0.0, 1.0, PARAM_INT8, "0: arm without waiting for readiness"),
             ParamSpec("ATC_SLEW_YAW", 6000.0, 500.0, 18000.0, PARAM_REAL32, "yaw rate limit, cdeg/s"),
+            # ModeGuided::get_timeout_ms (Parameters.cpp GUID_TIMEOUT, range 0.1-5)
+            ParamSpec("GUID_TIMEOUT", 3.0, 0.1, 5.0, PARAM_REAL32, "guided velocity/accel target timeout, s"),
+            # Ground-station failsafe (ArduCopter/events.cpp; sitl.failsafes). Off by default.
+            ParamSpec(
+                "FS_GCS_ENABLE",
+                0.0,
+                0.0,
+                7.0,
+                PARAM_INT8,
+                "GCS failsafe: 0 off, 1 RTL, 3 SmartRTL/RTL, 4 SmartRTL/Land, 5 Land, 6 AutoRTL/RTL, 7 Brake",
+            ),
+            ParamSpec("FS_GCS_TIMEOUT", 5.0, 2.0, 120.0, PARAM_REAL32, "GCS failsafe timeout, s"),
+            ParamSpec(
+                "FS_OPTIONS",
+                16.0,
+                0.0,
+                63.0,
+                PARAM_INT32,
+                "failsafe options bitmask (16: continue in pilot modes)",
+            ),
+            # GCS.cpp MAV_GCS_SYSID (before 4.7: SYSID_MYGCS): whose HEARTBEATs keep the failsafe off
+            ParamSpec("MAV_GCS_SYSID", 255.0, 1.0, 255.0, PARAM_INT16, "the ground station's system id"),
         ]
 
     def custom_mode_from_command(self, param2: float, param3: float) -> int | None:
@@ -234,6 +261,9 @@ class ArduPilotFlavour(Flavour):
     def rtl_alt_m(self, p: ParamTable) -> float:
         return p["RTL_ALT"] / 100.0
 
+    def guided_timeout_s(self, p: ParamTable) -> float | None:
+        return max(p["GUID_TIMEOUT"], 0.1)  # ModeGuided::get_timeout_ms: MAX(GUID_TIMEOUT, 0.1)
+
     def disarm_delay_s(self, p: ParamTable, landed_after_flight: bool, in_land_mode: bool) -> float:
         # ArduCopter disarms at once when LAND touches down (after its 1 s land detector), and
         # DISARM_DELAY seconds after arming or landing otherwise (0 disables).
@@ -273,7 +303,6 @@ class PX4Flavour(Flavour):
     takeoff_mode = px4_custom_mode(4, 2)
     after_takeoff_mode = px4_custom_mode(4, 3)
     refused = MAV_RESULT_TEMPORARILY_REJECTED
-    velocity_timeout_s = None
     bytewise_params = True
     capabilities = (
         _CAP_PARAM_FLOAT
@@ -308,6 +337,28 @@ class PX4Flavour(Flavour):
             ),
             ParamSpec("MIS_TAKEOFF_ALT", 2.5, 0.0, 100.0, PARAM_REAL32, "take-off altitude above home, m"),
             ParamSpec("COM_OF_LOSS_T", 1.0, 0.0, 60.0, PARAM_REAL32, "offboard setpoint loss timeout, s"),
+            # Link-loss failsafes (commander_params.c; sitl.failsafes). GCS loss off by default.
+            ParamSpec(
+                "COM_OBL_RC_ACT",
+                0.0,
+                0.0,
+                7.0,
+                PARAM_INT32,
+                "offboard loss: 0-2 manual fallback (here Hold), 3 Return, 4 Land, 5 Hold, 6 Term, 7 Disarm",
+            ),
+            ParamSpec(
+                "NAV_DLL_ACT",
+                0.0,
+                0.0,
+                6.0,
+                PARAM_INT32,
+                "GCS loss: 0 off, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm",
+            ),
+            ParamSpec("COM_DL_LOSS_T", 10.0, 5.0, 300.0, PARAM_INT32, "GCS connection loss timeout, s"),
+            ParamSpec(
+                "COM_DLL_EXCEPT", 0.0, 0.0, 31.0, PARAM_INT32, "GCS loss ignored in: 2 auto modes, 4 offboard"
+            ),
+            ParamSpec("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, PARAM_REAL32, "Hold before a failsafe RTL/Land, s"),
             ParamSpec("COM_DISARM_LAND", 2.0, -1.0, 20.0, PARAM_REAL32, "auto-disarm after landing, s"),
             ParamSpec("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, PARAM_REAL32, "auto-disarm if no take-off, s"),
             ParamSpec("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, PARAM_REAL32, "horizontal speed limit, m/s"),

@@ -32,6 +32,7 @@ MAV_TYPE_QUADROTOR = 2
 MAV_STATE_BOOT = 1
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
 
 # Streams sent without being asked, simulated Hz. Positions at 25 Hz serve a 20 Hz ground
 # station (a sample is at most 40 ms old); SET_MESSAGE_INTERVAL changes any of them per link.
@@ -163,6 +164,8 @@ def heartbeat(ap: Autopilot):
     # ArduCopter: ACTIVE once off the ground; PX4: ACTIVE while armed.
     active = ap.landed_state != 1 if ap.flavour.name == "ardupilot" else ap.armed
     status = MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY if ap.booted else MAV_STATE_BOOT
+    if ap.failsafe_active:  # both autopilots: MAV_STATE_CRITICAL while a failsafe is in force
+        status = MAV_STATE_CRITICAL
     return ap._codec.heartbeat_encode(MAV_TYPE_QUADROTOR, ap.flavour.autopilot_type, base, ap.mode, status, 3)
 
 
