@@ -139,8 +139,12 @@ def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
 
     assert report.outcome == "landed" and report.holds == 1
     assert report.mission_time_s > 19.9
-    hold, resume = report.events  # in the vehicles' time: held while R2 was silent, then resumed
-    assert (hold["event"], resume["event"]) == ("hold", "resume")
+    # In the vehicles' time: held while R2 was silent, regrouped on the held formation, resumed.
+    hold, regroup, resume = report.events
+    assert (hold["event"], regroup["event"], resume["event"]) == ("hold", "regroup", "resume")
     assert resume["mission_time_s"] == pytest.approx(hold["mission_time_s"], abs=0.06)  # time stood still
-    assert 0.5 < resume["elapsed_s"] - hold["elapsed_s"] < 3.0
+    assert regroup["mission_time_s"] == hold["mission_time_s"]
+    assert 0.5 < regroup["elapsed_s"] - hold["elapsed_s"] < 3.0
+    # Back within 0.15 m for 0.5 s before mission time ran again, and not stuck there.
+    assert 0.5 <= resume["elapsed_s"] - regroup["elapsed_s"] < 5.0
     assert np.all(np.linalg.norm(final[:, :2] - SPEC6_FINAL_XY, axis=1) <= 0.15)

@@ -40,12 +40,14 @@ import numpy as np
 
 from gcs_formation.errors import FlightAborted, UserError
 from gcs_formation.formation import inverse
+from gcs_formation.formation.braking import braking_scale
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
 from gcs_formation.mission import Mission, check_flyable, load_mission
 from gcs_formation.station.clock import MissionClock
 from gcs_formation.station.integral import VehicleIntegral
+from gcs_formation.station.regroup import Regroup, RegroupRule
 from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, limit_speed, too_close
 from gcs_formation.station.settle import SettleTolerance, SettleWatch
 from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
@@ -120,6 +122,7 @@ class FlightConfig:
     telemetry_hz: float = 50.0  # sim: GLOBAL_POSITION_INT rate asked of every vehicle
     lost_after_s: float = 1.0  # sim: a vehicle silent for longer is lost; the others hold
     land_after_s: float = 3.0  # sim: still lost after this much holding -> all land
+    regroup: RegroupRule = field(default_factory=RegroupRule)  # after a hold (station/regroup.py)
     # Each autopilot's own ground-station-loss failsafe, set for the flight and restored after:
     # land when no station HEARTBEAT for gcs_loss_timeout_s (ArduCopter FS_GCS_ENABLE 5, PX4
     # NAV_DLL_ACT 3). At heartbeat_hz x the timeout = 20 heartbeats, 30 % loss trips it with odds
@@ -209,7 +212,8 @@ class FlightReport:
     files: list[str] = field(default_factory=list)
     log_errors: list[str] = field(default_factory=list)  # a log file given up mid-flight (disk full...)
     # What the link-loss policy did, stamped in the vehicles' time: {"elapsed_s": simulated s
-    # since the mission started (holds included), "mission_time_s", "event": "hold" | "resume" | "land"}.
+    # since the mission started (holds included), "mission_time_s",
+    # "event": "hold" | "regroup" | "resume" | "land"}.
     events: list[dict] = field(default_factory=list)
     # Before LAND: {"settled": bool, "waited_s" after end_s, "worst_position_m", "worst_speed_m_s"}.
     settle: dict | None = None
@@ -863,6 +867,7 @@ class Station:
         starts = [vc.now(start) for vc in clock.vehicles]
         self.report.mission_start_time_boot_s = [None if x is None else round(x, 4) for x in starts]
         next_elapsed = 0.0
+        regroup: Regroup | None = None  # after a hold: back to the held formation before time runs
         while True:
             w0, c0 = perf(), cpu()
             now = mono()
@@ -894,9 +899,29 @@ class Station:
                 if decision.resumed:
                     await self._resume(now)
                     now = mono()
-                    clock.resume(now)
-                    t = clock.mission_time(now)
-                    self._event("resume", clock.elapsed(now), t)
+                    regroup = Regroup(t, clock.elapsed(now), cfg.regroup)
+                    self._event("regroup", clock.elapsed(now), t)
+                if regroup is not None:
+                    back = regroup.update(clock.elapsed(now), self._regroup_tick(regroup.t_held_s, now))
+                    if back is None:
+                        raise _Abort(
+                            f"not back in formation {cfg.regroup.timeout_s:g} s after the link came back "
+                            f"(worst vehicle {regroup.worst_m:.2f} m from its place at t = {t:.2f} s)"
+                        )
+                    if back:
+                        regroup = None
+                        clock.resume(now)
+                        self._integral_t = None  # no integration across the hold and the regroup
+                        self._event("resume", clock.elapsed(now), t)
+                        self.status.message(
+                            f"fly: back in formation: mission time runs again from t = {t:.2f} s"
+                        )
+                    else:
+                        if self.status.due():
+                            self._show_live(t, silences, ())
+                        next_elapsed = self._pace_step(next_elapsed, period)
+                        await asyncio.sleep(clock.wall_s(max(0.0, next_elapsed - clock.elapsed(mono()))))
+                        continue
                 out = self.fly_tick(t, now)
                 if t >= mission.end_s and self._descent_t0 is None:
                     self._final_out = out  # the latest before LAND or the descent: the verdict's
@@ -908,13 +933,38 @@ class Station:
                 self._tick_cpu.append(cpu() - c0)
                 if self.status.due():
                     self._show_live(t, silences, ())
-            # Ticks every `period` of elapsed simulated time (holding included), never in bursts.
-            next_elapsed += period
-            e_now = clock.elapsed(mono())
-            if next_elapsed < e_now:
-                self.report.late_ticks += 1
-                next_elapsed = e_now
-            await asyncio.sleep(clock.wall_s(next_elapsed - e_now))
+            next_elapsed = self._pace_step(next_elapsed, period)
+            await asyncio.sleep(clock.wall_s(max(0.0, next_elapsed - clock.elapsed(mono()))))
+
+    def _pace_step(self, next_elapsed: float, period: float) -> float:
+        """The next tick's elapsed simulated time: every ``period`` (holding and regrouping
+        included), never in bursts: a late tick is counted and the schedule restarts from now."""
+        next_elapsed += period
+        e_now = self.clock.elapsed(time.monotonic())
+        if next_elapsed < e_now:
+            self.report.late_ticks += 1
+            next_elapsed = e_now
+        return next_elapsed
+
+    def _regroup_tick(self, t_held: float, now: float) -> float:
+        """After a hold, before mission time runs again: each vehicle straight to its place in the
+        formation held at mission time ``t_held`` (zero-rate reference), on the braking curve at
+        the flight's speed limit. Per vehicle, not eq. 21: a triangle that came back mirrored
+        (orientation error near pi) must pass through the collinear configuration, where the
+        formation's Jacobian is singular; straight lines to the places cross it without trouble.
+        Returns the worst vehicle's distance to its place, m."""
+        x_now, _ = self._predicted(now, 0.0)
+        x_ref = inverse(self.tick.reference(t_held).q_d).reshape(3, 3)
+        err = x_ref - x_now
+        corr = self.tick.gain_1_s * err
+        accel = self.config.braking_accel_m_s2
+        vel = corr * (braking_scale(corr, self.tick.gain_1_s, accel) if accel else 1.0)
+        limit_speed(vel, self.speed_limit_m_s)
+        zero = np.zeros(3) if self.config.accel_feedforward else None
+        for i, v in enumerate(self.vehicles):
+            v.send_velocity_enu(vel[i], zero)
+        self._x_now = x_now
+        return float(np.max(np.linalg.norm(err, axis=1)))
 
     def _descended(self, t: float) -> bool:
         """After ``end_s``, for autopilots that land under formation control (PX4): the centroid
@@ -1072,7 +1122,9 @@ class Station:
             except (VehicleError, TimeoutError) as e:
                 raise _Abort(f"{v} came back in {v.mode} and refused {want}: {e}") from None
         self.status.message(
-            f"fly: link back: resuming the mission at t = {self.clock.mission_time(now):.2f} s"
+            f"fly: link back: regrouping on the formation of t = {self.clock.mission_time(now):.2f} s "
+            f"(within {self.config.regroup.tolerance_m:g} m for {self.config.regroup.hold_s:g} s), "
+            "then the mission goes on"
         )
 
     def _show_live(self, t: float, silences: Sequence[float], lost: Sequence[int]) -> None:

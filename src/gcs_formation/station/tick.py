@@ -103,6 +103,11 @@ class FormationTick:
         self._descent: tuple[float, float, float, float] | None = None  # t0, z0, rate, z_end
         self.max_accel_m_s2 = mission.flight_max_accel_m_s2
 
+    @property
+    def gain_1_s(self) -> float:
+        """The mission's largest task gain, 1/s (the braking curve's slope near the reference)."""
+        return self._gain
+
     def reference(self, t_s: float) -> Reference:
         """The flight's reference at mission time ``t_s``: the mission's, centroid z floored; during
         a controlled descent (``descend``) the centroid altitude ramps down instead."""
