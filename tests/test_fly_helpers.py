@@ -193,6 +193,7 @@ class Watcher:
             self.socks.append(s)
         self.views: dict[int, VehicleView] = {i + 1: VehicleView() for i in range(count)}
         self._parsers = [mavlink2.MAVLink(None) for _ in self.socks]
+        self.sources: dict[int, tuple[str, int]] = {}  # socket index -> the vehicle's telemetry source
         for p in self._parsers:
             p.robust_parsing = True
         self._stop = threading.Event()
@@ -213,9 +214,17 @@ class Watcher:
         while not self._stop.is_set():
             ready, _, _ = select.select(self.socks, [], [], 0.1)
             for s in ready:
-                data = s.recv(65536)
-                for m in self._parsers[self.socks.index(s)].parse_buffer(data) or []:
+                data, addr = s.recvfrom(65536)
+                i = self.socks.index(s)
+                self.sources[i] = addr
+                for m in self._parsers[i].parse_buffer(data) or []:
                     self._note(m)
+
+    def send(self, i: int, msg) -> None:
+        """Send ``msg`` (a pymavlink message, system 254) to vehicle ``i`` (0-based) on its own
+        telemetry socket, as a second ground station would: not through the station's link."""
+        mav = mavlink2.MAVLink(None, srcSystem=254, srcComponent=190)
+        self.socks[i].sendto(msg.pack(mav), self.sources[i])
 
     def _note(self, m) -> None:
         v = self.views.get(m.get_srcSystem())
