@@ -235,6 +235,7 @@ class Autopilot:
         # Messages for every link (STATUSTEXT; a message id: that message as it is then),
         # drained by the endpoint.
         self.outbox: list = []
+        self._statustext_id = 0  # the id of the last chunked STATUSTEXT
         self._codec = mavlink.MAVLink(None, sysid, 1)  # only for its *_encode helpers
 
         self._airframe_params = airframe_param_specs(self.model)
@@ -382,8 +383,18 @@ class Autopilot:
 
     # ------------------------------------------------------------------ messages out
     def statustext(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
-        """Queue a STATUSTEXT for every link (50 characters at most on the wire)."""
-        self.outbox.append(self._codec.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+        """Queue a STATUSTEXT for every link. A text longer than the field's 50 characters goes
+        in 50-character chunks sharing a non-zero ``id`` (``chunk_seq`` 0, 1, ...), as both
+        autopilots send long texts (GCS::send_textv, PX4's STATUSTEXT stream)."""
+        raw = text.encode("ascii", "replace")[:200]
+        if len(raw) <= 50:
+            self.outbox.append(self._codec.statustext_encode(severity, raw))
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        for seq, i in enumerate(range(0, len(raw), 50)):
+            self.outbox.append(
+                self._codec.statustext_encode(severity, raw[i : i + 50], self._statustext_id, seq)
+            )
 
     def _ack(self, msg, command: int, result: int):
         return self._codec.command_ack_encode(

@@ -46,8 +46,10 @@ class Station(Client):
     silence; ``velocity`` (north, east, down m/s) streams a LOCAL_NED velocity setpoint at 10 Hz,
     None stops it. Both go out from ``_note``, that is whenever telemetry shows the simulated
     time moved on, so every wait keeps them going. ``log`` holds (simulated s, severity, text)
-    of every STATUSTEXT.
+    of every STATUSTEXT, a chunked one (MAVLink 2 ``id``/``chunk_seq``) joined up.
     """
+
+    flavour = "ardupilot"
 
     def __init__(self, port: int) -> None:
         super().__init__(port)  # sends one HEARTBEAT from system 255 (type GCS) at once
@@ -57,13 +59,20 @@ class Station(Client):
         self.last_setpoint_s = -math.inf
         self.log: list[tuple[float, int, str]] = []
         self._encoders = {255: self.mav}
+        self._chunks: dict[int, list[str]] = {}
 
     def _note(self, m) -> None:
         super()._note(m)
         if m.get_srcSystem() != self.target:
             return
         if m.get_type() == "STATUSTEXT":
-            self.log.append((self.t_sim_s, m.severity, m.text))
+            if not m.id:
+                self.log.append((self.t_sim_s, m.severity, m.text))
+            else:
+                parts = self._chunks.setdefault(m.id, [])
+                parts.append(m.text)
+                if len(m.text) < 50:  # the last chunk
+                    self.log.append((self.t_sim_s, m.severity, "".join(self._chunks.pop(m.id))))
         t = self.t_sim_s
         if self.heartbeat_from is not None and t >= self.last_heartbeat_s + 1.0:
             sysid, mav_type = self.heartbeat_from
@@ -106,8 +115,6 @@ class Station(Client):
         if self.flavour == "px4" and p.param_type != REAL32:
             return float(struct.unpack("<i", struct.pack("<f", p.param_value))[0])
         return p.param_value
-
-    flavour = "ardupilot"
 
     def hb(self):
         return self.wait_type("HEARTBEAT")
@@ -246,6 +253,29 @@ def test_ardupilot_gcs_failsafe_rtl_flies_home_and_lands(launch):
     _wait_disarmed(st, timeout_s=5.0)
     lp = st.wait_type("LOCAL_POSITION_NED")
     assert math.hypot(lp.x, lp.y) < 0.1 and abs(lp.z) < 0.01
+
+
+@pytest.mark.parametrize(
+    ("setting", "texts", "mode"),
+    [
+        (3, ["SmartRTL Unavailable, Trying RTL Mode"], AC_RTL),
+        (4, ["SmartRTL Unavailable, Using Land Mode"], AC_LAND),
+        (6, ["Mode change to AUTO RTL failed: No return path or landing sequence found", "Trying RTL Mode"],
+         AC_RTL),
+        (7, [], 17),  # BRAKE
+    ],
+)  # fmt: skip
+def test_ardupilot_gcs_failsafe_fallbacks(launch, setting, texts, mode):
+    """FS_GCS_ENABLE 3/4 (SmartRTL: no path recorded here) and 6 (DO_LAND_START: no mission) take
+    ArduCopter's fallbacks with its words (the 73-character one in two STATUSTEXT chunks); 7
+    brakes."""
+    st = launch("ardupilot")
+    st.set_param("FS_GCS_ENABLE", setting, INT8)
+    st.takeoff_ardupilot(2.0, SPEED)
+    mark = len(st.log)
+    st.heartbeat_from = None
+    st.wait_type("HEARTBEAT", lambda h: h.custom_mode == mode, 1.5)
+    assert st.texts_since(mark) == ["GCS Failsafe", *texts]
 
 
 def test_ardupilot_gcs_failsafe_is_off_by_default(launch):
