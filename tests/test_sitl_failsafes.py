@@ -168,6 +168,14 @@ def launch() -> Iterator:
             proc.communicate()
 
 
+def _within(dt_s: float, nominal_s: float, late_s: float = 0.0) -> bool:
+    """A failsafe ``dt_s`` after the station's last message, due ``nominal_s`` (+ up to ``late_s``)
+    after the vehicle received it. A STATUSTEXT goes out ahead of its period's telemetry, so its
+    stamp (the telemetry before it) may be one 40 ms period early; the station's message reaches
+    the vehicle some simulated time after it was sent (wall latency x the speed-up)."""
+    return nominal_s - 0.05 < dt_s <= nominal_s + late_s + 0.25
+
+
 def _alt(st: Station) -> float:
     return -st.wait_type("LOCAL_POSITION_NED").z
 
@@ -217,7 +225,7 @@ def test_ardupilot_gcs_failsafe_lands_after_fs_gcs_timeout_and_clears_when_heart
     t_last = st.last_heartbeat_s
     t_fs, severity, _ = st.wait_text("GCS Failsafe", mark, timeout_s=2.0)
     assert severity == M.MAV_SEVERITY_WARNING
-    assert 5.0 < t_fs - t_last <= 5.0 + 1 / 3 + 0.1, t_fs - t_last
+    assert _within(t_fs - t_last, 5.0, 1 / 3), t_fs - t_last  # the next 3 Hz check after 5 s
     hb = st.wait_type("HEARTBEAT", lambda h: h.custom_mode == AC_LAND, 1.0)
     assert hb.system_status == M.MAV_STATE_CRITICAL
     # The 4 s pause: LAND holds its altitude first.
@@ -301,7 +309,7 @@ def test_ardupilot_only_heartbeats_from_mav_gcs_sysid_count(launch):
     t_last_255 = st.last_heartbeat_s
     st.heartbeat_from = (254, M.MAV_TYPE_GCS)
     t_fs, _, _ = st.wait_text("GCS Failsafe", mark, timeout_s=2.0)
-    assert 5.0 < t_fs - t_last_255 <= 5.0 + 1 / 3 + 0.1
+    assert _within(t_fs - t_last_255, 5.0, 1 / 3), t_fs - t_last_255
     st.wait_type("HEARTBEAT", lambda h: h.custom_mode == AC_LAND, 1.0)
     mark = len(st.log)
     st.set_param("MAV_GCS_SYSID", 254, INT16)
@@ -364,7 +372,7 @@ def test_ardupilot_guid_timeout_stops_a_velocity_target_sent_once(launch):
     t_sent = st.t_sim_s
     st.wait_type("LOCAL_POSITION_NED", lambda p: p.vx > 0.8, 1.0)
     t_out, _, _ = st.wait_text("Guided: velocity target timed out, stopping", mark, timeout_s=1.0)
-    assert 1.0 <= t_out - t_sent <= 1.15, t_out - t_sent
+    assert _within(t_out - t_sent, 1.0), t_out - t_sent
     stopped = st.wait_type("LOCAL_POSITION_NED", lambda p: _speed(p) < 0.02, timeout_s=2.0)
     assert stopped.time_boot_ms / 1000 - t_sent < 3.0
     assert 0.5 < stopped.x < 1.5  # about 1 s at 1 m/s, then the stop
@@ -389,7 +397,7 @@ def test_px4_gcs_loss_lands_after_com_dl_loss_t_and_the_hold_delay(launch):
     st.heartbeat_from = (255, M.MAV_TYPE_ONBOARD_CONTROLLER)
     t_lost, sev, _ = st.wait_text("Connection to ground station lost", mark, timeout_s=2.0)
     assert sev == M.MAV_SEVERITY_INFO
-    assert 7.5 < t_lost - t_last <= 7.5 + 0.15, t_lost - t_last
+    assert _within(t_lost - t_last, 2.5 + 5.0), t_lost - t_last
     t_hold, sev, _ = st.wait_text("Failsafe activated: entering Hold for 5 seconds", mark, timeout_s=1.0)
     assert sev == M.MAV_SEVERITY_CRITICAL and t_hold - t_lost < 0.1
     hb = st.wait_type("HEARTBEAT", lambda h: h.custom_mode == PX4_LOITER, 1.0)
@@ -419,11 +427,11 @@ def test_px4_station_gone_offboard_loss_holds_then_gcs_loss_lands(launch):
     st.heartbeat_from = st.velocity = None
     t_last_sp, t_last_hb = st.last_setpoint_s, st.last_heartbeat_s
     t_obl, _, _ = st.wait_text("Failsafe: no offboard signal, switching to Hold", mark, timeout_s=1.0)
-    assert 1.0 < t_obl - t_last_sp <= 1.15
+    assert _within(t_obl - t_last_sp, 1.0), t_obl - t_last_sp
     st.wait_text("Failsafe activated", mark)
     st.wait_type("HEARTBEAT", lambda h: h.custom_mode == PX4_LOITER, 1.0)
     t_lost, _, _ = st.wait_text("Connection to ground station lost", mark, timeout_s=2.0)
-    assert 7.5 < t_lost - t_last_hb <= 7.65
+    assert _within(t_lost - t_last_hb, 2.5 + 5.0), t_lost - t_last_hb
     st.wait_type("HEARTBEAT", lambda h: h.custom_mode == PX4_LAND, 1.5)
     assert st.t_sim_s - t_lost >= 5.0
     assert st.texts_since(mark).count("Failsafe activated") == 2
@@ -459,7 +467,7 @@ def test_px4_offboard_loss_follows_com_obl_rc_act(launch, action, mode):
     t_last = st.last_setpoint_s
     word = {4: "Land", 5: "Hold", 3: "Return"}[action]
     t_fs, _, _ = st.wait_text(f"Failsafe: no offboard signal, switching to {word}", mark, timeout_s=1.0)
-    assert 1.0 < t_fs - t_last <= 1.15
+    assert _within(t_fs - t_last, 1.0), t_fs - t_last
     st.wait_text("Failsafe activated", mark)
     st.wait_type("HEARTBEAT", lambda h: h.custom_mode == mode, 1.0)
     if action == 4:
