@@ -297,6 +297,8 @@ class Px4LinkFailsafes(LinkFailsafe):
             self._action = self._action_mode = None  # the vehicle moved on: nothing in force
             self._pending = None
         self._offboard_loss(host)
+        if not host.armed:
+            return  # the offboard loss disarmed it (COM_OBL_RC_ACT 6, 7)
         self._gcs_loss(host)
         if self._pending is not None and host.t_s >= self._pending[1]:
             action, _ = self._pending
