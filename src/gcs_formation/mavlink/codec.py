@@ -9,22 +9,43 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from gcs_formation.mavlink.signing import SigningState
+
 MAVLinkMessage = mavlink2.MAVLink_message
 
 
 class Codec:
-    """Encode with our own (system, component) and sequence; decode with bad-input counting."""
+    """Encode with our own (system, component) and sequence; decode with bad-input counting.
 
-    def __init__(self, system_id: int = 255, component_id: int = mavlink2.MAV_COMP_ID_MISSIONPLANNER) -> None:
+    With ``signing`` (mavlink/signing.py) every frame sent is signed with ``link_id`` and the
+    shared clock's next timestamp. Decoding never checks signatures (pymavlink's check records a
+    stream's timestamp before the signature: ``SigningState.check`` does it, in the link).
+    """
+
+    def __init__(
+        self,
+        system_id: int = 255,
+        component_id: int = mavlink2.MAV_COMP_ID_MISSIONPLANNER,
+        *,
+        signing: SigningState | None = None,
+        link_id: int = 0,
+    ) -> None:
         self.mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.signing = signing
+        if signing is not None:
+            s = self.mav.signing
+            s.secret_key, s.link_id, s.sign_outgoing = signing.key, link_id & 0xFF, True
+        self._rx = mavlink2.MAVLink(None)  # its signing stays off
         # Robust parsing turns bad CRC / bad prefix into MAVLink_bad_data objects instead of raising.
-        self.mav.robust_parsing = True
+        self._rx.robust_parsing = True
         self.bad = 0
         self.unknown = 0
 
     def encode(self, msg: MAVLinkMessage) -> bytes:
         """Pack ``msg`` as MAVLink 2 with the next sequence number -> the bytes to send."""
         mav = self.mav
+        if self.signing is not None:
+            mav.signing.timestamp = self.signing.clock.next()
         buf = msg.pack(mav)
         mav.seq = (mav.seq + 1) & 0xFF  # pack() does not advance seq (send() would)
         return buf
@@ -36,7 +57,7 @@ class Codec:
         ``stream=True`` (TCP): it is kept for the next call.
         Messages whose id the dialect does not know are counted in ``unknown`` and dropped.
         """
-        out = self.mav.parse_buffer(data) or []
+        out = self._rx.parse_buffer(data) or []
         good = []
         for m in out:
             t = m._type
@@ -46,14 +67,14 @@ class Codec:
                 self.unknown += 1
             else:
                 good.append(m)
-        if not stream and self.mav.buf_len() > 0:
+        if not stream and self._rx.buf_len() > 0:
             self.bad += 1
             self.reset()
         return good
 
     def reset(self) -> None:
         """Forget any partial frame (the parser's private state in pymavlink 2.4.50)."""
-        mav = self.mav
+        mav = self._rx
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2

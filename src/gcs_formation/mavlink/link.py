@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,10 +27,13 @@ from types import TracebackType
 
 from gcs_formation.mavlink.codec import Codec, MAVLinkMessage, mavlink2
 from gcs_formation.mavlink.endpoints import Endpoint, parse_connection_string
+from gcs_formation.mavlink.signing import SigningState, is_signed
 from gcs_formation.mavlink.tlog import TlogWriter
 from gcs_formation.mavlink.transport import Address, Transport, make_transport
 
 log = logging.getLogger(__name__)
+
+ADDRESS_HOLD_S = 2.0  # monotonic s a system's address must be silent before another takes over
 
 Handler = Callable[[MAVLinkMessage], None]
 
@@ -47,6 +51,11 @@ class LinkCounters:
     tx_no_peer: int = 0  # sends dropped because there was nobody to send to yet
     tx_errors: int = 0  # socket errors reported by the OS (e.g. ICMP port unreachable)
     heartbeats_sent: int = 0
+    foreign: int = 0  # udpout: datagrams from an address other than the one we send to (dropped)
+    # A system id heard from a new address while its old one still speaks (dropped; signing off,
+    # this is all that tells a vehicle from an impostor using its system id).
+    address_conflicts: int = 0
+    unsigned_accepted: int = 0  # signing on: unsigned frames before the vehicle signs (bootstrap)
 
 
 class Link:
@@ -60,11 +69,20 @@ class Link:
         component_id: int = mavlink2.MAV_COMP_ID_MISSIONPLANNER,
         heartbeat_hz: float = 1.0,
         tlog: TlogWriter | None = None,
+        signing: SigningState | None = None,
+        link_id: int = 0,
     ) -> None:
         self.endpoint = (
             connection if isinstance(connection, Endpoint) else parse_connection_string(connection)
         )
-        self.codec = Codec(system_id, component_id)
+        self.signing = signing
+        self.codec = Codec(system_id, component_id, signing=signing, link_id=link_id)
+        # Signing on: systems that have sent a genuine signed frame (from then on nothing
+        # unsigned is taken from them); ``require_signed`` drops every unsigned frame.
+        self.signed_systems: set[int] = set()
+        self.require_signed = False
+        self._addr_by_source: dict[tuple[int, int], Address] = {}  # (system, component) -> address
+        self._heard: dict[tuple[tuple[int, int], Address], float] = {}  # -> last heard, monotonic s
         self.mav = self.codec.mav  # message constructors: link.mav.heartbeat_encode(...), etc.
         self.counters = LinkCounters()
         self.tlog = tlog
@@ -153,7 +171,9 @@ class Link:
         """The station's HEARTBEAT (type GCS, autopilot INVALID, state ACTIVE), to every peer."""
         addrs = set(self._addr_by_system.values())
         ok = False
-        for addr in addrs if len(addrs) > 1 else (None,):  # None: the transport's own peer
+        # The known systems' addresses (not the transport's last sender, who may be anybody);
+        # None: the transport's own peer, before any system spoke.
+        for addr in addrs or (None,):
             msg = self.mav.heartbeat_encode(
                 mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE
             )
@@ -206,25 +226,67 @@ class Link:
     def _on_bytes(self, data: bytes, stream: bool, addr: Address | None = None) -> None:
         c = self.counters
         c.rx_bytes += len(data)
+        if addr is not None and not self.endpoint.listens and addr != self._transport.peer_address:
+            c.foreign += 1  # udpout: only the address we talk to speaks for the vehicle
+            return
         codec = self.codec
         msgs = codec.decode(data, stream=stream)
         c.bad, c.unknown = codec.bad, codec.unknown
         if not msgs:
             return
-        self.last_rx_monotonic_s = time.monotonic()
+        mono = time.monotonic()
         tlog = self.tlog
         now = time.time() if tlog is not None else 0.0
         by_system = self._addr_by_system if addr is not None and self.endpoint.listens else None
+        signing = self.signing
         for m in msgs:
+            sid = m._header.srcSystem
+            src = (sid, m._header.srcComponent)
+            if by_system is not None and not self._address_ok(src, addr, mono):
+                c.address_conflicts += 1
+                continue
+            if signing is not None and not self._signature_ok(m, sid):
+                continue
             c.rx += 1
+            self.last_rx_monotonic_s = mono
             if by_system is not None:
-                by_system[m._header.srcSystem] = addr
+                by_system[sid] = addr
+                self._addr_by_source[src] = addr
+                heard = self._heard
+                heard[(src, addr)] = mono
+                if len(heard) > 4096:  # many senders (a flood): forget the long silent ones
+                    self._heard = {k: t for k, t in heard.items() if mono - t <= ADDRESS_HOLD_S}
             if tlog is not None:
                 tlog.write(m.get_msgbuf(), now)
             for h in self._by_system.get(m._header.srcSystem, ()):
                 self._call(h, m)
             for h in self._any:
                 self._call(h, m)
+
+    def _address_ok(self, src: tuple[int, int], addr: Address, mono: float) -> bool:
+        """udpin: the (system, component) ``src`` may move to ``addr`` only once its old address
+        has been silent for ``ADDRESS_HOLD_S`` (a vehicle restarted on a new port), never while
+        both speak."""
+        old = self._addr_by_source.get(src)
+        if old is None or old == addr:
+            return True
+        return mono - self._heard.get((src, old), -math.inf) > ADDRESS_HOLD_S
+
+    def _signature_ok(self, m: MAVLinkMessage, sid: int) -> bool:
+        """Signing on: genuine signed frames pass; unsigned ones only from a system that has not
+        signed yet, before ``require_signed`` (the SETUP_SIGNING bootstrap). Rejections are
+        counted in ``signing.counters``."""
+        frame = bytes(m.get_msgbuf())
+        if is_signed(frame):
+            if self.signing.check(frame, sid, m._header.srcComponent) is not None:
+                return False
+            self.signed_systems.add(sid)
+            return True
+        if self.require_signed or sid in self.signed_systems:
+            self.signing.counters.unsigned += 1
+            return False
+        self.counters.unsigned_accepted += 1
+        return True
 
     def _call(self, h: Handler, m: MAVLinkMessage) -> None:
         try:

@@ -79,7 +79,8 @@ class UdpTransport(Transport):
                 local = (ep.host, ep.port)
             else:
                 self._peer = await _resolve(ep)
-                local = ("0.0.0.0", 0)
+                # A vehicle on this machine: listen on loopback only, not on every interface.
+                local = ("127.0.0.1" if self._peer[0].startswith("127.") else "0.0.0.0", 0)
             self._transport, _ = await loop.create_datagram_endpoint(
                 lambda: _DatagramProtocol(self), local_addr=local, family=socket.AF_INET
             )
