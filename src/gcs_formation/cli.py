@@ -110,6 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="m/s^2: error corrections follow the square-root braking curve at this deceleration "
         "(default 1; 0 = eq. 21's linear corrections)",
     )  # fmt: skip
+    s.add_argument(
+        "--signing-key-file", default=None, dest="signing_key_file", metavar="FILE",
+        help="MAVLink 2 signing with the key in FILE: 64 hex digits, base64 of 32 bytes, or a "
+        "passphrase (as MAVProxy's 'signing setup'); default: $GCS_FORMATION_SIGNING_KEY, else off",
+    )  # fmt: skip
     s.set_defaults(func=_cmd_fly)
 
     s = sub.add_parser("demo", help="fly the paper's mission against three bundled SITL vehicles")

@@ -44,6 +44,7 @@ from gcs_formation.formation.braking import braking_scale
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
+from gcs_formation.mavlink.signing import SigningState, load_key
 from gcs_formation.mission import Mission, check_flyable, load_mission
 from gcs_formation.station.clock import MissionClock
 from gcs_formation.station.integral import VehicleIntegral
@@ -147,6 +148,8 @@ class FlightConfig:
     min_separation_m: float = 0.5  # preflight: vehicles closer than this are refused
     origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL); else mission/R1 home
     vehicle_params: dict[str, dict[str, float]] = field(default_factory=lambda: dict(DEFAULT_VEHICLE_PARAMS))
+    # MAVLink 2 signing (mavlink/signing.py): the 32-byte secret, or None for none. Never printed.
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 def flight_speed_limit(mission: Mission, override_m_s: float | None = None) -> tuple[float, str]:
@@ -221,6 +224,10 @@ class FlightReport:
     descent: dict | None = None
     # Landed: in formation at the end and on the ground? (station/verdict.py Verdict.as_dict)
     verdict: dict | None = None
+    # Per vehicle link: what was received and dropped (LinkCounters), and with signing on the
+    # frames rejected as unsigned, forged, replayed or stale (SigningCounters, all links).
+    links: dict[str, dict] = field(default_factory=dict)
+    signing: dict | None = None
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
@@ -312,6 +319,7 @@ class Station:
         self._down: set[Vehicle] = set()  # disarmed by their land detector during the descent
         self._integral_t: float | None = None
         self._final_out: TickOutput | None = None  # the formation when the landing began (verdict)
+        self.signing: SigningState | None = None  # with a key: every link's, one clock
 
     # ---- top level ---------------------------------------------------------------------------
     async def run(self) -> FlightReport:
@@ -533,8 +541,10 @@ class Station:
         """Open the three links (tlog'd when ``self.tlog`` is set) and wait for every autopilot
         HEARTBEAT; refuse unknown autopilots and vehicles already armed."""
         cfg = self.config
-        for ep in self.endpoints:
-            link = Link(ep, tlog=self.tlog)
+        if cfg.signing_key is not None:
+            self.signing = SigningState(cfg.signing_key)
+        for i, ep in enumerate(self.endpoints):
+            link = Link(ep, tlog=self.tlog, signing=self.signing, link_id=i)
             await link.open()  # LinkError (a UserError, exit 2): port in use, bad host, refused
             self.links.append(link)
         self.vehicles = [Vehicle(link, name=n) for link, n in zip(self.links, VEHICLE_NAMES, strict=True)]
@@ -550,6 +560,32 @@ class Station:
                 raise self._fail(f"{v} is already armed (mode {v.mode}): land and disarm it first")
         for i, v in enumerate(self.vehicles):
             self._unsubscribe.append(v.link.add_handler(self._clock_handler(i), v.system_id))
+        if self.signing is not None:
+            self._stage_is("preflight: signing")
+            await self._all(self._setup_signing)
+            for link in self.links:
+                link.require_signed = True  # from now on nothing unsigned is taken from anyone
+            self.status.message("fly: signing on: every vehicle signs, unsigned frames are dropped")
+
+    async def _setup_signing(self, v: Vehicle) -> None:
+        """SETUP_SIGNING with the key to ``v`` (disarmed: ArduPilot takes it only then; it travels
+        in clear), resent until the vehicle's own frames arrive signed with it. A vehicle already
+        signing with the key needs none."""
+        link, sid = v.link, v.system_id
+        if sid in link.signed_systems:
+            return
+        key = list(self.signing.key)
+        deadline = time.monotonic() + self.clock.wall_s(v.command_budget_s) + 1.0
+        while sid not in link.signed_systems:
+            if time.monotonic() > deadline:
+                raise VehicleError(
+                    f"{v}: did not start signing after SETUP_SIGNING for {v.command_budget_s:g} s "
+                    "(is it armed? ArduPilot takes a key only disarmed; PX4 needs MAV_SIGN_CFG)"
+                )
+            msg = link.mav.setup_signing_encode(sid, v.component_id, key, self.signing.clock.next())
+            link.send(msg, sid)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(v.heartbeat.next(), self.clock.wall_s(1.5))
 
     async def _all(self, fn) -> list:
         """fn(v) for every vehicle concurrently; the first failure(s) raise as one PreflightFailed."""
@@ -1247,6 +1283,10 @@ class Station:
 
     def _finish_report(self) -> None:
         r = self.report
+        for name, link in zip(VEHICLE_NAMES, self.links, strict=False):
+            r.links[name] = asdict(link.counters)
+        if self.signing is not None:
+            r.signing = asdict(self.signing.counters)
         for idx in sorted(self._phase_last):
             out = self._phase_last[idx]
             s, o, c = error_norms(out.error)
@@ -1346,6 +1386,7 @@ def config_from_args(args, **overrides) -> FlightConfig:
         if not (math.isfinite(braking) and braking >= 0):
             raise UserError(f"--braking-accel must be a number of m/s^2 >= 0 (0 = off), got {braking!r}")
         overrides.setdefault("braking_accel_m_s2", braking or None)
+    overrides.setdefault("signing_key", load_key(getattr(args, "signing_key_file", None)))
     return FlightConfig(
         rate_hz=float(args.rate),
         max_speed_m_s=max_speed,

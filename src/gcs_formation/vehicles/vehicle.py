@@ -426,6 +426,13 @@ class Vehicle:
     def _hint(self) -> str:
         if self.heartbeat.value is not None:
             return ""
+        signing = self.link.signing
+        if signing is not None and signing.counters.rejected:
+            c = signing.counters
+            return (
+                f" (signing on: {c.bad_signature} frames signed with another key, {c.unsigned} unsigned, "
+                f"{c.replayed + c.stale} replayed or stale were dropped: does it have the same key?)"
+            )
         ep, local = self.link.endpoint, self.link.local_address
         if ep.listens:
             where = f"listening on {local[0]}:{local[1]}" if local else "not listening"
