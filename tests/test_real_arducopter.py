@@ -19,7 +19,10 @@ phase A end shape <= 0.2, orientation <= 0.02 rad, centroid <= 0.05 m; phase B e
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import hashlib
+import io
 import json
 import os
 import queue
@@ -38,7 +41,11 @@ from gcs_formation.autopilots import ArduCopterSitl
 from gcs_formation.autopilots.ardupilot import ardupilot_ports
 from gcs_formation.autopilots.common import mission_homes
 from gcs_formation.figures import figures, table_header, table_row
+from gcs_formation.mavlink import mavlink2 as mav2
+from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
+from gcs_formation.station.flight import FlightConfig, Station, fly
+from gcs_formation.station.status import StatusLine
 
 BINARY = os.environ.get("GCS_FORMATION_ARDUCOPTER", "")
 DEFAULTS = os.environ.get("GCS_FORMATION_ARDUCOPTER_DEFAULTS") or None
@@ -133,4 +140,47 @@ def test_sigkill_of_the_station_mid_mission_and_real_arducopter_lands_by_itself(
     assert tripped_s <= 5.0 + 2.0, f"LAND {tripped_s:.1f} s after the kill"
     print(
         f"\nreal ArduCopter: LAND on all {tripped_s:.1f} s, landed and disarmed {down_s:.1f} s after SIGKILL"
+    )
+
+
+@pytest.mark.wellknown_ports
+@pytest.mark.timeout(FLY_TIMEOUT_S + 60)
+def test_a_signed_flight_over_serial1_and_a_forged_disarm_changes_nothing(tmp_path):
+    """Issue 10: the station's link on SERIAL1 (ArduPilot takes unsigned frames on channel 0
+    whatever its key), SETUP_SIGNING to each, then a third program's unsigned force-disarm to
+    the flying R1, sent to R1's own address: ArduCopter drops it, the flight lands in formation."""
+    key = hashlib.sha256(b"gcs-formation real arducopter").digest()
+    plan = mission_homes(load_mission(PAPER), 3)
+    sitl = ArduCopterSitl(
+        BINARY, DEFAULTS, plan.homes, 1.0, tmp_path / "sitl", OUT_BASE, INSTANCE_BASE, serial=1
+    )
+    forged = mav2.MAVLink(None, srcSystem=255, srcComponent=190)  # the station's own ids
+    disarm = forged.command_long_encode(1, 1, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+    with ports_for_us(sitl.out_ports, sitl.instances), sitl:
+        endpoints = [parse_connection_string(s) for s in sitl.vehicles_arg.split(",")]
+        station = Station(
+            load_mission(PAPER), endpoints, tmp_path / "fly", FlightConfig(signing_key=key),
+            StatusLine(io.StringIO(), tty=False),
+        )  # fmt: skip
+
+        async def scenario():
+            task = asyncio.ensure_future(fly(station, plots=False))
+            deadline = time.monotonic() + FLY_TIMEOUT_S
+            while station.report.mission_time_s < 5.0 and not task.done():
+                assert time.monotonic() < deadline, "the mission did not start"
+                await asyncio.sleep(0.1)  # polling the report, not a synchronisation
+            r1 = station.links[0].peer_address
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for _ in range(20):
+                    s.sendto(disarm.pack(forged), r1)
+            return await task
+
+        report = asyncio.run(scenario())
+        sitl.poll()
+    assert report.outcome == "landed" and report.exit_code == 0, report.reason
+    assert report.verdict["in_formation"], report.verdict
+    sig = report.signing
+    assert sig["signed_ok"] > 1000 and sig["unsigned"] == sig["bad_signature"] == sig["replayed"] == 0, sig
+    print(
+        f"\nsigned flight on real ArduCopter: {sig}; landed within {max(report.verdict['landed_xy_m']):.3f} m"
     )

@@ -121,7 +121,14 @@ class ArduCopterSitl(SitlInstances):
         *,
         model: str = "quad",
         stop_grace_s: float = STOP_GRACE_S,
+        serial: int = 0,
     ) -> None:
+        """``serial``: the SERIALn port that carries the station's link (0 or 1). ArduPilot takes
+        unsigned frames on channel 0 whatever its key (GCS_Signing.cpp accept_unsigned_callback,
+        "assumed to be USB"), so a signed flight uses 1 (serial 0 is then left unconnected)."""
+        if serial not in (0, 1):
+            raise UserError(f"--serial: 0 or 1, got {serial!r}")
+        self.serial = serial
         self.binary = check_executable(binary, "--binary", "the ArduCopter SITL: build/sitl/bin/arducopter")
         if defaults is None:
             found = find_defaults(self.binary)
@@ -161,9 +168,12 @@ class ArduCopterSitl(SitlInstances):
             str(self.binary), "--model", self.model, "--speedup", f"{self.speedup:g}",
             f"-I{self.instances[i]}", "--sysid", str(self.sysids[i]),
             "--home", f"{format_home(self.homes[i])},0", "--defaults", str(self.defaults),
-            "--serial0", f"udpclient:127.0.0.1:{self.out_ports[i]}",
-            "--serial1", "none:", "--serial2", "none:",
+            *self._serials(f"udpclient:127.0.0.1:{self.out_ports[i]}"), "--serial2", "none:",
         ]  # fmt: skip
+
+    def _serials(self, station: str) -> list[str]:
+        links = [station, "none:"] if self.serial == 0 else ["none:", station]
+        return ["--serial0", links[0], "--serial1", links[1]]
 
     @property
     def vehicles_arg(self) -> str:
@@ -201,6 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--out-base", type=int, default=DEFAULT_OUT_BASE,
         help=f"instance i sends to 127.0.0.1:OUT+10i (default {DEFAULT_OUT_BASE})",
     )  # fmt: skip
+    p.add_argument(
+        "--serial", type=int, choices=(0, 1), default=0,
+        help="the SERIALn port of the station's link (default 0; 1 for a signed flight: ArduPilot "
+        "accepts unsigned frames on 0 whatever its key)",
+    )  # fmt: skip
     return p
 
 
@@ -212,8 +227,9 @@ def run_cli(argv: Sequence[str]) -> int:
     """
     args, _, plan = parse_launcher_args(build_parser(), argv, DEFAULT_HOME, DEFAULT_HOME_NAME)
     sitl = ArduCopterSitl(
-        args.binary, args.defaults, plan.homes, args.speedup, args.workdir, args.out_base, args.instance_base
-    )
+        args.binary, args.defaults, plan.homes, args.speedup, args.workdir, args.out_base, args.instance_base,
+        serial=args.serial,
+    )  # fmt: skip
     ready = (
         f"count={sitl.count} speedup={sitl.speedup:g} instance_base={sitl.instance_base} "
         f"out_base={sitl.out_base} workdir={sitl.workdir.absolute()} origin={format_home(plan.origin)}"
