@@ -51,6 +51,7 @@ from sitl.readiness import (
     stage_texts,
 )
 from sitl.shaper import ReferenceShaper
+from sitl.signing import KEY_BYTES, Signing
 from sitl.vehicle_model import CONTROL_PERIOD_S, GAIN_PARAMS, Setpoint, VehicleModel
 
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: skip the checks
@@ -122,11 +123,27 @@ class Counters:
     tx_datagrams: int = 0
     tx_messages: int = 0
     tx_errors: int = 0  # ICMP port unreachable and friends (nobody listening)
+    # MAVLink 2 signing (sitl.signing), while the vehicle has a key: frames dropped as
+    rx_unsigned: int = 0  # unsigned (RADIO_STATUS and RADIO excepted)
+    rx_bad_signature: int = 0  # signed, but not with this vehicle's key
+    rx_replayed: int = 0  # timestamp not newer than its stream's last
+    rx_stale: int = 0  # a new stream more than a minute behind the vehicle's timestamp
+    rx_signing_streams_full: int = 0  # a 17th stream (MAVLINK_MAX_SIGNING_STREAMS 16)
+    signing_setups: int = 0  # SETUP_SIGNING taken (a key set, or signing turned off)
+    signing_refused: int = 0  # SETUP_SIGNING refused: armed, or the key could not be saved
 
     @property
     def rx_dropped(self) -> int:
         """Datagrams or messages dropped as malformed or unknown."""
         return self.rx_bad + self.rx_truncated + self.rx_unknown
+
+    @property
+    def rx_signing_dropped(self) -> int:
+        """Frames dropped by the signing checks."""
+        return (
+            self.rx_unsigned + self.rx_bad_signature + self.rx_replayed + self.rx_stale
+            + self.rx_signing_streams_full
+        )  # fmt: skip
 
 
 @dataclass
@@ -210,9 +227,11 @@ class Autopilot:
         model: VehicleModel | None = None,
         boot_unix_s: float = 0.0,
         readiness: ReadinessProfile | None = None,
+        signing: Signing | None = None,
     ) -> None:
         """``readiness``: the stage times (default: the flavour's fast profile scaled to
-        ``ready_delay_s``, the simulated seconds until arming in GUIDED/OFFBOARD is allowed)."""
+        ``ready_delay_s``, the simulated seconds until arming in GUIDED/OFFBOARD is allowed).
+        ``signing``: the MAVLink 2 signing state (default: no key, kept in memory only)."""
         if not 1 <= sysid <= 255:
             raise ValueError(f"system id {sysid} not in 1..255")
         if not (math.isfinite(ready_delay_s) and ready_delay_s >= 0.0):
@@ -268,6 +287,7 @@ class Autopilot:
         # PX4 flavour, --px4-response sih: SIH's velocity response for velocity setpoints.
         self._sih = SihVelocityResponse() if getattr(flavour, "response", "paper") == "sih" else None
         self.failsafes = make_failsafes(flavour)
+        self.signing = signing if signing is not None else Signing()
 
     # ------------------------------------------------------------------ state read-outs
     @property
@@ -1229,6 +1249,32 @@ class Autopilot:
             return []
         return [self._codec.timesync_encode(int(self.t_s * 1e9), msg.ts1)]
 
+    def _on_setup_signing(self, msg, link) -> list:
+        """GCS_MAVLINK::handle_setup_signing (ArduPilot; this PX4 has no signing). No ack exists:
+        refused while armed with a STATUSTEXT, else the key and timestamp are saved and in force
+        on every link at once; 32 zero bytes and timestamp 0 turn signing off."""
+        if self.flavour.name != "ardupilot":
+            self.counters.rx_unhandled += 1
+            return []
+        if not self._for_me(msg):
+            return []
+        if self.armed:
+            self.counters.signing_refused += 1
+            self.statustext("ERROR: Won't setup signing when armed", MAV_SEVERITY_WARNING)
+            return []
+        key = bytes(msg.secret_key)
+        if len(key) != KEY_BYTES:  # pymavlink gives the uint8_t[32] as 32 ints
+            self.counters.signing_refused += 1
+            return []
+        try:
+            self.signing.setup(key, int(msg.initial_timestamp))
+        except OSError:
+            self.counters.signing_refused += 1
+            self.statustext("ERROR: Failed to save signing key", MAV_SEVERITY_WARNING)
+            return []
+        self.counters.signing_setups += 1
+        return []
+
     def _on_request_data_stream(self, msg, link) -> list:
         if not self._for_me(msg):
             return []
@@ -1251,6 +1297,7 @@ _HANDLERS = {
     "MISSION_COUNT": Autopilot._on_mission_count,
     "TIMESYNC": Autopilot._on_timesync,
     "REQUEST_DATA_STREAM": Autopilot._on_request_data_stream,
+    "SETUP_SIGNING": Autopilot._on_setup_signing,
 }
 
 _COMMANDS = {

@@ -24,6 +24,14 @@ does), which every MAVLink parser handles.
 Inbound: pymavlink's ``parse_buffer`` on each datagram with a fresh parser state, robust
 parsing on. Malformed, truncated, bad-CRC and unknown-id data is counted and dropped; an
 exception anywhere in handling is counted, never raised into the event loop.
+
+**Signing** (sitl.signing, ArduPilot's rules): once the vehicle has a key, every frame it sends
+is signed (link id = the link's index in ``links``, one timestamp for the vehicle), and every
+frame received is checked before it is handled: unsigned, wrongly signed, replayed and stale
+frames are counted and dropped. pymavlink's parser runs with signing off (it parses signed
+frames all the same) and the check is sitl.signing's, which records a stream's timestamp only
+after the signature is good. While signing is on, a datagram moves a link's reply address
+("whoever talked last", PX4's first peer) only if it carries a frame that passed the checks.
 """
 
 from __future__ import annotations
@@ -85,13 +93,14 @@ class TelemetrySchedule:
 class Link(LinkContext):
     """One destination: socket + address + its own codec sequence and stream schedule."""
 
-    def __init__(self, name: str, endpoint: VehicleEndpoint, addr: Address | None) -> None:
+    def __init__(self, name: str, endpoint: VehicleEndpoint, addr: Address | None, link_id: int = 0) -> None:
         self.name = name
         self.endpoint = endpoint
         self.addr = addr
         self.transport: asyncio.DatagramTransport | None = None
         ap = endpoint.autopilot
         self.mav = mavlink.MAVLink(None, ap.sysid, ap.compid)
+        self.mav.signing.link_id = link_id  # signing: ArduPilot's link id is the channel number
         self.schedule = TelemetrySchedule(default_intervals_s(ap), streamable(ap))
         self._pending: list[bytes] = []
         self._pending_len = 0
@@ -124,7 +133,15 @@ class Link(LinkContext):
     def queue(self, msg) -> None:
         """Pack ``msg`` with this link's sequence number and add it to the pending datagram."""
         mav = self.mav
-        b = msg.pack(mav)  # pack() does not advance seq (mav.send would, with more overhead)
+        sg = self.endpoint.autopilot.signing
+        if sg.key is not None:  # signed with the vehicle's one clock (pack() moves it up by one)
+            s = mav.signing
+            s.secret_key, s.sign_outgoing, s.timestamp = sg.key, True, sg.timestamp
+            b = msg.pack(mav)
+            sg.timestamp = s.timestamp
+        else:
+            mav.signing.sign_outgoing = False
+            b = msg.pack(mav)  # pack() does not advance seq (mav.send would, with more overhead)
         mav.seq = (mav.seq + 1) & 0xFF
         if self._pending_len + len(b) > MAX_DATAGRAM_BYTES:
             self.flush()
@@ -194,15 +211,16 @@ class VehicleEndpoint:
         self.out_bind_host = out_bind_host
         self.listen_addr: Address | None = None  # actual, after start
         self.out_local_addr: Address | None = None
-        self.out_link = Link("out", self, out_addr) if out_addr is not None and not first_peer else None
-        self.out_reply_link = Link("out-reply", self, None)
-        self.listen_link = Link("listen", self, out_addr if first_peer else None)
+        self.out_link = Link("out", self, out_addr, 0) if out_addr is not None and not first_peer else None
+        self.out_reply_link = Link("out-reply", self, None, 2)
+        self.listen_link = Link("listen", self, out_addr if first_peer else None, 0 if first_peer else 1)
         links = (self.listen_link,) if first_peer else (self.out_link, self.listen_link, self.out_reply_link)
         self._links = tuple(link for link in links if link is not None)
         self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
         self._cache: dict[int, object] = {}
         self._next_due = 0.0  # earliest stream due on any active link, simulated s
         self._error_reported = False
+        self._utc_set = False  # signing: the timestamp raised to UTC once the GPS has a fix
 
     @property
     def links(self) -> tuple[Link, ...]:
@@ -231,36 +249,43 @@ class VehicleEndpoint:
     def close(self) -> None:
         for link in self.links:
             link.flush()
+        self.autopilot.signing.save()  # the timestamp, on exit too
         for link in (self.listen_link, self.out_link):
             if link is not None and link.transport is not None:
                 link.transport.close()
 
     # inbound -------------------------------------------------------------------------------
-    def _link_for(self, kind: str, addr) -> Link:
-        addr = (addr[0], addr[1])
+    def _link_for(self, kind: str, addr: Address) -> Link:
+        """The link a datagram from ``addr`` on socket ``kind`` belongs to."""
+        if self.first_peer or kind == "listen":
+            return self.listen_link
+        if self.out_link is not None and addr == self.out_addr:
+            return self.out_link
+        return self.out_reply_link
+
+    def _claim(self, link: Link, addr: Address) -> None:
+        """``addr`` talked on ``link``: it becomes where the link sends (PX4: the first peer only)."""
         if self.first_peer:
-            link = self.listen_link
             if self.peer is None:  # PX4: the first sender becomes the partner for good
                 self.peer = addr
                 link.addr = addr
                 self._next_due = 0.0
-            return link
-        if kind == "listen":
-            link = self.listen_link
-        elif self.out_link is not None and addr == self.out_addr:
-            return self.out_link
-        else:
-            link = self.out_reply_link
+            return
+        if link is self.out_link:
+            return  # the fixed address
         if link.addr is None:
             self._next_due = 0.0  # a link just became active: its streams start now
         link.addr = addr  # answer whoever talked last
-        return link
 
     def datagram_received(self, kind: str, data: bytes, addr) -> None:
         ap = self.autopilot
         c = ap.counters
         c.rx_datagrams += 1
+        addr = (addr[0], addr[1])
         link = self._link_for(kind, addr)
+        claimed = not ap.signing.active
+        if claimed:
+            self._claim(link, addr)  # signing off: any datagram counts as talking
         p = self._parsers[kind]
         # Fresh parser state per datagram: a truncated message must not eat the next datagram.
         p.buf = bytearray()
@@ -282,6 +307,13 @@ class VehicleEndpoint:
             if mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:
                 c.rx_unknown += 1
                 continue
+            why = ap.signing.check(m.get_msgbuf(), mid, m.get_srcSystem(), m.get_srcComponent())
+            if why is not None:
+                setattr(c, why, getattr(c, why) + 1)
+                continue
+            if not claimed:
+                claimed = True
+                self._claim(link, addr)  # a frame that passed the signing checks
             c.rx_messages += 1
             try:
                 replies = ap.handle(m, link)
@@ -314,6 +346,12 @@ class VehicleEndpoint:
     def after_step(self) -> None:
         """Send what is due at the autopilot's current simulated time on every active link."""
         ap = self.autopilot
+        sg = ap.signing
+        if not self._utc_set and ap.gps_fixed:  # AP_RTC set from GPS: update_signing_timestamp
+            self._utc_set = True
+            sg.utc_update(ap.boot_unix_s + ap.t_s)
+        if sg.key is not None:
+            sg.tick(ap.t_s)
         if ap.outbox:
             self._drain_outbox()
         t = ap.t_s

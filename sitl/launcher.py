@@ -19,6 +19,12 @@ Ctrl-C or SIGTERM; then it prints each vehicle's counters on stderr and exits 0.
 
 ``ready_delay`` is the simulated time at which arming in GUIDED/OFFBOARD becomes possible
 (41.44 with ``--readiness arducopter``).
+
+MAVLink 2 signing (ardupilot flavour, sitl.signing): SETUP_SIGNING sets a vehicle's key. With
+``--signing-key-file PATH`` the key and its timestamp are kept there and loaded at start (a
+restarted vehicle keeps signing with its key); PATH is a directory (an existing one, or a path
+ending in "/", created) holding ``signing-key-<sysid>.bin`` per vehicle, or, for one vehicle, the
+file itself. Without it a key lives in memory only.
 """
 
 from __future__ import annotations
@@ -27,12 +33,14 @@ import argparse
 import asyncio
 import contextlib
 import math
+import os
 import re
 import signal
 import socket
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.endpoint import VehicleEndpoint
@@ -40,6 +48,7 @@ from sitl.flavours import FLAVOURS, make_flavour
 from sitl.frames import Geodetic, homes_along_east
 from sitl.px4_response import RESPONSES
 from sitl.readiness import ARDUCOPTER, PROFILES, PX4_SIH, ReadinessProfile, make_profile
+from sitl.signing import KeyFileError, Signing
 from sitl.simclock import SimClock
 
 DEFAULT_HOME = "-35.363261,149.165230,584"  # ArduPilot SITL's default location (CMAC)
@@ -187,7 +196,40 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="--readiness fast: simulated s until arming in GUIDED/OFFBOARD is allowed (default 2)",
     )
+    p.add_argument(
+        "--signing-key-file", default=None, metavar="PATH",
+        help="ardupilot flavour: keep each vehicle's MAVLink signing key (set by SETUP_SIGNING) and "
+        "its timestamp here, and load it at start: a directory (existing, or PATH ending in /) for "
+        "signing-key-<sysid>.bin per vehicle, or one file for --count 1 (default: keys in memory only)",
+    )  # fmt: skip
     return p
+
+
+def signing_key_paths(path: str | None, count: int, flavour: str) -> list[Path | None]:
+    """Vehicle i's key file for ``--signing-key-file`` (None each without it)."""
+    if path is None:
+        return [None] * count
+    if flavour != "ardupilot":
+        raise LaunchError(
+            f"--signing-key-file needs --flavour ardupilot (PX4 here has no signing), not {flavour}"
+        )
+    p = Path(path).expanduser()
+    if p.is_dir() or path.endswith(("/", os.sep)):
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise LaunchError(
+                f"--signing-key-file {path}: cannot create the directory: {e.strerror or e}"
+            ) from None
+        return [p / f"signing-key-{i + 1}.bin" for i in range(count)]
+    if count != 1:
+        raise LaunchError(
+            f"--signing-key-file {path}: one file holds one vehicle's key, but --count is {count} "
+            "(give a directory: an existing one, or a path ending in /)"
+        )
+    if not p.parent.is_dir():
+        raise LaunchError(f"--signing-key-file {path}: no directory {p.parent}")
+    return [p]
 
 
 class Plan:
@@ -226,6 +268,7 @@ class Plan:
         if args.out_base != 0 and not 1 <= args.out_base <= 65535 - 10 * (count - 1):
             raise LaunchError(f"--out-base: {args.out_base} (+10 x {count - 1}) not in 1..65535 (0 = off)")
         gcs = parse_hostport(args.gcs, "--gcs") if args.gcs is not None else None
+        self.signing_key_paths = signing_key_paths(args.signing_key_file, count, args.flavour)
         self.ports = args.ports
         self.px4_response = args.px4_response
         if args.px4_response != "paper" and args.flavour != "px4":
@@ -304,7 +347,10 @@ def counters_line(ep: VehicleEndpoint) -> str:
         f"sitl: vehicle {ep.autopilot.sysid}: rx {c.rx_datagrams} datagrams / {c.rx_messages} messages, "
         f"dropped bad={c.rx_bad} truncated={c.rx_truncated} unknown={c.rx_unknown}, "
         f"setpoints ok={c.setpoints_accepted} rejected={c.setpoints_rejected} ignored={c.setpoints_ignored}, "
-        f"tx {c.tx_datagrams} datagrams / {c.tx_messages} messages, tx errors {c.tx_errors}"
+        f"tx {c.tx_datagrams} datagrams / {c.tx_messages} messages, tx errors {c.tx_errors}, "
+        f"signing={'on' if ep.autopilot.signing.active else 'off'} setups={c.signing_setups} "
+        f"refused={c.signing_refused} dropped unsigned={c.rx_unsigned} bad_signature={c.rx_bad_signature} "
+        f"replayed={c.rx_replayed} stale={c.rx_stale} streams_full={c.rx_signing_streams_full}"
     )
 
 
@@ -313,12 +359,17 @@ def make_vehicles(plan: Plan, boot_unix_s: float | None = None) -> list[VehicleE
     boot = time.time() if boot_unix_s is None else boot_unix_s
     eps = []
     for i in range(plan.count):
+        try:
+            signing = Signing(plan.signing_key_paths[i])
+        except KeyFileError as e:
+            raise LaunchError(f"--signing-key-file: {e}") from None
         ap = Autopilot(
             i + 1,
             make_flavour(plan.flavour, plan.px4_response),
             plan.homes[i],
             boot_unix_s=boot,
             readiness=plan.readiness,
+            signing=signing,
         )
         eps.append(
             VehicleEndpoint(
@@ -337,6 +388,10 @@ async def run(plan: Plan, stop: asyncio.Event | None = None) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(sig, stop.set)
     eps = make_vehicles(plan)
+    for ep in eps:
+        sg = ep.autopilot.signing
+        if sg.active:
+            print(f"sitl: vehicle {ep.autopilot.sysid}: signing with the key in {sg.store}", file=sys.stderr)
     try:
         for ep in eps:
             await ep.start()
