@@ -30,8 +30,9 @@ is signed (link id = the link's index in ``links``, one timestamp for the vehicl
 frame received is checked before it is handled: unsigned, wrongly signed, replayed and stale
 frames are counted and dropped. pymavlink's parser runs with signing off (it parses signed
 frames all the same) and the check is sitl.signing's, which records a stream's timestamp only
-after the signature is good. While signing is on, a datagram moves a link's reply address
-("whoever talked last", PX4's first peer) only if it carries a frame that passed the checks.
+after the signature is good. Where a link sends does not depend on signing: any datagram on the
+listen port still makes its sender the one answered (a client that has just been given the key
+must hear the vehicle's newer timestamps to catch up with them, as it would on ArduPilot's links).
 """
 
 from __future__ import annotations
@@ -283,9 +284,7 @@ class VehicleEndpoint:
         c.rx_datagrams += 1
         addr = (addr[0], addr[1])
         link = self._link_for(kind, addr)
-        claimed = not ap.signing.active
-        if claimed:
-            self._claim(link, addr)  # signing off: any datagram counts as talking
+        self._claim(link, addr)
         p = self._parsers[kind]
         # Fresh parser state per datagram: a truncated message must not eat the next datagram.
         p.buf = bytearray()
@@ -311,9 +310,6 @@ class VehicleEndpoint:
             if why is not None:
                 setattr(c, why, getattr(c, why) + 1)
                 continue
-            if not claimed:
-                claimed = True
-                self._claim(link, addr)  # a frame that passed the signing checks
             c.rx_messages += 1
             try:
                 replies = ap.handle(m, link)
