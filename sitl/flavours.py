@@ -6,7 +6,7 @@ parameters, limits, timeouts and refusal codes its real autopilot has.
 
 * ``ardupilot``: ArduCopter mode numbers (STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 6,
   LAND 9, POSHOLD 16, BRAKE 17); take-off only from GUIDED/LOITER/ALT_HOLD/POSHOLD with
-  NAV_TAKEOFF param7 = altitude above home; a velocity target expires GUID_TIMEOUT (3 s) after
+  NAV_TAKEOFF param7 = altitude above home; a velocity target expires GUID_TIMEOUT (default 3 s) after
   the last one; refusals answer MAV_RESULT_FAILED with "Arm: ..." STATUSTEXTs (the failing
   pre-arm checks, sitl.readiness), as ArduCopter does. GCS failsafe: FS_GCS_ENABLE (off),
   FS_GCS_TIMEOUT, FS_OPTIONS, MAV_GCS_SYSID (sitl.failsafes).
