@@ -40,6 +40,7 @@ from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY, Watcher, skip_if_bound
 from gcs_formation.autopilots import ArduCopterSitl
 from gcs_formation.autopilots.ardupilot import ardupilot_ports
 from gcs_formation.autopilots.common import mission_homes
+from gcs_formation.errors import FlightAborted
 from gcs_formation.figures import figures, table_header, table_row
 from gcs_formation.mavlink import mavlink2 as mav2
 from gcs_formation.mavlink import parse_connection_string
@@ -145,23 +146,32 @@ def test_sigkill_of_the_station_mid_mission_and_real_arducopter_lands_by_itself(
 
 @pytest.mark.wellknown_ports
 @pytest.mark.timeout(FLY_TIMEOUT_S + 60)
-def test_a_signed_flight_over_serial1_and_a_forged_disarm_changes_nothing(tmp_path):
+@pytest.mark.parametrize("signed", [True, False], ids=["signed", "unsigned-control"])
+def test_a_signed_flight_over_serial1_and_a_forged_disarm_changes_nothing(signed, tmp_path):
     """Issue 10: the station's link on SERIAL1 (ArduPilot takes unsigned frames on channel 0
-    whatever its key), SETUP_SIGNING to each, then a third program's unsigned force-disarm to
-    the flying R1, sent to R1's own address: ArduCopter drops it, the flight lands in formation."""
+    whatever its key), SETUP_SIGNING to each, then a third program on R1's SERIAL2 link sends the
+    flying R1 an unsigned force-disarm with the station's system id: ArduCopter drops it and the
+    flight lands in formation. The control, unsigned, shows the same forgery obeyed: R1 disarms
+    in the air and the flight aborts. (ArduCopter SITL's udpclient sockets are connected: they take
+    datagrams only from their own destination, so the third party listens on R1's SERIAL2 port.)"""
     key = hashlib.sha256(b"gcs-formation real arducopter").digest()
     plan = mission_homes(load_mission(PAPER), 3)
+    third = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    third.bind(("127.0.0.1", 0))
+    third.settimeout(5.0)
+    base2 = third.getsockname()[1]  # R1's SERIAL2 sends here (R2, R3: +10, +20, nobody listens)
     sitl = ArduCopterSitl(
-        BINARY, DEFAULTS, plan.homes, 1.0, tmp_path / "sitl", OUT_BASE, INSTANCE_BASE, serial=1
-    )
+        BINARY, DEFAULTS, plan.homes, 1.0, tmp_path / "sitl", OUT_BASE, INSTANCE_BASE, serial=1,
+        serial2_base=base2,
+    )  # fmt: skip
     forged = mav2.MAVLink(None, srcSystem=255, srcComponent=190)  # the station's own ids
     disarm = forged.command_long_encode(1, 1, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
-    with ports_for_us(sitl.out_ports, sitl.instances), sitl:
+    with third, ports_for_us(sitl.out_ports, sitl.instances), sitl:
         endpoints = [parse_connection_string(s) for s in sitl.vehicles_arg.split(",")]
+        config = FlightConfig(signing_key=key if signed else None)
         station = Station(
-            load_mission(PAPER), endpoints, tmp_path / "fly", FlightConfig(signing_key=key),
-            StatusLine(io.StringIO(), tty=False),
-        )  # fmt: skip
+            load_mission(PAPER), endpoints, tmp_path / "fly", config, StatusLine(io.StringIO(), tty=False)
+        )
 
         async def scenario():
             task = asyncio.ensure_future(fly(station, plots=False))
@@ -169,14 +179,21 @@ def test_a_signed_flight_over_serial1_and_a_forged_disarm_changes_nothing(tmp_pa
             while station.report.mission_time_s < 5.0 and not task.done():
                 assert time.monotonic() < deadline, "the mission did not start"
                 await asyncio.sleep(0.1)  # polling the report, not a synchronisation
-            r1 = station.links[0].peer_address
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                for _ in range(20):
-                    s.sendto(disarm.pack(forged), r1)
-            return await task
+            _, r1 = await asyncio.to_thread(third.recvfrom, 2048)  # R1's SERIAL2 address
+            for _ in range(20):
+                third.sendto(disarm.pack(forged), r1)
+            try:
+                return await task
+            except FlightAborted as e:
+                return e
 
-        report = asyncio.run(scenario())
+        result = asyncio.run(scenario())
         sitl.poll()
+    if not signed:
+        assert isinstance(result, FlightAborted) and "R1" in str(result), repr(result)
+        print(f"\nunsigned control: the forged disarm was obeyed: {result}")
+        return
+    report = result
     assert report.outcome == "landed" and report.exit_code == 0, report.reason
     assert report.verdict["in_formation"], report.verdict
     sig = report.signing

@@ -122,6 +122,7 @@ class ArduCopterSitl(SitlInstances):
         model: str = "quad",
         stop_grace_s: float = STOP_GRACE_S,
         serial: int = 0,
+        serial2_base: int | None = None,
     ) -> None:
         """``serial``: the SERIALn port that carries the station's link (0 or 1). ArduPilot takes
         unsigned frames on channel 0 whatever its key (GCS_Signing.cpp accept_unsigned_callback,
@@ -129,6 +130,9 @@ class ArduCopterSitl(SitlInstances):
         if serial not in (0, 1):
             raise UserError(f"--serial: 0 or 1, got {serial!r}")
         self.serial = serial
+        # A second ground station's link on SERIAL2, instance i to 127.0.0.1:serial2_base+10i
+        # (e.g. MAVProxy, or a test's third party); None: none.
+        self.serial2_base = serial2_base
         self.binary = check_executable(binary, "--binary", "the ArduCopter SITL: build/sitl/bin/arducopter")
         if defaults is None:
             found = find_defaults(self.binary)
@@ -168,8 +172,11 @@ class ArduCopterSitl(SitlInstances):
             str(self.binary), "--model", self.model, "--speedup", f"{self.speedup:g}",
             f"-I{self.instances[i]}", "--sysid", str(self.sysids[i]),
             "--home", f"{format_home(self.homes[i])},0", "--defaults", str(self.defaults),
-            *self._serials(f"udpclient:127.0.0.1:{self.out_ports[i]}"), "--serial2", "none:",
+            *self._serials(f"udpclient:127.0.0.1:{self.out_ports[i]}"), "--serial2", self._serial2(i),
         ]  # fmt: skip
+
+    def _serial2(self, i: int) -> str:
+        return "none:" if self.serial2_base is None else f"udpclient:127.0.0.1:{self.serial2_base + 10 * i}"
 
     def _serials(self, station: str) -> list[str]:
         links = [station, "none:"] if self.serial == 0 else ["none:", station]
