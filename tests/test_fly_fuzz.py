@@ -1,0 +1,76 @@
+"""A flight under a flood of hostile datagrams at the station's own ports: it completes and lands
+in formation, and the junk is counted, never obeyed.
+
+The station listens (``udpin``) on the ports the three emulated vehicles send to, as it does for
+ArduCopter SITL, so anybody on the machine can reach them. A second process
+(tests/fuzz_datagrams.py) sends 10^5 datagrams there during the flight: random bytes, truncated
+frames, oversized datagrams and CRC-valid frames of random messages from system ids other than
+the vehicles'. (With signing on, frames from any system id: tests/test_fly_signed.py.)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from test_fly_helpers import ORIGIN, PAPER, ROOT, SPEC6_FINAL_XY, SitlProcess, free_out_base, paper_homes
+
+from gcs_formation.mavlink import parse_connection_string
+from gcs_formation.mission import load_mission
+from gcs_formation.station.flight import FlightConfig, Station, fly
+from gcs_formation.station.status import StatusLine
+
+COUNT = 100_000
+SPEEDUP = 2.0  # the fuzz costs the station ~5 CPU s; at 2x the flight has ~20 wall s to absorb it
+
+
+@pytest.mark.timeout(180)
+def test_a_flight_under_100000_hostile_datagrams_completes_and_lands_in_formation(tmp_path):
+    q = free_out_base()
+    ports = [q + 10 * i for i in range(3)]
+    with SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as _sitl:
+        eps = [parse_connection_string(f"udpin:127.0.0.1:{p}") for p in ports]
+        station = Station(
+            load_mission(PAPER),
+            eps,
+            tmp_path,
+            FlightConfig(origin=ORIGIN),
+            StatusLine(io.StringIO(), tty=False),
+        )
+
+        async def scenario():
+            task = asyncio.ensure_future(fly(station, plots=False))
+            while len(station.links) < 3:
+                assert not task.done(), "the flight ended before its links opened"
+                await asyncio.sleep(0.01)  # polling for the sockets, not a synchronisation
+            fuzz = await asyncio.create_subprocess_exec(
+                sys.executable, str(ROOT / "tests" / "fuzz_datagrams.py"),
+                "--ports", ",".join(map(str, ports)), "--count", str(COUNT), "--seconds", "12",
+                "--kinds", "random,truncated,oversized,foreign", "--avoid", "1,2,3", "--seed", "9",
+                stdout=subprocess.PIPE,
+            )  # fmt: skip
+            try:
+                report = await task
+            finally:
+                out, _ = await asyncio.wait_for(fuzz.communicate(), 60)
+            return report, json.loads(out.decode().splitlines()[-1])
+
+        report, sent = asyncio.run(scenario())
+
+    assert sent["total"] == COUNT, sent  # all of it went out while the station flew
+    assert report.outcome == "landed" and report.exit_code == 0, report.reason
+    assert report.verdict["in_formation"], report.verdict
+    landed = np.array(report.landed_positions_enu_m)
+    assert np.all(np.linalg.norm(landed[:, :2] - SPEC6_FINAL_XY, axis=1) <= 0.15)
+    links = report.links
+    bad = sum(c["bad"] for c in links.values())
+    unknown = sum(c["unknown"] for c in links.values())
+    # The junk reached the parser and was counted: every random / truncated / oversized datagram
+    # holds at least one bad or cut frame (a random one may also hide a valid-looking frame).
+    assert bad >= 0.5 * (sent["sent"]["random"] + sent["sent"]["truncated"]), (bad, sent)
+    assert unknown >= 0 and sum(c["rx"] for c in links.values()) >= sent["sent"]["foreign"]
