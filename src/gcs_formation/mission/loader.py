@@ -6,6 +6,10 @@ The schema is documented in docs/notes-mission.md and demonstrated by configs/pa
 from __future__ import annotations
 
 import math
+import os
+import re
+import stat
+import sys
 import tomllib
 from pathlib import Path
 
@@ -35,26 +39,146 @@ _ORIENTATION_KEYS = ("phi_deg", "phi_rad", "theta_deg", "theta_rad", "psi_deg", 
 _CHECK_DT_S = 0.01  # s, the preflight sampling of the centroid reference
 _CHECK_CHUNK = 100_000  # samples per evaluation (~7 MB of arrays)
 MAX_SAMPLES = 20_000_000  # per phase (~3 s of checking); beyond it the analytic bound decides
+MAX_CHECK_WORK = 100_000_000
+"""Samples x (terms + 2) over the whole mission, each evaluation counting _CALL_WORK samples
+more and each phase _PHASE_WORK (~3.5 s of checking at ~35 ns each; a day-long mission with 9
+terms is 95 million). Beyond it the analytic bound decides the remaining phases: a 1 MiB file
+of 30 000 terms over a day, or of 15 000 short phases sharing 15 000 terms, would otherwise
+take hours."""
+_CALL_WORK = 350  # one evaluation of a term costs as much as ~350 samples (numpy's per-call overhead)
+_PHASE_WORK = 4_000  # and the checks of one sampled phase ~4000 (~150 us)
 DEFAULT_MAX_ACCEL_M_S2 = 3.0
 """[flight] max_accel_m_s2 when not given: about what a multirotor's position controller allows
 (ArduCopter's WPNAV_ACCEL is 2.5 m/s^2); the paper mission needs 1.0."""
 
 
-def read_toml(path: Path) -> dict:
-    """Parse `path` as TOML; missing, unreadable, non-UTF-8 or malformed files raise MissionError."""
+MAX_FILE_BYTES = 1 << 20
+"""Largest mission file read, bytes (1 MiB; configs/paper.toml is 5 kB): a bigger file is refused
+before it is read. The slowest TOML found parses at about 3 s per MiB."""
+MAX_NESTING = 32
+"""Deepest TOML nesting accepted: arrays and inline tables inside each other, or parts of one
+dotted key (a mission needs 3 and 3). tomllib recurses per level (a few thousand levels exhaust
+the interpreter's stack: RecursionError) and takes time quadratic in a key's parts (a key of
+100 000 parts takes minutes), so deeper files are refused before tomllib sees them."""
+
+_FILE_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
+_O_FLAGS = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+
+
+def _check_stat(path: Path, st: os.stat_result, too_big: str) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        kind = next((name for test, name in _FILE_KINDS if test(st.st_mode)), "not a regular file")
+        raise MissionError(path, None, f"is {kind}, not a mission file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise MissionError(path, None, f"is {st.st_size} bytes, {too_big}")
+
+
+def read_bytes(path: Path) -> bytes:
+    """The bytes of a regular file of at most MAX_FILE_BYTES; MissionError otherwise.
+
+    Anything but a regular file is refused from its `stat`, without opening it: opening a FIFO
+    blocks until a writer comes, reading a device may never end, and opening a serial port may
+    reset what is on it. The open is non-blocking in case the path changes in between.
+    """
+    too_big = f"over the {MAX_FILE_BYTES}-byte (1 MiB) limit of a mission file"
     try:
-        raw = path.read_bytes()
+        _check_stat(path, os.stat(path), too_big)
+        fd = os.open(path, _O_FLAGS)
+        with open(fd, "rb") as f:
+            _check_stat(path, os.fstat(fd), too_big)  # what was opened
+            raw = f.read(MAX_FILE_BYTES + 1)  # never more, whatever st_size said
     except FileNotFoundError:
         raise MissionError(path, None, "mission file not found") from None
-    except IsADirectoryError:
-        raise MissionError(path, None, "is a directory, not a mission file") from None
     except OSError as e:
-        raise MissionError(path, None, f"cannot read mission file: {e.strerror}") from None
+        raise MissionError(path, None, f"cannot read mission file: {e.strerror or e}") from None
+    except ValueError:  # os.stat("a\0b")
+        raise MissionError(path, None, "cannot read mission file: its name holds a NUL character") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise MissionError(path, None, f"is more than {MAX_FILE_BYTES} bytes, {too_big}")
+    return raw
+
+
+_SCAN = re.compile(r"""["'#\[\]{}.=,\n]""")
+_STRING = {  # TOML's four strings, from their opening quote(s); possessive: no backtracking
+    '"""': re.compile(r'"""(?:[^"\\]|\\[\s\S]|""?(?!"))*+"""(?:""?)?'),
+    "'''": re.compile(r"'''(?:[^']|''?(?!'))*+'''(?:''?)?"),
+    '"': re.compile(r'"(?:[^"\\\n]|\\.)*+"'),
+    "'": re.compile(r"'[^'\n]*+'"),
+}
+
+
+def nesting_too_deep(text: str) -> str | None:
+    """Where `text` nests deeper than MAX_NESTING, in words ("line 3: ..."), or None.
+
+    A linear scan that knows TOML's strings and comments: it counts open brackets (arrays,
+    inline tables, table headers) and the dots of a key. At an unterminated string it stops;
+    tomllib then reports the string (the text before it has been checked).
+    """
+    depth = dots = 0
+    pos = 0
+    while m := _SCAN.search(text, pos):
+        c = m.group()
+        pos = m.end()
+        if c == "#":
+            pos = text.find("\n", pos)
+            if pos < 0:
+                break
+        elif c in "\"'":
+            quote = c * 3 if text.startswith(c * 3, m.start()) else c
+            string = _STRING[quote].match(text, m.start())
+            if string is None:
+                break
+            pos = string.end()
+        elif c in "[{":
+            depth += 1
+            dots = 0
+            if depth > MAX_NESTING:
+                line = text.count("\n", 0, m.start()) + 1
+                return f"line {line}: arrays, inline tables or table headers in each other"
+        elif c in "]}":
+            depth = max(depth - 1, 0)
+            dots = 0
+        elif c == ".":
+            dots += 1
+            if dots >= MAX_NESTING:
+                line = text.count("\n", 0, m.start()) + 1
+                return f"line {line}: a dotted key of more than {MAX_NESTING} parts"
+        else:  # "=", "," or a newline: the end of a key
+            dots = 0
+    return None
+
+
+def read_toml(path: Path) -> dict:
+    """Parse `path` as TOML; missing, unreadable, oversized, non-UTF-8, too deeply nested or
+    malformed files raise MissionError."""
+    raw = read_bytes(path)
     try:
-        return tomllib.loads(raw.decode("utf-8"))
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise MissionError(path, None, f"not UTF-8 text (bad byte at offset {e.start})") from None
+    if (nul := text.find("\0")) >= 0:  # never valid in TOML, even in a comment or string
+        raise MissionError(path, None, f"not a text file (a NUL byte at offset {nul})")
+    if text.startswith("\ufeff"):
+        raise MissionError(path, None, "starts with a byte order mark (U+FEFF): save it as UTF-8 without one")
+    if where := nesting_too_deep(text):
+        raise MissionError(path, None, f"TOML nested deeper than {MAX_NESTING} levels ({where})")
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
+        raise MissionError(path, None, f"not valid TOML: {e}") from None
+    except RecursionError:  # not after nesting_too_deep, unless called with little stack left
+        raise MissionError(path, None, "TOML nested too deeply to parse") from None
+    except ValueError as e:  # int("1" * 5000): Python reads at most sys.get_int_max_str_digits() digits
+        limit = sys.get_int_max_str_digits()
+        if long := re.search(rf"[0-9_]{{{limit + 1},}}", text):
+            line = text.count("\n", 0, long.start()) + 1
+            raise MissionError(path, None, f"line {line}: an integer of more than {limit} digits") from None
         raise MissionError(path, None, f"not valid TOML: {e}") from None
 
 
@@ -180,21 +304,33 @@ def _phases(root: Table, end_s: float) -> tuple[Phase, ...]:
             Phase(
                 name=t.string("name", default=f"phase {i}"),
                 start_s=start,
-                centroid=_centroid(c) if c else prev.centroid,  # type: ignore[union-attr]
+                centroid=_centroid(c, end_s) if c else prev.centroid,  # type: ignore[union-attr]
                 shape=_shape(s) if s else prev.shape,  # type: ignore[union-attr]
                 orientation=_orientation(o) if o else prev.orientation,  # type: ignore[union-attr]
                 centroid_feedforward=t.boolean("centroid_feedforward", default=True),
             )
         )
+        with np.errstate(all="ignore"):
+            depth = phases[-1].depth_below_centroid_m
+        if not math.isfinite(depth):  # distances near the largest float: inf - inf
+            shape = phases[-1].shape
+            raise MissionError(
+                t.file,
+                t.key("shape") if s else t.path,
+                f"too large: the formation of d1_m = {shape.d1_m:g}, d2_m = {shape.d2_m:g} overflows a float",
+            )
     return tuple(phases)
 
 
-def _centroid(t: Table) -> CentroidReference:
-    return CentroidReference(*(_axis(t, k) for k in ("x", "y", "z")))
+def _centroid(t: Table, end_s: float) -> CentroidReference:
+    return CentroidReference(*(_axis(t, k, end_s) for k in ("x", "y", "z")))
 
 
-def _axis(t: Table, key: str) -> AxisSignal:
-    """A centroid axis: a number (constant, m) or {constant_m = .., terms = [{..}, ..]}."""
+def _axis(t: Table, key: str, end_s: float) -> AxisSignal:
+    """A centroid axis: a number (constant, m) or {constant_m = .., terms = [{..}, ..]}.
+
+    Its value and derivatives stay finite floats up to `end_s` (a reference of inf or nan is
+    refused here, whatever the checks of the flight)."""
     if key not in t.data:
         raise t.fail(key, "missing (required): a number or a table {constant_m = ..., terms = [...]}")
     value = t.data[key]
@@ -211,15 +347,37 @@ def _axis(t: Table, key: str) -> AxisSignal:
     terms = []
     for j, raw in enumerate(terms_raw):
         term = Table(t.file, a.key(f"terms[{j}]"), raw, _TERM_KEYS)
-        terms.append(
-            SinusoidTerm(
-                amplitude_m=term.number("amplitude_m"),
-                omega_rad_s=term.number("omega_rad_s"),
-                phase_rad=term.angle("phase", default=0.0).rad,
-                kind=term.string("kind", default="sin", choices=("sin", "cos")),  # type: ignore[arg-type]
-            )
+        sinusoid = SinusoidTerm(
+            amplitude_m=term.number("amplitude_m"),
+            omega_rad_s=term.number("omega_rad_s"),
+            phase_rad=term.angle("phase", default=0.0).rad,
+            kind=term.string("kind", default="sin", choices=("sin", "cos")),  # type: ignore[arg-type]
         )
-    return AxisSignal(constant_m=a.number("constant_m", 0.0), terms=tuple(terms))
+        amp, w = abs(sinusoid.amplitude_m), abs(sinusoid.omega_rad_s)
+        if not math.isfinite(w * end_s + abs(sinusoid.phase_rad)):
+            raise term.bad(
+                "omega_rad_s",
+                "too large: omega_rad_s * mission.end_s overflows a float",
+                sinusoid.omega_rad_s,
+            )
+        if not math.isfinite(amp * w * w):  # hence amp * w too
+            raise term.fail(
+                "amplitude_m",
+                f"too large: the term's acceleration amplitude_m * omega_rad_s^2 overflows a float "
+                f"(amplitude_m = {amp:g}, omega_rad_s = {w:g})",
+            )
+        terms.append(sinusoid)
+    signal = AxisSignal(constant_m=a.number("constant_m", 0.0), terms=tuple(terms))
+    sums = (
+        abs(signal.constant_m) + sum(abs(s.amplitude_m) for s in terms),
+        sum(abs(s.amplitude_m * s.omega_rad_s) for s in terms),
+        sum(abs(s.amplitude_m) * s.omega_rad_s * s.omega_rad_s for s in terms),
+    )
+    if not all(math.isfinite(x) for x in sums):
+        raise a.fail(
+            "terms", "too large: the sum of the terms' amplitudes (or their derivatives') overflows a float"
+        )
+    return signal
 
 
 def _shape(t: Table) -> Shape:
@@ -256,11 +414,19 @@ def _check_centroid_reference(m: Mission, *, acceleration: bool) -> None:
 
     Sampled every 10 ms, or 20 samples per period of the phase's fastest sinusoid if that is
     finer (10 ms would alias a fast term to zero), in chunks (a day-long mission is 8.6 million
-    samples). A phase that would need more than MAX_SAMPLES is judged by the analytic bound of
-    its terms instead (|c| + sum |A| per axis for positions, sum |A| w^2 for acceleration).
+    samples). A phase that would need more than MAX_SAMPLES, or more than what is left of
+    MAX_CHECK_WORK, is judged by the analytic bound of its terms instead (|c| + sum |A| per axis
+    for positions, sum |A| w^2 for acceleration). A value that is not a number (nan) fails.
     """
+    with np.errstate(over="ignore", invalid="ignore"):  # inf > limit fails as it should, silently
+        _check_phases(m, acceleration=acceleration)
+
+
+def _check_phases(m: Mission, *, acceleration: bool) -> None:
     fence = m.geofence or Geofence()
     bounds = [*m.phase_start_times.tolist(), m.end_s]
+    work_left = MAX_CHECK_WORK
+    facts: dict[int, _Facts] = {}  # by id: phases without a centroid table share the previous one
     for i, phase in enumerate(m.phases):
         accel_limit = m.flight_max_accel_m_s2 if acceleration and phase.centroid_feedforward else None
         limits = {  # quantity -> (what, limit key, limit, unit)
@@ -275,18 +441,24 @@ def _check_centroid_reference(m: Mission, *, acceleration: bool) -> None:
             continue
         floor = m.min_altitude_m + phase.depth_below_centroid_m
         key = f"phases[{i}].centroid"
-        axes = (phase.centroid.x, phase.centroid.y, phase.centroid.z)
-        w_max = max((abs(term.omega_rad_s) for ax in axes for term in ax.terms), default=0.0)
-        dt = min(_CHECK_DT_S, 2.0 * math.pi / (20.0 * w_max)) if w_max > 0 else _CHECK_DT_S
-        if (bounds[i + 1] - bounds[i]) / dt > MAX_SAMPLES:
-            peak = _analytic_peaks(axes, floor)
+        f = facts.get(id(phase.centroid))
+        if f is None:
+            f = facts[id(phase.centroid)] = _Facts(phase.centroid)
+        dt = min(_CHECK_DT_S, 2.0 * math.pi / (20.0 * f.w_max)) if f.w_max > 0 else _CHECK_DT_S
+        samples = (bounds[i + 1] - bounds[i]) / dt if dt > 0.0 else math.inf
+        calls = math.ceil(samples / _CHECK_CHUNK) if samples < math.inf else math.inf
+        work = (samples + _CALL_WORK * calls) * (2 + f.n_terms) + _PHASE_WORK
+        if samples > MAX_SAMPLES or work > work_left:
+            peak = f.peaks(floor)
+            why = "too fast to sample" if samples > MAX_SAMPLES else "too much to sample in one mission"
             for q, (what, limit_key, limit, unit) in limits.items():
-                if peak[q] > limit:
+                if not peak[q] <= limit:
                     raise MissionError(
                         m.source, key, f"reference {what} up to {peak[q]:.3g} {unit} (bound from its "
-                        f"terms, too fast to sample) > {limit_key} = {limit:g}",
+                        f"terms, {why}) > {limit_key} = {limit:g}",
                     )  # fmt: skip
             continue
+        work_left -= work
         for t0 in np.arange(bounds[i], bounds[i + 1], dt * _CHECK_CHUNK):
             t = np.arange(t0, min(t0 + dt * _CHECK_CHUNK, bounds[i + 1]), dt)
             p, _, a = phase.centroid.evaluate(t)
@@ -296,23 +468,36 @@ def _check_centroid_reference(m: Mission, *, acceleration: bool) -> None:
                 "accel": np.sqrt((a * a).sum(axis=0)),
             }
             for q, (what, limit_key, limit, unit) in limits.items():
-                k = int(np.argmax(values[q]))
-                if values[q][k] > limit:
+                v = values[q]
+                nan = np.isnan(v)
+                k = int(np.argmax(nan) if nan.any() else np.argmax(v))  # the peak, or a nan
+                if not v[k] <= limit:
                     raise MissionError(
                         m.source,
                         key,
-                        f"reference {what} {values[q][k]:.3g} {unit} at t = {t[k]:.3g} s "
-                        f"> {limit_key} = {limit:g}",
+                        f"reference {what} {v[k]:.3g} {unit} at t = {t[k]:.3g} s > {limit_key} = {limit:g}",
                     )
 
 
-def _analytic_peaks(axes, floor: float) -> dict[str, float]:
-    """Upper bounds of the horizontal distance, altitude (floored) and acceleration of a centroid
-    signal (constant + sinusoids per axis), m and m/s^2."""
-    reach = [abs(ax.constant_m) + sum(abs(term.amplitude_m) for term in ax.terms) for ax in axes]
-    accel = [sum(abs(term.amplitude_m) * term.omega_rad_s**2 for term in ax.terms) for ax in axes]
-    return {
-        "horizontal": math.hypot(reach[0], reach[1]),
-        "altitude": max(reach[2], floor),
-        "accel": math.hypot(*accel),
-    }
+class _Facts:
+    """What the check needs of one centroid signal, computed once however many phases share it:
+    its fastest term, its number of terms and the analytic bounds of its reach and acceleration."""
+
+    def __init__(self, c: CentroidReference) -> None:
+        axes = (c.x, c.y, c.z)
+        self.w_max = max((abs(term.omega_rad_s) for ax in axes for term in ax.terms), default=0.0)
+        self.n_terms = sum(len(ax.terms) for ax in axes)
+        self.reach = [abs(ax.constant_m) + sum(abs(term.amplitude_m) for term in ax.terms) for ax in axes]
+        self.accel = [
+            sum(abs(term.amplitude_m) * term.omega_rad_s * term.omega_rad_s for term in ax.terms)
+            for ax in axes
+        ]
+
+    def peaks(self, floor: float) -> dict[str, float]:
+        """Upper bounds of the horizontal distance, altitude (floored) and acceleration, m and
+        m/s^2: |c| + sum |A| per axis for positions, sum |A| w^2 for acceleration."""
+        return {
+            "horizontal": math.hypot(self.reach[0], self.reach[1]),
+            "altitude": max(self.reach[2], floor),
+            "accel": math.hypot(*self.accel),
+        }

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs_formation.mission.errors import MissionError, show_value
+from gcs_formation.mission.errors import MissionError, show_key, show_value
 
 _MISSING = object()
 
@@ -67,7 +67,9 @@ class Table:
                 hint = (
                     f"; did you mean {close[0]!r}?" if close else f"; allowed: {', '.join(sorted(allowed))}"
                 )
-                raise MissionError(file, self.key(key), f"unknown key (value {show_value(data[key])}){hint}")
+                raise MissionError(
+                    file, self.key(show_key(key)), f"unknown key (value {show_value(data[key])}){hint}"
+                )
 
     # -- naming and failing -------------------------------------------------------------------------
     def key(self, key: str) -> str:
