@@ -7,7 +7,7 @@ messages from other system ids, and with ``--signed`` (the station and the vehic
 key) frames of random messages from any system id, unsigned or signed with a wrong key. The
 baseline flight comes first, in the same run, so the two are compared on the same machine state.
 
-    .venv/bin/python benchmarks/bench_fuzz_flight.py [--count 1000000] [--seconds 40] [--speedup 1] [--signed]
+    .venv/bin/python benchmarks/bench_fuzz_flight.py [--count 1000000] [--seconds 22] [--speedup 1] [--signed]
 
 Prints, per flight: exit and verdict, phase-end errors, landed x-y, tick p50 / p99 and late ticks,
 what the links counted (bad, unknown, rx), the signing counters; no pass/fail.
@@ -104,7 +104,10 @@ def run(label: str, args, fuzz: bool) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--count", type=int, default=1_000_000)
-    p.add_argument("--seconds", type=float, default=40.0, help="spread the datagrams over this long")
+    p.add_argument(
+        "--seconds", type=float, default=22.0,
+        help="spread the datagrams over this long (the flight at 1x lasts ~30 s after its links open)",
+    )  # fmt: skip
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--signed", action="store_true", help="station and vehicles sign; fuzz from any system id")
     args = p.parse_args()
@@ -112,7 +115,11 @@ def main() -> int:
     keys = list(rows[0])
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:
-        print("| " + " | ".join("" if r[k] is None else str(r[k]) for k in keys) + " |")
+        print("| " + " | ".join(_cell(r[k]) for k in keys) + " |")
+
+
+def _cell(x) -> str:
+    return "" if x is None else f"{x:.3f}" if isinstance(x, float) else str(x)
     return 0
 
 

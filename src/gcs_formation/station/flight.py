@@ -547,7 +547,10 @@ class Station:
             link = Link(ep, tlog=self.tlog, signing=self.signing, link_id=i)
             await link.open()  # LinkError (a UserError, exit 2): port in use, bad host, refused
             self.links.append(link)
-        self.vehicles = [Vehicle(link, name=n) for link, n in zip(self.links, VEHICLE_NAMES, strict=True)]
+        flown = frozenset({mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink2.MAV_AUTOPILOT_PX4})
+        self.vehicles = [
+            Vehicle(link, name=n, autopilots=flown) for link, n in zip(self.links, VEHICLE_NAMES, strict=True)
+        ]
 
         self._stage_is("preflight: waiting for heartbeats")
         await self._all(lambda v: v.wait_heartbeat(timeout=cfg.connect_timeout_s))

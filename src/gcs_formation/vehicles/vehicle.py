@@ -118,8 +118,12 @@ class Vehicle:
         command_state_grace_s: float = 3.0,
         command_progress_timeout_s: float = 10.0,
         setpoint_keepalive_hz: float = 10.0,
+        autopilots: frozenset[int] | None = None,
     ) -> None:
         self.link = link
+        # Discovery binds only a HEARTBEAT of one of these MAV_AUTOPILOT types (None: any).
+        self.autopilots = autopilots
+        self._passed_over: tuple[int, int] | None = None  # (system id, autopilot) not bound
         self.system_id = system_id
         self.component_id = component_id
         self.name = name
@@ -199,6 +203,11 @@ class Vehicle:
     def _discover(self, m: MAVLinkMessage) -> None:
         h = m._header
         if m._type != "HEARTBEAT" or h.srcComponent != self.component_id or not _is_autopilot(m):
+            return
+        if self.autopilots is not None and m.autopilot not in self.autopilots:
+            # Not one we fly (and on a listening port anybody may send a HEARTBEAT): noted for
+            # the timeout's message, not bound.
+            self._passed_over = (h.srcSystem, m.autopilot)
             return
         self._unsubscribe()
         self.system_id = h.srcSystem
@@ -434,6 +443,9 @@ class Vehicle:
                 f"{c.replayed + c.stale} replayed or stale were dropped: does it have the same key?)"
             )
         ep, local = self.link.endpoint, self.link.local_address
+        if self._passed_over is not None:
+            sid, ap = self._passed_over
+            return f" (heard only system {sid}, autopilot type {ap}: neither ArduPilot (3) nor PX4 (12))"
         if ep.listens:
             where = f"listening on {local[0]}:{local[1]}" if local else "not listening"
             return f" (no HEARTBEAT at all: is the vehicle running and sending to us? {where})"
