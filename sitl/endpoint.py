@@ -27,9 +27,8 @@ exception anywhere in handling is counted, never raised into the event loop.
 
 **Signing** (sitl.signing, ArduPilot's rules): once the vehicle has a key, every frame it sends
 is signed (link id 0 out, 1 listen, 2 out-reply; PX4's one link 0; one timestamp for the
-vehicle), and every
-frame received is checked before it is handled: unsigned, wrongly signed, replayed and stale
-frames are counted and dropped. pymavlink's parser runs with signing off (it parses signed
+vehicle), and every frame received is checked before it is handled: unsigned, wrongly signed,
+replayed and stale frames are counted and dropped. pymavlink's parser runs with signing off (it parses signed
 frames all the same) and the check is sitl.signing's, which records a stream's timestamp only
 after the signature is good. Where a link sends does not depend on signing: any datagram on the
 listen port still makes its sender the one answered (a client that has just been given the key
