@@ -468,3 +468,54 @@ def assert_px4_offboard_launch(r: Px4Launch, altitude_m: float = 2.0) -> None:
     assert not r.nav_takeoff_sent
     assert "AUTO.TAKEOFF" not in r.modes, r.modes
     assert r.climb_modes == {"OFFBOARD"}, r.climb_modes
+
+
+class FlyProcess:
+    """`gcs-formation fly --vehicles VEHICLES --mission PAPER --log LOG_DIR [extra]` as a child
+    process, its stderr read line by line in a thread; killed by its PID on exit if still running."""
+
+    def __init__(self, vehicles: str, log_dir: Path, *extra: str) -> None:
+        self.args = [
+            sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", vehicles,
+            "--mission", str(PAPER), "--log", str(log_dir), *extra,
+        ]  # fmt: skip
+        self.proc: subprocess.Popen | None = None
+        self.err_lines: list[str] = []
+        self._lines: queue.Queue[str] = queue.Queue()
+        self.stdout = ""
+
+    def __enter__(self) -> FlyProcess:
+        self.proc = subprocess.Popen(
+            self.args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        self._reader = threading.Thread(target=self._pump, daemon=True)
+        self._reader.start()
+        return self
+
+    def _pump(self) -> None:
+        for line in self.proc.stderr:
+            self.err_lines.append(line)
+            self._lines.put(line)
+
+    def wait_for(self, text: str, timeout_s: float) -> None:
+        """Until a stderr line contains ``text`` (queue.Empty after ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while text not in self._lines.get(timeout=max(0.01, deadline - time.monotonic())):
+            pass
+
+    def finish(self, timeout_s: float = 30.0) -> int:
+        """Wait for the exit; the return code (stdout kept in ``stdout``)."""
+        self.proc.wait(timeout=timeout_s)
+        self._reader.join(5)
+        self.stdout = self.proc.stdout.read()
+        return self.proc.returncode
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self.err_lines)
+
+    def __exit__(self, *exc: object) -> None:
+        p = self.proc
+        if p is not None and p.poll() is None:
+            p.kill()  # the process this helper started, by its PID
+            p.communicate()

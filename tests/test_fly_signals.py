@@ -3,15 +3,13 @@ the process waits for the landing and exits 130 / 143; checked on the vehicles' 
 
 from __future__ import annotations
 
-import queue
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
-from test_fly_helpers import PAPER, ROOT, SitlProcess, Watcher, free_out_base, paper_homes
+from test_fly_helpers import PAPER, ROOT, FlyProcess, SitlProcess, Watcher, free_out_base, paper_homes
 
 from gcs_formation.logs import read_formation_csv
 
@@ -22,41 +20,19 @@ def test_a_signal_mid_mission_lands_every_vehicle_and_exits_non_zero(signum, cod
     q = free_out_base()
     with SitlProcess(homes=paper_homes(), out_base=q) as sitl, Watcher(q) as watcher:
         vehicles = ",".join(sitl.udpout(i) for i in range(3))
-        fly = subprocess.Popen(
-            [sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", vehicles,
-             "--mission", str(PAPER), "--log", str(tmp_path)],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        lines: queue.Queue[str] = queue.Queue()
-        err_lines: list[str] = []
-
-        def pump() -> None:
-            for line in fly.stderr:
-                err_lines.append(line)
-                lines.put(line)
-
-        reader = threading.Thread(target=pump, daemon=True)
-        reader.start()
-        try:
-            deadline = time.monotonic() + 40
-            while "fly: flying" not in lines.get(timeout=max(0.01, deadline - time.monotonic())):
-                pass
+        with FlyProcess(vehicles, tmp_path) as fly:
+            fly.wait_for("fly: flying", 40)
             # 5 s of the vehicles' (simulated) time into the mission: the formation is moving.
             watcher.wait_sim_time(watcher.sim_time_s() + 5.0, 20, "5 s of mission time")
             assert all(watcher.views[i].relative_alt_m > 1.0 for i in (1, 2, 3))
-            fly.send_signal(signum)  # the process this test started, by its PID
-            fly.wait(timeout=30)
-            reader.join(5)
-            out = fly.stdout.read()
-        finally:
-            if fly.poll() is None:
-                fly.kill()
-                fly.communicate()
+            fly.proc.send_signal(signum)  # the process this test started, by its PID
+            code_seen = fly.finish(30)
+            out = fly.stdout
         # The vehicles say they are down and disarmed (not only the station).
         watcher.wait_all_landed(timeout_s=5)
 
-    stderr = "".join(err_lines)
-    assert fly.returncode == code, stderr
+    stderr = fly.stderr
+    assert code_seen == code, stderr
     name = "Ctrl-C (SIGINT)" if signum == signal.SIGINT else "SIGTERM"
     assert f"flight aborted: {name} during mission" in stderr
     assert "landing: R1 landed, R2 landed, R3 landed" in stderr

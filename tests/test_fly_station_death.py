@@ -10,14 +10,8 @@ vehicles' own telemetry by an independent listener.
 
 from __future__ import annotations
 
-import queue
-import subprocess
-import sys
-import threading
-import time
-
 import pytest
-from test_fly_helpers import PAPER, ROOT, SitlProcess, Watcher, free_out_base, paper_homes
+from test_fly_helpers import FlyProcess, SitlProcess, Watcher, free_out_base, paper_homes
 
 SPEEDUP = 5.0
 GCS_LOSS_S = 5.0  # FlightConfig.gcs_loss_timeout_s
@@ -41,27 +35,14 @@ def test_sigkill_mid_mission_and_every_vehicle_lands_and_disarms_on_its_own(flav
         Watcher(q) as watcher,
     ):
         vehicles = ",".join(sitl.udpout(i) for i in range(3))
-        fly = subprocess.Popen(
-            [sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", vehicles,
-             "--mission", str(PAPER), "--log", str(tmp_path)],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in fly.stderr], daemon=True).start()
-        try:
-            deadline = time.monotonic() + 60
-            while "fly: flying" not in lines.get(timeout=max(0.01, deadline - time.monotonic())):
-                pass
+        with FlyProcess(vehicles, tmp_path) as fly:
+            fly.wait_for("fly: flying", 60)
             watcher.wait_sim_time(watcher.sim_time_s() + 4.0, 20, "4 s of mission time")
             assert all(watcher.views[i].relative_alt_m > 1.0 for i in (1, 2, 3))
             killed_at = watcher.sim_time_s()
             height_m = max(watcher.views[i].relative_alt_m for i in (1, 2, 3))
-            fly.kill()  # SIGKILL, to the process this test started, by its PID
-            fly.wait(timeout=10)
-        finally:
-            if fly.poll() is None:
-                fly.kill()
-            fly.communicate()
+            fly.proc.kill()  # SIGKILL, to the process this test started, by its PID
+            returncode = fly.finish(10)
         held = None
         if flavour == "px4":  # the setpoints stopped: Hold after COM_OF_LOSS_T
             held = {i: _mode_since(watcher, i, PX4_HOLD, 10) - killed_at for i in (1, 2, 3)}
@@ -72,7 +53,7 @@ def test_sigkill_mid_mission_and_every_vehicle_lands_and_disarms_on_its_own(flav
         watcher.wait_all_landed(timeout_s=30)
         down_s = watcher.sim_time_s() - killed_at
 
-    assert fly.returncode == -9
+    assert returncode == -9
     # ArduCopter: LAND FS_GCS_TIMEOUT after the last station HEARTBEAT (4 Hz of vehicle time, so
     # 0-0.25 s before the kill), then it hovers LAND_WITH_DELAY 4 s before descending. PX4: the
     # link counts as up while a GCS HEARTBEAT is < 2.5 s old (mavlink_receiver.cpp), lost

@@ -25,17 +25,13 @@ import hashlib
 import io
 import json
 import os
-import queue
 import socket
-import subprocess
-import sys
-import threading
 import time
 
 import numpy as np
 import pytest
 from launcher_helpers import fly_paper
-from test_fly_helpers import PAPER, ROOT, SPEC6_FINAL_XY, Watcher, skip_if_bound, wellknown_ports_lock
+from test_fly_helpers import PAPER, SPEC6_FINAL_XY, FlyProcess, Watcher, skip_if_bound, wellknown_ports_lock
 
 from gcs_formation.autopilots import ArduCopterSitl
 from gcs_formation.autopilots.ardupilot import ardupilot_ports
@@ -111,24 +107,11 @@ def test_sigkill_of_the_station_mid_mission_and_real_arducopter_lands_by_itself(
     plan = mission_homes(load_mission(PAPER), 3)
     sitl = ArduCopterSitl(BINARY, DEFAULTS, plan.homes, 1.0, tmp_path / "sitl", OUT_BASE, INSTANCE_BASE)
     with ports_for_us(sitl.out_ports, sitl.instances), sitl:
-        fly = subprocess.Popen(
-            [sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles", sitl.vehicles_arg,
-             "--mission", str(PAPER), "--log", str(tmp_path / "fly")],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in fly.stderr], daemon=True).start()
-        try:
-            deadline = time.monotonic() + FLY_TIMEOUT_S
-            while "fly: flying" not in lines.get(timeout=max(0.01, deadline - time.monotonic())):
-                pass
+        with FlyProcess(sitl.vehicles_arg, tmp_path / "fly") as fly:
+            fly.wait_for("fly: flying", FLY_TIMEOUT_S)
             time.sleep(4.0)  # speed-up 1: 4 s into the mission, the formation moving (not a sync)
-            fly.kill()  # SIGKILL, to the process this test started, by its PID
-            fly.wait(timeout=10)
-        finally:
-            if fly.poll() is None:
-                fly.kill()
-            fly.communicate()
+            fly.proc.kill()  # SIGKILL, to the process this test started, by its PID
+            returncode = fly.finish(10)
         killed = time.monotonic()
         # fly's ports are free now: listen there, never sending (a HEARTBEAT would count as the GCS).
         with Watcher(sitl.out_ports[0], count=3) as watcher:
@@ -137,7 +120,7 @@ def test_sigkill_of_the_station_mid_mission_and_real_arducopter_lands_by_itself(
             watcher.wait_all_landed(timeout_s=60)
             down_s = time.monotonic() - killed
         sitl.poll()
-    assert fly.returncode == -9
+    assert returncode == -9
     assert tripped_s <= 5.0 + 2.0, f"LAND {tripped_s:.1f} s after the kill"
     print(
         f"\nreal ArduCopter: LAND on all {tripped_s:.1f} s, landed and disarmed {down_s:.1f} s after SIGKILL"
