@@ -11,27 +11,41 @@ import re
 import stat
 import sys
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from gcs_formation.formation import wrap_angle
 from gcs_formation.formation.controller import ORIENTATION_ERRORS
-from gcs_formation.mission.errors import MissionError
+from gcs_formation.mission.errors import MissionError, show_value
 from gcs_formation.mission.model import (
     AxisSignal,
     CentroidReference,
+    CrossApproach,
+    CylinderObstacle,
     Geofence,
     Mission,
+    MissionPlan,
+    Obstacle,
     Orientation,
     Origin,
     Phase,
     Shape,
     SinusoidTerm,
+    SphereObstacle,
 )
 from gcs_formation.mission.tables import Table
 
 _ROOT_KEYS = ("mission", "gains", "limits", "initial_positions", "flight", "geofence", "origin", "phases")
+_PLAN_ROOT_KEYS = ("formations", "obstacles")  # read by load_plan only
+_FLIGHT_KEYS = ("takeoff_altitude_m", "min_altitude_m", "max_speed_m_s", "max_accel_m_s2")
+_PLAN_FLIGHT_KEYS = ("min_separation_m", "obstacle_margin_m")  # read by load_plan only
+_FORMATION_KEYS = ("name", "initial_positions", "phases")
+_OBSTACLE_KEYS = {
+    "sphere": ("kind", "name", "centre_enu_m", "radius_m", "margin_m"),
+    "cylinder": ("kind", "name", "x_m", "y_m", "radius_m", "z_min_m", "z_max_m", "margin_m"),
+}
 _PHASE_KEYS = ("name", "start_s", "centroid", "shape", "orientation", "centroid_feedforward")
 _TERM_KEYS = ("amplitude_m", "omega_rad_s", "phase_deg", "phase_rad", "kind")
 _ORIENTATION_KEYS = ("phi_deg", "phi_rad", "theta_deg", "theta_rad", "psi_deg", "psi_rad")
@@ -47,9 +61,20 @@ of 30 000 terms over a day, or of 15 000 short phases sharing 15 000 terms, woul
 take hours."""
 _CALL_WORK = 350  # one evaluation of a term costs as much as ~350 samples (numpy's per-call overhead)
 _PHASE_WORK = 4_000  # and the checks of one sampled phase ~4000 (~150 us)
+_OBSTACLE_WORK = 4  # one robot's clearance to one obstacle costs ~4 samples' work (load_plan)
 DEFAULT_MAX_ACCEL_M_S2 = 3.0
 """[flight] max_accel_m_s2 when not given: about what a multirotor's position controller allows
 (ArduCopter's WPNAV_ACCEL is 2.5 m/s^2); the paper mission needs 1.0."""
+DEFAULT_MIN_SEPARATION_M = 1.0
+"""[flight] min_separation_m when not given: the smallest vehicle-vehicle distance (m), as
+formation.avoidance's default d_safe; the paper's formations keep at least 2 m."""
+DEFAULT_OBSTACLE_MARGIN_M = 1.0
+"""[flight] obstacle_margin_m when not given: the clearance (m) kept from an obstacle's surface by
+default, as formation.avoidance's default obstacle margin."""
+MAX_FORMATIONS = 64
+"""Most formations in one file (192 vehicles): the cross-formation report compares every pair."""
+MAX_OBSTACLES = 256
+"""Most obstacles in one file: each is checked against every robot of every phase."""
 
 
 MAX_FILE_BYTES = 1 << 20
@@ -188,12 +213,65 @@ sample the whole reference."""
 
 
 def load_mission(path: Path | str) -> Mission:
-    """Load and validate a mission file (TOML). Raises MissionError naming file, key path and value."""
-    path = Path(path)
-    root = Table(path, "", read_toml(path), _ROOT_KEYS)
+    """Load and validate a mission file (TOML). Raises MissionError naming file, key path and value.
 
+    A one-formation file only: a file with ``[[formations]]`` or ``[[obstacles]]`` (or the
+    ``[flight]`` keys that only a plan uses) is refused, since a `Mission` cannot carry them; read
+    those with `load_plan`."""
+    path = Path(path)
+    root = Table(path, "", read_toml(path), (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
+    _refuse_plan_keys(root)
+    mission, shared = _one_formation(root, plan=False)
+    _check_centroid_reference(mission, acceleration=shared.flight_given)
+    return mission
+
+
+@dataclass(frozen=True)
+class _Shared:
+    """What every formation of a file shares: [mission], [gains], [limits], [flight], [geofence],
+    [origin]."""
+
+    name: str
+    end_s: float
+    lambda1: np.ndarray
+    lambda2: np.ndarray
+    orientation_error: str
+    max_speed: float | None
+    flight_given: bool
+    takeoff: float
+    floor: float
+    flight_speed: float | None
+    flight_accel: float
+    min_separation_m: float
+    obstacle_margin_m: float
+    geofence: Geofence | None
+    origin: Origin | None
+
+    def mission(self, path: Path, name: str, phases: tuple[Phase, ...], initial, prefix: str) -> Mission:
+        return Mission(
+            source=path,
+            name=name,
+            end_s=self.end_s,
+            phases=phases,
+            lambda1=self.lambda1,
+            lambda2=self.lambda2,
+            max_speed_m_s=self.max_speed,
+            flight_max_speed_m_s=self.flight_speed,
+            flight_max_accel_m_s2=self.flight_accel,
+            initial_positions_enu=initial,
+            takeoff_altitude_m=self.takeoff,
+            min_altitude_m=self.floor,
+            geofence=self.geofence,
+            origin=self.origin,
+            orientation_error=self.orientation_error,
+            key_prefix=prefix,
+        )
+
+
+def _head(root: Table) -> dict:
+    """[mission], [gains] and [limits]."""
     head = root.table("mission", ("name", "end_s"))
-    name = head.string("name", default=path.stem)
+    name = head.string("name", default=root.file.stem)
     end_s = head.number("end_s", positive=True)
     if end_s > MAX_END_S:
         raise head.bad("end_s", f"must be at most {MAX_END_S:g} s (24 h)", end_s)
@@ -211,15 +289,33 @@ def load_mission(path: Path | str) -> Mission:
 
     limits = root.table("limits", ("max_speed_m_s",), required=False)
     max_speed = limits.number("max_speed_m_s", None, positive=True) if limits else None
+    return {
+        "name": name,
+        "end_s": end_s,
+        "lambda1": lambda1,
+        "lambda2": lambda2,
+        "orientation_error": orientation_error,
+        "max_speed": max_speed,
+    }
 
-    init = root.table("initial_positions", ("r1_enu_m", "r2_enu_m", "r3_enu_m"), required=False)
-    initial = np.stack([init.vector(f"r{i}_enu_m", 3) for i in (1, 2, 3)]) if init else None
 
-    flight = root.table(
-        "flight", ("takeoff_altitude_m", "min_altitude_m", "max_speed_m_s", "max_accel_m_s2"), required=False
-    )
+def _initial_positions(t: Table, *, required: bool) -> np.ndarray | None:
+    init = t.table("initial_positions", ("r1_enu_m", "r2_enu_m", "r3_enu_m"), required=required)
+    return np.stack([init.vector(f"r{i}_enu_m", 3) for i in (1, 2, 3)]) if init else None
+
+
+def _shared(root: Table, head: dict, *, plan: bool) -> _Shared:
+    """[flight], [geofence] and [origin], after `_head`'s tables. With ``plan`` False (load_mission)
+    the keys only a plan reads are refused."""
+    flight = root.table("flight", (*_FLIGHT_KEYS, *_PLAN_FLIGHT_KEYS), required=False)
     flight_given = flight is not None  # a mission for flights: its reference must be flyable
-    flight = flight or Table(path, "flight", {}, ())
+    flight = flight or Table(root.file, "flight", {}, ())
+    if not plan:
+        for key in _PLAN_FLIGHT_KEYS:
+            if flight.has(key):
+                raise flight.bad(
+                    key, "is read by load_plan only (a Mission has no such limit)", flight.data[key]
+                )
     takeoff = flight.number("takeoff_altitude_m", 2.0, positive=True)
     floor = flight.number("min_altitude_m", 1.0, nonnegative=True)
     flight_speed = flight.number("max_speed_m_s", None, positive=True)
@@ -228,30 +324,45 @@ def load_mission(path: Path | str) -> Mission:
         raise flight.fail(
             "min_altitude_m", f"must not exceed flight.takeoff_altitude_m = {takeoff:g}, got {floor:g}"
         )
-
-    geofence = _geofence(root, takeoff)
-    origin = _origin(root)
-
-    phases = _phases(root, end_s)
-    mission = Mission(
-        source=path,
-        name=name,
-        end_s=end_s,
-        phases=phases,
-        lambda1=lambda1,
-        lambda2=lambda2,
-        max_speed_m_s=max_speed,
-        flight_max_speed_m_s=flight_speed,
-        flight_max_accel_m_s2=flight_accel,
-        initial_positions_enu=initial,
-        takeoff_altitude_m=takeoff,
-        min_altitude_m=floor,
-        geofence=geofence,
-        origin=origin,
-        orientation_error=orientation_error,
+    min_separation = flight.number("min_separation_m", DEFAULT_MIN_SEPARATION_M, positive=True)
+    margin = flight.number("obstacle_margin_m", DEFAULT_OBSTACLE_MARGIN_M, nonnegative=True)
+    return _Shared(
+        **head,
+        flight_given=flight_given,
+        takeoff=takeoff,
+        floor=floor,
+        flight_speed=flight_speed,
+        flight_accel=flight_accel,
+        min_separation_m=min_separation,
+        obstacle_margin_m=margin,
+        geofence=_geofence(root, takeoff),
+        origin=_origin(root),
     )
-    _check_centroid_reference(mission, acceleration=flight_given)
-    return mission
+
+
+def _one_formation(root: Table, *, plan: bool) -> tuple[Mission, _Shared]:
+    """A one-formation file's Mission (unchecked reference), read in load_mission's order."""
+    head = _head(root)
+    initial = _initial_positions(root, required=False)
+    shared = _shared(root, head, plan=plan)
+    phases = _phases(root, shared.end_s)
+    return shared.mission(root.file, shared.name, phases, initial, ""), shared
+
+
+def _refuse_plan_keys(root: Table) -> None:
+    """load_mission: a file with what only a plan can carry is refused, naming load_plan."""
+    for key, what in (("formations", "formation"), ("obstacles", "obstacle")):
+        if not root.has(key):
+            continue
+        value = root.data[key]
+        if isinstance(value, list):
+            n = len(value)
+            problem = f"the file holds {n} {what}{'' if n == 1 else 's'} ([[{key}]])"
+        else:
+            problem = f"a multi-formation key ([[{key}]]), got {show_value(value)}"
+        raise root.fail(
+            key, f"{problem}: load_mission reads a one-formation file without obstacles, use load_plan"
+        )
 
 
 def _geofence(root: Table, takeoff_m: float) -> Geofence | None:
@@ -407,25 +518,55 @@ def check_flyable(m: Mission) -> None:
     _check_centroid_reference(m, acceleration=True)
 
 
-def _check_centroid_reference(m: Mission, *, acceleration: bool) -> None:
+class _Budget:
+    """The sampling work left (MAX_CHECK_WORK's units) for one file: load_plan shares it over
+    every formation's checks and the cross-formation report."""
+
+    def __init__(self, work: float) -> None:
+        self.left = work
+
+
+@dataclass(frozen=True)
+class _Obstacles:
+    """A file's obstacles with what messages name: `label(j)` and the key of each one's margin."""
+
+    items: tuple[Obstacle, ...] = ()
+    margin_keys: tuple[str, ...] = ()
+
+    def label(self, j: int) -> str:
+        o = self.items[j]
+        name = f"{show_value(o.name)}, " if o.name else ""
+        return f"obstacles[{j}] ({name}{o.describe()})"
+
+    def margin(self, j: int) -> str:
+        return f"{self.margin_keys[j]} = {self.items[j].margin_m:g}"
+
+
+def _check_centroid_reference(
+    m: Mission, *, acceleration: bool, budget: _Budget | None = None, obstacles: _Obstacles = _Obstacles()
+) -> None:
     """The centroid reference stays inside the geofence (its altitude as a flight floors it) and,
     with ``acceleration`` (a flight), asks for no more than ``[flight] max_accel_m_s2`` where it
-    is fed forward. Only the centroid: the robots' own positions are the station's live check.
+    is fed forward. Only the centroid: the robots' own positions are the station's live check,
+    except against `obstacles` (load_plan): there each robot of the reference formation (centroid
+    floored as a flight floors it, plus the phase's f^-1 offsets) keeps its obstacle's margin.
 
     Sampled every 10 ms, or 20 samples per period of the phase's fastest sinusoid if that is
     finer (10 ms would alias a fast term to zero), in chunks (a day-long mission is 8.6 million
     samples). A phase that would need more than MAX_SAMPLES, or more than what is left of
-    MAX_CHECK_WORK, is judged by the analytic bound of its terms instead (|c| + sum |A| per axis
-    for positions, sum |A| w^2 for acceleration). A value that is not a number (nan) fails.
+    MAX_CHECK_WORK (`budget`, a new one per call if None), is judged by the analytic bound of its
+    terms instead (|c| + sum |A| per axis for positions, sum |A| w^2 for acceleration, the box
+    c +- sum |A| for obstacles). A value that is not a number (nan) fails.
     """
     with np.errstate(over="ignore", invalid="ignore"):  # inf > limit fails as it should, silently
-        _check_phases(m, acceleration=acceleration)
+        _check_phases(
+            m, acceleration=acceleration, budget=budget or _Budget(MAX_CHECK_WORK), obstacles=obstacles
+        )
 
 
-def _check_phases(m: Mission, *, acceleration: bool) -> None:
+def _check_phases(m: Mission, *, acceleration: bool, budget: _Budget, obstacles: _Obstacles) -> None:
     fence = m.geofence or Geofence()
     bounds = [*m.phase_start_times.tolist(), m.end_s]
-    work_left = MAX_CHECK_WORK
     facts: dict[int, _Facts] = {}  # by id: phases without a centroid table share the previous one
     for i, phase in enumerate(m.phases):
         accel_limit = m.flight_max_accel_m_s2 if acceleration and phase.centroid_feedforward else None
@@ -437,18 +578,19 @@ def _check_phases(m: Mission, *, acceleration: bool) -> None:
             "accel": ("asks for an acceleration of", "flight.max_accel_m_s2", accel_limit, "m/s^2"),
         }  # fmt: skip
         limits = {q: lim for q, lim in limits.items() if lim[2] is not None}
-        if not limits:
+        if not limits and not obstacles.items:
             continue
         floor = m.min_altitude_m + phase.depth_below_centroid_m
-        key = f"phases[{i}].centroid"
+        key = f"{m.key_prefix}phases[{i}].centroid"
         f = facts.get(id(phase.centroid))
         if f is None:
             f = facts[id(phase.centroid)] = _Facts(phase.centroid)
         dt = min(_CHECK_DT_S, 2.0 * math.pi / (20.0 * f.w_max)) if f.w_max > 0 else _CHECK_DT_S
         samples = (bounds[i + 1] - bounds[i]) / dt if dt > 0.0 else math.inf
         calls = math.ceil(samples / _CHECK_CHUNK) if samples < math.inf else math.inf
-        work = (samples + _CALL_WORK * calls) * (2 + f.n_terms) + _PHASE_WORK
-        if samples > MAX_SAMPLES or work > work_left:
+        per_sample = 2 + f.n_terms + 3 * _OBSTACLE_WORK * len(obstacles.items)
+        work = (samples + _CALL_WORK * calls) * per_sample + _PHASE_WORK
+        if samples > MAX_SAMPLES or work > budget.left:
             peak = f.peaks(floor)
             why = "too fast to sample" if samples > MAX_SAMPLES else "too much to sample in one mission"
             for q, (what, limit_key, limit, unit) in limits.items():
@@ -457,8 +599,10 @@ def _check_phases(m: Mission, *, acceleration: bool) -> None:
                         m.source, key, f"reference {what} up to {peak[q]:.3g} {unit} (bound from its "
                         f"terms, {why}) > {limit_key} = {limit:g}",
                     )  # fmt: skip
+            if obstacles.items:
+                _obstacles_bound(m, i, f, floor, obstacles, why)
             continue
-        work_left -= work
+        budget.left -= work
         for t0 in np.arange(bounds[i], bounds[i + 1], dt * _CHECK_CHUNK):
             t = np.arange(t0, min(t0 + dt * _CHECK_CHUNK, bounds[i + 1]), dt)
             p, _, a = phase.centroid.evaluate(t)
@@ -477,6 +621,53 @@ def _check_phases(m: Mission, *, acceleration: bool) -> None:
                         key,
                         f"reference {what} {v[k]:.3g} {unit} at t = {t[k]:.3g} s > {limit_key} = {limit:g}",
                     )
+            if obstacles.items:
+                _obstacles_sampled(m, i, t, p, floor, obstacles)
+
+
+def _obstacles_sampled(
+    m: Mission, i: int, t: np.ndarray, p: np.ndarray, floor: float, obs: _Obstacles
+) -> None:
+    """Each robot of phase i's reference formation, at the sampled centroid p (3, N) floored as a
+    flight floors it, keeps each obstacle's margin."""
+    base = p.T.copy()
+    base[:, 2] = np.maximum(base[:, 2], floor)
+    offsets = m.phases[i].robot_offsets_m
+    for r in range(3):
+        robot = base + offsets[r]
+        for j, o in enumerate(obs.items):
+            c = o.clearance_m(robot)
+            nan = np.isnan(c)
+            k = int(np.argmax(nan) if nan.any() else np.argmin(c))  # the closest, or a nan
+            if not c[k] >= o.margin_m:
+                near = (
+                    f"into {obs.label(j)}, {-c[k]:.3g} m inside,"
+                    if c[k] < 0
+                    else (f"to {c[k]:.3g} m of {obs.label(j)}")
+                )
+                raise MissionError(
+                    m.source,
+                    f"{m.key_prefix}phases[{i}]",
+                    f"reference takes R{r + 1} {near} at t = {t[k]:.3g} s < {obs.margin(j)}",
+                )
+
+
+def _obstacles_bound(m: Mission, i: int, f: _Facts, floor: float, obs: _Obstacles, why: str) -> None:
+    """As `_obstacles_sampled`, for a phase too costly to sample: each robot's box (the centroid's
+    c +- sum |A| per axis, floored, plus the robot's offset) keeps each obstacle's margin."""
+    lo, hi = f.lo.copy(), f.hi.copy()
+    lo[2], hi[2] = max(lo[2], floor), max(hi[2], floor)
+    offsets = m.phases[i].robot_offsets_m
+    for r in range(3):
+        for j, o in enumerate(obs.items):
+            c = o.box_clearance_m(lo + offsets[r], hi + offsets[r])
+            if not c >= o.margin_m:
+                raise MissionError(
+                    m.source,
+                    f"{m.key_prefix}phases[{i}]",
+                    f"reference may take R{r + 1} to {c:.3g} m of {obs.label(j)} (bound from its terms, "
+                    f"{why}) < {obs.margin(j)}",
+                )
 
 
 class _Facts:
@@ -488,6 +679,9 @@ class _Facts:
         self.w_max = max((abs(term.omega_rad_s) for ax in axes for term in ax.terms), default=0.0)
         self.n_terms = sum(len(ax.terms) for ax in axes)
         self.reach = [abs(ax.constant_m) + sum(abs(term.amplitude_m) for term in ax.terms) for ax in axes]
+        spread = np.array([sum(abs(term.amplitude_m) for term in ax.terms) for ax in axes])
+        self.lo = np.array([ax.constant_m for ax in axes]) - spread  # the box the centroid stays in, m
+        self.hi = np.array([ax.constant_m for ax in axes]) + spread
         self.accel = [
             sum(abs(term.amplitude_m) * term.omega_rad_s * term.omega_rad_s for term in ax.terms)
             for ax in axes
@@ -501,3 +695,272 @@ class _Facts:
             "altitude": max(self.reach[2], floor),
             "accel": math.hypot(*self.accel),
         }
+
+
+# -- several formations (issue 11): load_plan -----------------------------------------------------------
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
+_CROSS_MIN_SAMPLES = 1_000  # the report samples at least this often over the mission, whatever the budget
+_CROSS_CHUNK_BYTES = 16_000_000  # of pairwise-distance arrays per evaluation
+
+
+def load_plan(path: Path | str) -> MissionPlan:
+    """Load and validate a mission file of one formation or several (``[[formations]]``).
+
+    A one-formation file gives a plan of one formation whose Mission is load_mission's; a
+    ``[[formations]]`` file gives one Mission per formation, each sharing the file's [mission],
+    [gains], [limits], [flight], [geofence] and [origin]. Both may have ``[[obstacles]]``.
+    Beyond load_mission's checks, refused (MissionError, one line: file, key path, value): a phase
+    whose reference formation puts two of its vehicles closer than ``[flight] min_separation_m``; a
+    reference that brings a vehicle nearer an obstacle than its margin (sampled as the geofence is,
+    within the same work budget); start positions closer than the minimum separation to each
+    other (all 3k vehicles) or nearer an obstacle than its margin. Crossings between formations
+    are not refused: `MissionPlan.approaches` reports how close each pair's references come.
+    """
+    path = Path(path)
+    root = Table(path, "", read_toml(path), (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
+    multi = root.has("formations")
+    if multi:
+        shared, missions = _formations(root)
+    else:
+        mission, shared = _one_formation(root, plan=True)
+        missions = (mission,)
+    obstacles = _read_obstacles(root, shared.obstacle_margin_m)
+    for m in missions:
+        _check_shapes(m, shared.min_separation_m)
+    _check_starts(path, missions, obstacles, shared.min_separation_m)
+    budget = _Budget(MAX_CHECK_WORK)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for m in missions:
+            _check_phases(m, acceleration=shared.flight_given, budget=budget, obstacles=obstacles)
+        approaches = _cross_approaches(missions, shared.min_separation_m, budget)
+    return MissionPlan(
+        source=path,
+        name=shared.name,
+        end_s=shared.end_s,
+        formations=missions,
+        obstacles=obstacles.items,
+        min_separation_m=shared.min_separation_m,
+        obstacle_margin_m=shared.obstacle_margin_m,
+        approaches=approaches,
+        multi_formation_file=multi,
+    )
+
+
+def _formations(root: Table) -> tuple[_Shared, tuple[Mission, ...]]:
+    """A ``[[formations]]`` file: the shared tables, then each formation's name, start positions and
+    phases (as a one-formation file's, under ``formations[i].``)."""
+    for key in ("initial_positions", "phases"):
+        if root.has(key):
+            raise root.bad(
+                key,
+                f"not allowed beside [[formations]]: each formation gives its own (formations[i].{key})",
+                root.data[key],
+            )
+    head = _head(root)
+    shared = _shared(root, head, plan=True)
+    value = root.data["formations"]
+    if isinstance(value, list) and len(value) > MAX_FORMATIONS:
+        raise root.fail("formations", f"at most {MAX_FORMATIONS} formations, got {len(value)}")
+    missions: list[Mission] = []
+    seen: dict[str, int] = {}
+    for i, t in enumerate(root.tables("formations", _FORMATION_KEYS)):
+        name = t.string("name")
+        if not _NAME.fullmatch(name):
+            raise t.bad(
+                "name", "must be 1 to 32 letters, digits, '_' or '-', starting with a letter or digit", name
+            )
+        if name in seen:
+            raise t.bad("name", f"duplicate: formations[{seen[name]}].name is the same", name)
+        seen[name] = i
+        initial = _initial_positions(t, required=True)
+        phases = _phases(t, shared.end_s)
+        missions.append(shared.mission(root.file, name, phases, initial, f"{t.path}."))
+    return shared, tuple(missions)
+
+
+def _read_obstacles(root: Table, default_margin: float) -> _Obstacles:
+    """``[[obstacles]]``: spheres and vertical cylinders (an empty array is no obstacle)."""
+    if not root.has("obstacles"):
+        return _Obstacles()
+    value = root.data["obstacles"]
+    if not isinstance(value, list):
+        raise root.bad("obstacles", "must be an array of tables ([[obstacles]])", value)
+    if len(value) > MAX_OBSTACLES:
+        raise root.fail("obstacles", f"at most {MAX_OBSTACLES} obstacles, got {len(value)}")
+    items: list[Obstacle] = []
+    margin_keys: list[str] = []
+    all_keys = sorted({k for keys in _OBSTACLE_KEYS.values() for k in keys})
+    for j, raw in enumerate(value):
+        t = Table(root.file, f"obstacles[{j}]", raw, all_keys)
+        kind = t.string("kind", choices=tuple(_OBSTACLE_KEYS))
+        allowed = _OBSTACLE_KEYS[kind]
+        for key in t.data:
+            if key not in allowed:
+                raise t.fail(
+                    key,
+                    f"not a key of a {kind} (value {show_value(t.data[key])}); a {kind} has "
+                    f"{', '.join(k for k in allowed if k != 'kind')}",
+                )
+        name = t.string("name", "")
+        margin = t.number("margin_m", None, nonnegative=True)
+        margin_keys.append(t.key("margin_m") if margin is not None else "flight.obstacle_margin_m")
+        margin = default_margin if margin is None else margin
+        radius = t.number("radius_m", positive=True)
+        if kind == "sphere":
+            centre = t.vector("centre_enu_m", 3)
+            items.append(SphereObstacle(tuple(float(v) for v in centre), radius, margin, name))  # type: ignore[arg-type]
+            continue
+        x, y = t.number("x_m"), t.number("y_m")
+        z_min = t.number("z_min_m", -math.inf)
+        z_max = t.number("z_max_m", math.inf)
+        if not z_min < z_max:
+            raise t.bad("z_max_m", f"must be above {t.key('z_min_m')} = {z_min:g}", z_max)
+        items.append(CylinderObstacle(x, y, radius, margin, z_min, z_max, name))
+    return _Obstacles(tuple(items), tuple(margin_keys))
+
+
+def _check_shapes(m: Mission, min_separation_m: float) -> None:
+    """Each phase's reference formation keeps its three vehicles min_separation_m apart. The
+    centroid translates and the orientation rotates the whole triangle, so its pairwise distances
+    are those of f^-1 at any one instant of the phase: exact, and the same at every sample."""
+    previous = None
+    for i, phase in enumerate(m.phases):
+        if phase.shape is previous:  # kept from the previous phase: already checked
+            continue
+        previous = phase.shape
+        x = phase.robot_offsets_m
+        for a, b in ((0, 1), (0, 2), (1, 2)):
+            d = float(np.linalg.norm(x[a] - x[b]))
+            if not d >= min_separation_m:
+                s = phase.shape
+                raise MissionError(
+                    m.source,
+                    f"{m.key_prefix}phases[{i}].shape",
+                    f"reference formation puts R{a + 1} and R{b + 1} {d:.3g} m apart < "
+                    f"flight.min_separation_m = {min_separation_m:g} (d1_m = {s.d1_m:g}, d2_m = {s.d2_m:g}, "
+                    f"beta_deg = {math.degrees(s.beta_rad):g})",
+                )
+
+
+def _check_starts(
+    path: Path, missions: tuple[Mission, ...], obs: _Obstacles, min_separation_m: float
+) -> None:
+    """The start positions of all 3k vehicles (those given) are min_separation_m apart and keep
+    each obstacle's margin."""
+    keys, rows = [], []
+    for m in missions:
+        if m.initial_positions_enu is not None:
+            keys += [f"{m.key_prefix}initial_positions.r{r + 1}_enu_m" for r in range(3)]
+            rows.append(m.initial_positions_enu)
+    if not rows:
+        return
+    x = np.concatenate(rows)
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=2))
+    for b in range(len(x)):
+        for a in range(b):
+            if not d[a, b] >= min_separation_m:
+                raise MissionError(
+                    path,
+                    keys[b],
+                    f"starts {d[a, b]:.3g} m from {keys[a]} < "
+                    f"flight.min_separation_m = {min_separation_m:g}, got {show_value(x[b].tolist())}",
+                )
+    for j, o in enumerate(obs.items):
+        with np.errstate(over="ignore", invalid="ignore"):
+            c = o.clearance_m(x)
+        for v in range(len(x)):
+            if not c[v] >= o.margin_m:
+                where = f"inside {obs.label(j)}" if c[v] < 0 else f"{c[v]:.3g} m from {obs.label(j)}"
+                raise MissionError(
+                    path, keys[v], f"starts {where} < {obs.margin(j)}, got {show_value(x[v].tolist())}"
+                )
+
+
+def _cross_approaches(
+    missions: tuple[Mission, ...], min_separation_m: float, budget: _Budget
+) -> tuple[CrossApproach, ...]:
+    """How close the references of each pair of formations bring their vehicles (a report).
+
+    Every formation on one time grid: every 10 ms (or 20 samples per period of the fastest term
+    of any formation), plus every phase start and the end, coarsened to fit what is left of the
+    work budget (at least _CROSS_MIN_SAMPLES samples). The centroids are floored as a flight
+    floors them, as in the checks."""
+    k = len(missions)
+    if k < 2:
+        return ()
+    end = missions[0].end_s
+    facts = [[_Facts(p.centroid) for p in m.phases] for m in missions]
+    w_max = max(f.w_max for fs in facts for f in fs)
+    dt = min(_CHECK_DT_S, 2.0 * math.pi / (20.0 * w_max)) if w_max > 0 else _CHECK_DT_S
+    n = 3 * k
+    per_sample = sum(2 + max(f.n_terms for f in fs) for fs in facts) + 4 * n * n
+    fixed = _PHASE_WORK * sum(len(m.phases) for m in missions)
+    affordable = (budget.left - fixed) / per_sample
+    if not end / dt <= affordable:
+        dt = end / max(affordable, _CROSS_MIN_SAMPLES)
+    starts = np.concatenate([m.phase_start_times for m in missions])
+    t = np.unique(np.concatenate([np.arange(0.0, end, dt), starts, [end]]))
+    budget.left -= len(t) * per_sample + fixed
+    weight = np.append(np.diff(t), 0.0)  # the time each sample stands for, s
+
+    best = np.full((k, k), np.inf)
+    best_t = np.zeros((k, k))
+    best_rs = np.zeros((k, k, 2), dtype=int)
+    first = np.full((k, k), np.nan)
+    below = np.zeros((k, k))
+    chunk = max(1, _CROSS_CHUNK_BYTES // (8 * 4 * n * n))
+    for c0 in range(0, len(t), chunk):
+        tc = t[c0 : c0 + chunk]
+        x = np.concatenate([_robots_at(m, tc) for m in missions], axis=1)  # (N, 3k, 3)
+        diff = x[:, :, None, :] - x[:, None, :, :]
+        d = np.sqrt((diff * diff).sum(axis=3))
+        d = np.where(np.isnan(d), np.inf, d).reshape(len(tc), k, 3, k, 3)
+        pair = d.min(axis=(2, 4))  # (N, k, k): the closest vehicles of each pair of formations
+        for f in range(k):
+            for g in range(f + 1, k):
+                col = pair[:, f, g]
+                s = int(np.argmin(col))
+                if col[s] < best[f, g]:
+                    best[f, g], best_t[f, g] = col[s], tc[s]
+                    best_rs[f, g] = np.unravel_index(int(np.argmin(d[s, f, :, g, :])), (3, 3))
+                close = col < min_separation_m
+                if close.any():
+                    if np.isnan(first[f, g]):
+                        first[f, g] = tc[int(np.argmax(close))]
+                    below[f, g] += float(weight[c0 : c0 + chunk][close].sum())
+    out = []
+    for f in range(k):
+        for g in range(f + 1, k):
+            out.append(
+                CrossApproach(
+                    formations=(f, g),
+                    names=(missions[f].name, missions[g].name),
+                    robots=(int(best_rs[f, g, 0]), int(best_rs[f, g, 1])),
+                    distance_m=float(best[f, g]),
+                    t_s=float(best_t[f, g]),
+                    first_below_s=None if np.isnan(first[f, g]) else float(first[f, g]),
+                    time_below_s=float(below[f, g]),
+                    sample_dt_s=float(dt),
+                )
+            )
+    return tuple(out)
+
+
+def _robots_at(m: Mission, t: np.ndarray) -> np.ndarray:
+    """(N, 3, 3): the reference positions of m's three robots at the sorted times t, world ENU m,
+    the centroid floored as a flight floors it."""
+    out = np.empty((len(t), 3, 3))
+    starts = m.phase_start_times
+    first = max(int(np.searchsorted(starts, t[0], side="right")) - 1, 0)
+    last = int(np.searchsorted(starts, t[-1], side="right")) - 1
+    for i in range(first, last + 1):
+        lo = int(np.searchsorted(t, starts[i], side="left")) if i > first else 0
+        hi = int(np.searchsorted(t, starts[i + 1], side="left")) if i + 1 < len(starts) else len(t)
+        if hi <= lo:
+            continue
+        phase = m.phases[i]
+        p = phase.centroid.evaluate(t[lo:hi])[0].T.copy()
+        p[:, 2] = np.maximum(p[:, 2], m.min_altitude_m + phase.depth_below_centroid_m)
+        out[lo:hi] = p[:, None, :] + phase.robot_offsets_m[None, :, :]
+    return out

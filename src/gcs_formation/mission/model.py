@@ -116,6 +116,13 @@ class Phase:
         return _frozen([s.d1_m, s.d2_m, s.beta_rad, o.phi_rad, o.theta_rad, o.psi_rad])
 
     @cached_property
+    def robot_offsets_m(self) -> np.ndarray:
+        """(3, 3) read-only: rows are R1, R2, R3 of this phase's reference formation relative to its
+        centroid, world ENU m: f^-1 (SPEC §2) of the shape and orientation at a zero centroid. The
+        reference puts robot r at ``centroid(t) + robot_offsets_m[r]`` throughout the phase."""
+        return _frozen(inverse(np.concatenate([np.zeros(3), self.q1_d])).reshape(3, 3))
+
+    @cached_property
     def depth_below_centroid_m(self) -> float:
         """How far the lowest robot of this phase's reference formation sits below its centroid,
         m (>= 0; 0 for a level triangle): f^-1 (SPEC §2) of the shape and orientation."""
@@ -181,11 +188,14 @@ class Mission:
     orientation_error: str = "euler"
     """``[gains] orientation_error``: task 1's orientation error, "euler" (eq. 21) or "rotation"
     (SPEC §3 item 4), see ``formation.controller.ORIENTATION_ERRORS``."""
+    key_prefix: str = ""
+    """Where this mission's keys sit in its file, for messages: "" for a one-formation file,
+    ``"formations[i]."`` for formation i of a ``[[formations]]`` file (`load_plan`)."""
     _starts: tuple[float, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.phases:
-            raise MissionError(self.source, "phases", "a mission needs at least one phase")
+            raise MissionError(self.source, f"{self.key_prefix}phases", "a mission needs at least one phase")
         object.__setattr__(self, "lambda1", _frozen(self.lambda1))
         object.__setattr__(self, "lambda2", _frozen(self.lambda2))
         if self.initial_positions_enu is not None:
@@ -233,3 +243,179 @@ class Mission:
             qdot_d=_frozen(np.concatenate([v, zeros6])),
             qddot_d=_frozen(np.concatenate([a, zeros6])),
         )
+
+
+# -- several formations in one airspace (issue 11) ----------------------------------------------------
+@dataclass(frozen=True)
+class SphereObstacle:
+    """``[[obstacles]] kind = "sphere"``: centre world ENU (m), radius (m) > 0. Vehicles (and, at
+    load, every formation's reference) keep at least ``margin_m`` (m) from its surface. Field names
+    match ``formation.avoidance.Sphere``'s."""
+
+    centre_enu_m: tuple[float, float, float]
+    radius_m: float
+    margin_m: float
+    name: str = ""
+
+    kind = "sphere"
+
+    def clearance_m(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """(M,) signed distance (m) of points (M, 3) world ENU m to the surface; negative inside."""
+        d = np.asarray(p_enu_m, dtype=float).reshape(-1, 3) - np.asarray(self.centre_enu_m)
+        return np.sqrt((d * d).sum(axis=1)) - self.radius_m
+
+    def box_clearance_m(self, lo: np.ndarray, hi: np.ndarray) -> float:
+        """A lower bound (m) of the clearance of every point of the box [lo, hi] (3,) world ENU m."""
+        c = np.asarray(self.centre_enu_m)
+        gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)
+        return float(np.sqrt((gap * gap).sum())) - self.radius_m
+
+    def describe(self) -> str:
+        x, y, z = self.centre_enu_m
+        return f"a sphere at ({x:g}, {y:g}, {z:g}) m of radius {self.radius_m:g} m"
+
+
+@dataclass(frozen=True)
+class CylinderObstacle:
+    """``[[obstacles]] kind = "cylinder"``: a vertical cylinder (a pillar, a mast), axis at (x_m, y_m)
+    world ENU, radius (m) > 0, from z_min_m to z_max_m (m; -inf / +inf when not given). The
+    clearance is the signed distance to the capped cylinder. Field names match
+    ``formation.avoidance.VerticalCylinder``'s."""
+
+    x_m: float
+    y_m: float
+    radius_m: float
+    margin_m: float
+    z_min_m: float = -math.inf
+    z_max_m: float = math.inf
+    name: str = ""
+
+    kind = "cylinder"
+
+    def _distance(self, dr: np.ndarray, dz: np.ndarray) -> np.ndarray:
+        """Signed distance from the radial excess dr and vertical excess dz (m): on a rim beyond
+        both, hypot(dr, dz); else the larger (side, cap, or inside). Non-decreasing in each."""
+        rim = (dr > 0.0) & (dz > 0.0)
+        return np.where(rim, np.hypot(dr, np.where(rim, dz, 0.0)), np.maximum(dr, dz))
+
+    def clearance_m(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """(M,) signed distance (m) of points (M, 3) world ENU m to the cylinder; negative inside."""
+        p = np.asarray(p_enu_m, dtype=float).reshape(-1, 3)
+        dr = np.hypot(p[:, 0] - self.x_m, p[:, 1] - self.y_m) - self.radius_m
+        dz = np.maximum(self.z_min_m - p[:, 2], p[:, 2] - self.z_max_m)
+        return self._distance(dr, dz)
+
+    def box_clearance_m(self, lo: np.ndarray, hi: np.ndarray) -> float:
+        """A lower bound (m) of the clearance of every point of the box [lo, hi] (3,) world ENU m:
+        the distance is non-decreasing in the radial and the vertical excess, each bounded below
+        over the box."""
+        gx = max(lo[0] - self.x_m, self.x_m - hi[0], 0.0)
+        gy = max(lo[1] - self.y_m, self.y_m - hi[1], 0.0)
+        dr = np.array([math.hypot(gx, gy) - self.radius_m])
+        dz = np.array([max(self.z_min_m - hi[2], lo[2] - self.z_max_m)])
+        return float(self._distance(dr, dz)[0])
+
+    def describe(self) -> str:
+        z = ""
+        if math.isfinite(self.z_min_m) or math.isfinite(self.z_max_m):
+            z = f" from z = {self.z_min_m:g} to {self.z_max_m:g} m"
+        return f"a cylinder at x = {self.x_m:g}, y = {self.y_m:g} m of radius {self.radius_m:g} m{z}"
+
+
+Obstacle = SphereObstacle | CylinderObstacle
+
+
+@dataclass(frozen=True)
+class CrossApproach:
+    """How close the references of two formations bring their vehicles (sampled; not an error:
+    crossings between formations are the avoidance's to resolve in flight).
+
+    Vehicle numbers are v = 3 f + r (robot r of formation f, 0-based), as in formation.avoidance.
+    """
+
+    formations: tuple[int, int]
+    """(f, g), f < g: indices into `MissionPlan.formations`."""
+    names: tuple[str, str]
+    robots: tuple[int, int]
+    """(r, s): robot R(r+1) of formation f and R(s+1) of formation g, 0-based, at the minimum."""
+    distance_m: float
+    """The smallest distance between a vehicle of f and one of g in the references, m."""
+    t_s: float
+    """Mission time of that minimum, s (the first sample where it occurs)."""
+    first_below_s: float | None
+    """The first sampled time at which some pair of f and g is closer than the plan's
+    min_separation_m, s; None if never."""
+    time_below_s: float
+    """How long (s, samples x sample period) some pair of f and g is closer than min_separation_m."""
+    sample_dt_s: float
+    """The sampling period used, s (10 ms, finer for fast terms, coarser past the work budget)."""
+
+    @property
+    def vehicles(self) -> tuple[int, int]:
+        """(3 f + r, 3 g + s): the two vehicles of the minimum in the plan's numbering."""
+        return (3 * self.formations[0] + self.robots[0], 3 * self.formations[1] + self.robots[1])
+
+    def describe(self) -> str:
+        (f, g), (a, b), (r, s) = self.formations, self.names, self.robots
+        return (
+            f"R{r + 1} of {a!r} (formations[{f}]) and R{s + 1} of {b!r} (formations[{g}]) "
+            f"{self.distance_m:.3g} m apart at t = {self.t_s:.3g} s"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class MissionPlan:
+    """One or several formations flown together (build it with `load_plan`).
+
+    Each formation is a full `Mission` (the paper's model, one formation of three), sharing the
+    mission clock, end time, gains, limits, flight settings, geofence and origin of its file;
+    the plan adds the static obstacles, the minimum vehicle-vehicle separation and the report of
+    how close the formations' references come to each other. Vehicle v = 3 f + r is robot r
+    (0-based) of formation f.
+    """
+
+    source: Path
+    name: str
+    end_s: float
+    formations: tuple[Mission, ...]
+    obstacles: tuple[Obstacle, ...]
+    min_separation_m: float
+    """``[flight] min_separation_m``: the smallest vehicle-vehicle distance, m."""
+    obstacle_margin_m: float
+    """``[flight] obstacle_margin_m``: the default clearance to an obstacle's surface, m (each
+    obstacle's own ``margin_m`` is in the obstacle)."""
+    approaches: tuple[CrossApproach, ...] = ()
+    """One per pair of formations (f < g, in order): how close their references come."""
+    multi_formation_file: bool = False
+    """True if the file has ``[[formations]]`` (`load_mission` refuses it), False for a
+    one-formation file."""
+
+    @property
+    def formation_names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.formations)
+
+    @property
+    def n_vehicles(self) -> int:
+        return 3 * len(self.formations)
+
+    @property
+    def initial_positions_enu(self) -> np.ndarray | None:
+        """(3k, 3) read-only, world ENU m, vehicle v = 3 f + r in row v; None if a formation has none
+        (only a one-formation file may omit them)."""
+        if any(m.initial_positions_enu is None for m in self.formations):
+            return None
+        return _frozen(np.concatenate([m.initial_positions_enu for m in self.formations]))
+
+    @property
+    def closest_approach(self) -> CrossApproach | None:
+        """The smallest of `approaches` (None with one formation)."""
+        return min(self.approaches, key=lambda a: a.distance_m, default=None)
+
+    def reference_positions_enu(self, t_s: float, *, min_altitude_m: float | None = None) -> np.ndarray:
+        """(3k, 3) the vehicles' reference positions at mission time t_s, world ENU m: f^-1 of each
+        formation's q_d (`Mission.reference`, floored with `min_altitude_m` as a flight does)."""
+        rows = []
+        for m in self.formations:
+            r = m.reference(t_s, min_altitude_m=min_altitude_m)
+            rows.append(r.q_d[:3] + m.phases[r.phase_index].robot_offsets_m)
+        return np.concatenate(rows)
