@@ -52,6 +52,7 @@ from sitl.readiness import (
 )
 from sitl.shaper import ReferenceShaper
 from sitl.signing import KEY_BYTES, Signing
+from sitl.telemetry import build_message
 from sitl.vehicle_model import CONTROL_PERIOD_S, GAIN_PARAMS, Setpoint, VehicleModel
 
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: skip the checks
@@ -917,8 +918,6 @@ class Autopilot:
         return MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, p, frame, out, link) -> int:
-        from sitl.telemetry import build_message  # telemetry imports this module
-
         mid = p[0]
         if not math.isfinite(mid) or mid != int(mid) or not 0 <= mid < 2**24:
             return MAV_RESULT_DENIED
@@ -929,14 +928,10 @@ class Autopilot:
         return MAV_RESULT_ACCEPTED
 
     def _cmd_request_capabilities(self, p, frame, out, link) -> int:
-        from sitl.telemetry import build_message
-
         out.append(build_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, self, requested=True))
         return MAV_RESULT_ACCEPTED
 
     def _cmd_get_home(self, p, frame, out, link) -> int:
-        from sitl.telemetry import build_message
-
         m = build_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION, self, requested=True)
         if m is None:
             return self.flavour.refused

@@ -20,12 +20,15 @@ the real autopilots do (docs/notes-sitl-readiness.md):
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl import frames
-from sitl.autopilot import Autopilot
 from sitl.flavours import GUIDED, OFFBOARD, RTL, TAKEOFF
+
+if TYPE_CHECKING:  # the autopilot builds its replies here: no import back at run time
+    from sitl.autopilot import Autopilot
 
 M = mavlink
 MAV_TYPE_QUADROTOR = 2
