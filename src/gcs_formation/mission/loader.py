@@ -640,16 +640,11 @@ def _obstacles_sampled(
             nan = np.isnan(c)
             k = int(np.argmax(nan) if nan.any() else np.argmin(c))  # the closest, or a nan
             if not c[k] >= o.margin_m:
-                near = (
-                    f"into {obs.label(j)}, {-c[k]:.3g} m inside,"
-                    if c[k] < 0
-                    else (f"to {c[k]:.3g} m of {obs.label(j)}")
-                )
-                raise MissionError(
-                    m.source,
-                    f"{m.key_prefix}phases[{i}]",
-                    f"reference takes R{r + 1} {near} at t = {t[k]:.3g} s < {obs.margin(j)}",
-                )
+                if c[k] < 0:
+                    what = f"{-c[k]:.3g} m into {obs.label(j)} at t = {t[k]:.3g} s, needs {obs.margin(j)}"
+                else:
+                    what = f"to {c[k]:.3g} m of {obs.label(j)} at t = {t[k]:.3g} s < {obs.margin(j)}"
+                raise MissionError(m.source, f"{m.key_prefix}phases[{i}]", f"reference takes R{r + 1} {what}")
 
 
 def _obstacles_bound(m: Mission, i: int, f: _Facts, floor: float, obs: _Obstacles, why: str) -> None:
@@ -662,11 +657,12 @@ def _obstacles_bound(m: Mission, i: int, f: _Facts, floor: float, obs: _Obstacle
         for j, o in enumerate(obs.items):
             c = o.box_clearance_m(lo + offsets[r], hi + offsets[r])
             if not c >= o.margin_m:
+                near = f"into {obs.label(j)}" if c < 0 else f"to {c:.3g} m of {obs.label(j)}"
+                need = f", needs {obs.margin(j)}" if c < 0 else f" < {obs.margin(j)}"
                 raise MissionError(
                     m.source,
                     f"{m.key_prefix}phases[{i}]",
-                    f"reference may take R{r + 1} to {c:.3g} m of {obs.label(j)} (bound from its terms, "
-                    f"{why}) < {obs.margin(j)}",
+                    f"reference may take R{r + 1} {near} (bound from its terms, {why}){need}",
                 )
 
 
@@ -811,8 +807,10 @@ def _read_obstacles(root: Table, default_margin: float) -> _Obstacles:
             items.append(SphereObstacle(tuple(float(v) for v in centre), radius, margin, name))  # type: ignore[arg-type]
             continue
         x, y = t.number("x_m"), t.number("y_m")
-        z_min = t.number("z_min_m", -math.inf)
-        z_max = t.number("z_max_m", math.inf)
+        z_min = t.number("z_min_m", None)  # absent: the cylinder has no bottom (top) cap
+        z_max = t.number("z_max_m", None)
+        z_min = -math.inf if z_min is None else z_min
+        z_max = math.inf if z_max is None else z_max
         if not z_min < z_max:
             raise t.bad("z_max_m", f"must be above {t.key('z_min_m')} = {z_min:g}", z_max)
         items.append(CylinderObstacle(x, y, radius, margin, z_min, z_max, name))
@@ -871,10 +869,11 @@ def _check_starts(
             c = o.clearance_m(x)
         for v in range(len(x)):
             if not c[v] >= o.margin_m:
-                where = f"inside {obs.label(j)}" if c[v] < 0 else f"{c[v]:.3g} m from {obs.label(j)}"
-                raise MissionError(
-                    path, keys[v], f"starts {where} < {obs.margin(j)}, got {show_value(x[v].tolist())}"
-                )
+                if c[v] < 0:
+                    where = f"{-c[v]:.3g} m inside {obs.label(j)}, needs {obs.margin(j)}"
+                else:
+                    where = f"{c[v]:.3g} m from {obs.label(j)} < {obs.margin(j)}"
+                raise MissionError(path, keys[v], f"starts {where}, got {show_value(x[v].tolist())}")
 
 
 def _cross_approaches(
