@@ -548,8 +548,42 @@ def test_cylinder_and_sphere_clearances():
 def test_the_box_bound_is_below_every_clearance_in_the_box(lo, size, u, caps):
     lo, hi = np.array(lo), np.array(lo) + np.array(size)
     point = lo + np.array(u) * (hi - lo)
-    for o in (CylinderObstacle(0.5, -0.5, 0.7, 1.0, *caps), SphereObstacle((0.5, -0.5, 1.0), 0.7, 1.0)):
+    both = (CylinderObstacle(0.5, -0.5, 0.7, 1.0, *caps), SphereObstacle((0.5, -0.5, 1.0), 0.7, 1.0))
+    for o in both:
         assert o.box_clearance_m(lo, hi) <= o.clearance_m(point)[0] + 1e-12
+    # The loader's pass over all obstacles at once gives each one's bound.
+    at_once = loader._Obstacles(both, ("flight.obstacle_margin_m",) * 2).box_clearances(lo, hi)
+    np.testing.assert_allclose(at_once, [o.box_clearance_m(lo, hi) for o in both], rtol=0, atol=1e-12)
+
+
+@pytest.mark.timeout(60)
+def test_the_largest_plan_is_checked_in_bounded_time(tmp_path):
+    # 64 formations (192 vehicles), 256 obstacles, 20 phases each with a fast term, 10 minutes: the
+    # budget leaves most phases to the bound and the report to its 1000 samples (3 s, 1.2 s of
+    # them tomllib's, on a 2-core machine).
+    parts = ["[mission]\nend_s = 600.0\n[gains]\nlambda1 = 2.5\nlambda2 = 2.5\n"]
+    parts += [f'[[obstacles]]\nkind = "sphere"\ncentre_enu_m = [{500 + 3 * j}.0, 500.0, 3.0]\n'
+              "radius_m = 0.5\n" for j in range(loader.MAX_OBSTACLES)]  # fmt: skip
+    for f in range(loader.MAX_FORMATIONS):
+        x0 = -300 + 9.0 * f
+        parts.append(f'[[formations]]\nname = "f{f}"\n[formations.initial_positions]\n'
+                     f"r1_enu_m = [{x0}, 0.0, 0.0]\nr2_enu_m = [{x0 + 2}, 0.0, 0.0]\n"
+                     f"r3_enu_m = [{x0}, 2.0, 0.0]\n")  # fmt: skip
+        for p in range(20):
+            parts.append(
+                f"[[formations.phases]]\nstart_s = {p * 30.0}\n[formations.phases.centroid]\n"
+                f"x = {{ constant_m = {x0}, terms = [{{ amplitude_m = 3.0, omega_rad_s = 0.5 }}, "
+                "{ amplitude_m = 1e-9, omega_rad_s = 50.0 }] }\n"
+                'y = { terms = [{ amplitude_m = 3.0, omega_rad_s = 0.3, kind = "cos" }] }\nz = 3.0\n'
+                "[formations.phases.shape]\nd1_m = 2.0\nd2_m = 2.0\nbeta_deg = 60.0\n"
+                "[formations.phases.orientation]\nphi_deg = 0.0\ntheta_deg = 0.0\npsi_deg = 0.0\n"
+            )
+    plan = load_plan(_write(tmp_path, "".join(parts)))
+    assert plan.n_vehicles == 192 and len(plan.approaches) == 64 * 63 // 2
+    assert plan.approaches[0].sample_dt_s == pytest.approx(0.6)  # 1000 samples over 600 s
+    # Neighbours 9 m apart move in step: R1 of one (1.15 m ahead), R2 of the next (0.58 m behind, 1 m aside).
+    expected = math.hypot(9.0 - 2 / math.sqrt(3) - 1 / math.sqrt(3), 1.0)
+    assert plan.closest_approach.distance_m == pytest.approx(expected, abs=1e-9)
 
 
 # -- any mutation of the showcase: a plan or one line ---------------------------------------------------

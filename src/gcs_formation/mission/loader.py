@@ -12,6 +12,7 @@ import stat
 import sys
 import tomllib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -541,6 +542,34 @@ class _Obstacles:
     def margin(self, j: int) -> str:
         return f"{self.margin_keys[j]} = {self.items[j].margin_m:g}"
 
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        """(sphere?, centre or axis (n, 3), radius, z_min, z_max, margin), one row per obstacle."""
+        sphere = np.array([isinstance(o, SphereObstacle) for o in self.items], dtype=bool)
+        centre = np.array(
+            [o.centre_enu_m if isinstance(o, SphereObstacle) else (o.x_m, o.y_m, 0.0) for o in self.items]
+        ).reshape(-1, 3)
+        z_min = np.array([getattr(o, "z_min_m", -math.inf) for o in self.items])
+        z_max = np.array([getattr(o, "z_max_m", math.inf) for o in self.items])
+        radius = np.array([o.radius_m for o in self.items])
+        return sphere, centre, radius, z_min, z_max, np.array([o.margin_m for o in self.items])
+
+    @property
+    def margins(self) -> np.ndarray:
+        return self._arrays[5]
+
+    def box_clearances(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(n,) each obstacle's `box_clearance_m(lo, hi)`, in one pass over all of them (a phase
+        judged by its bound checks 3 boxes against up to MAX_OBSTACLES obstacles)."""
+        sphere, centre, radius, z_min, z_max, _ = self._arrays
+        gap = np.maximum(np.maximum(lo - centre, centre - hi), 0.0)
+        ball = np.sqrt((gap * gap).sum(axis=1)) - radius
+        dr = np.hypot(gap[:, 0], gap[:, 1]) - radius
+        dz = np.maximum(z_min - hi[2], lo[2] - z_max)
+        rim = (dr > 0.0) & (dz > 0.0)
+        cylinder = np.where(rim, np.hypot(dr, np.where(rim, dz, 0.0)), np.maximum(dr, dz))
+        return np.where(sphere, ball, cylinder)
+
 
 def _check_centroid_reference(
     m: Mission, *, acceleration: bool, budget: _Budget | None = None, obstacles: _Obstacles = _Obstacles()
@@ -654,16 +683,18 @@ def _obstacles_bound(m: Mission, i: int, f: _Facts, floor: float, obs: _Obstacle
     lo[2], hi[2] = max(lo[2], floor), max(hi[2], floor)
     offsets = m.phases[i].robot_offsets_m
     for r in range(3):
-        for j, o in enumerate(obs.items):
-            c = o.box_clearance_m(lo + offsets[r], hi + offsets[r])
-            if not c >= o.margin_m:
-                near = f"into {obs.label(j)}" if c < 0 else f"to {c:.3g} m of {obs.label(j)}"
-                need = f", needs {obs.margin(j)}" if c < 0 else f" < {obs.margin(j)}"
-                raise MissionError(
-                    m.source,
-                    f"{m.key_prefix}phases[{i}]",
-                    f"reference may take R{r + 1} {near} (bound from its terms, {why}){need}",
-                )
+        clearances = obs.box_clearances(lo + offsets[r], hi + offsets[r])
+        bad = ~(clearances >= obs.margins)
+        if bad.any():
+            j = int(np.argmax(bad))
+            c = float(clearances[j])
+            near = f"into {obs.label(j)}" if c < 0 else f"to {c:.3g} m of {obs.label(j)}"
+            need = f", needs {obs.margin(j)}" if c < 0 else f" < {obs.margin(j)}"
+            raise MissionError(
+                m.source,
+                f"{m.key_prefix}phases[{i}]",
+                f"reference may take R{r + 1} {near} (bound from its terms, {why}){need}",
+            )
 
 
 class _Facts:
@@ -893,7 +924,7 @@ def _cross_approaches(
     w_max = max(f.w_max for fs in facts for f in fs)
     dt = min(_CHECK_DT_S, 2.0 * math.pi / (20.0 * w_max)) if w_max > 0 else _CHECK_DT_S
     n = 3 * k
-    per_sample = sum(2 + max(f.n_terms for f in fs) for fs in facts) + 4 * n * n
+    per_sample = sum(2 + max(f.n_terms for f in fs) for fs in facts) + 2 * n * n  # 9 k^2 / 2 pairs
     fixed = _PHASE_WORK * sum(len(m.phases) for m in missions)
     affordable = (budget.left - fixed) / per_sample
     if not end / dt <= affordable:
@@ -908,26 +939,32 @@ def _cross_approaches(
     best_rs = np.zeros((k, k, 2), dtype=int)
     first = np.full((k, k), np.nan)
     below = np.zeros((k, k))
-    chunk = max(1, _CROSS_CHUNK_BYTES // (8 * 4 * n * n))
+    chunk = max(1, min(_CHECK_CHUNK, _CROSS_CHUNK_BYTES // (8 * (9 * n + 3 * k * k))))
+    three = np.arange(3)
     for c0 in range(0, len(t), chunk):
         tc = t[c0 : c0 + chunk]
         x = np.concatenate([_robots_at(m, tc) for m in missions], axis=1)  # (N, 3k, 3)
-        diff = x[:, :, None, :] - x[:, None, :, :]
-        d = np.sqrt((diff * diff).sum(axis=3))
-        d = np.where(np.isnan(d), np.inf, d).reshape(len(tc), k, 3, k, 3)
-        pair = d.min(axis=(2, 4))  # (N, k, k): the closest vehicles of each pair of formations
-        for f in range(k):
-            for g in range(f + 1, k):
-                col = pair[:, f, g]
-                s = int(np.argmin(col))
-                if col[s] < best[f, g]:
-                    best[f, g], best_t[f, g] = col[s], tc[s]
-                    best_rs[f, g] = np.unravel_index(int(np.argmin(d[s, f, :, g, :])), (3, 3))
-                close = col < min_separation_m
-                if close.any():
-                    if np.isnan(first[f, g]):
-                        first[f, g] = tc[int(np.argmax(close))]
-                    below[f, g] += float(weight[c0 : c0 + chunk][close].sum())
+        pair = np.full((len(tc), k, k), np.inf)  # squared, then the distance of each f < g
+        for f in range(k - 1):  # formation f's robots against those of every g > f
+            diff = x[:, 3 * f : 3 * f + 3, None, :] - x[:, None, 3 * f + 3 :, :]
+            d2 = (diff * diff).sum(axis=3).reshape(len(tc), 3, k - f - 1, 3)
+            pair[:, f, f + 1 :] = d2.min(axis=(1, 3))
+        pair = np.sqrt(np.where(np.isnan(pair), np.inf, pair))
+        s = pair.argmin(axis=0)  # (k, k): the first sample of each pair's minimum in this chunk
+        low = np.take_along_axis(pair, s[None], axis=0)[0]
+        f, g = np.nonzero(low < best)
+        if len(f):
+            best[f, g], best_t[f, g] = low[f, g], tc[s[f, g]]
+            a = x[s[f, g][:, None], 3 * f[:, None] + three]  # (len, 3, 3): f's robots at the minimum
+            b = x[s[f, g][:, None], 3 * g[:, None] + three]
+            robots = (
+                ((a[:, :, None, :] - b[:, None, :, :]) ** 2).sum(axis=3).reshape(len(f), 9).argmin(axis=1)
+            )
+            best_rs[f, g, 0], best_rs[f, g, 1] = robots // 3, robots % 3
+        close = pair < min_separation_m
+        new = close.any(axis=0) & np.isnan(first)
+        first[new] = tc[close.argmax(axis=0)][new]
+        below += (weight[c0 : c0 + chunk, None, None] * close).sum(axis=0)
     out = []
     for f in range(k):
         for g in range(f + 1, k):
