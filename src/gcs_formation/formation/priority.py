@@ -91,3 +91,61 @@ def saturate(xdot, max_speed_m_s: float | None) -> tuple[np.ndarray, bool]:
     if fastest <= max_speed_m_s:
         return xdot, False
     return xdot * (max_speed_m_s / fastest), True
+
+
+def solve_priority_augmented(
+    jacobians: Sequence[np.ndarray],
+    commands: Sequence[np.ndarray],
+    eps: float = DLS_EPS,
+    lambda_max: float = DLS_LAMBDA_MAX,
+) -> tuple[np.ndarray, tuple[bool, ...], tuple[np.ndarray, ...]]:
+    """(xdot, damped per level, projectors N_1..N_L): strict priority in the projected-Jacobian form
+    (Siciliano & Slotine 1991; the recursive form of eq. 6 with augmented projectors, as eq. 21):
+
+        xdot_0 = 0,  N_0 = I,
+        xdot_i = xdot_{i-1} + (J_i N_{i-1})^# (v_i - J_i xdot_{i-1}),
+        N_i    = N_{i-1} - (J_i N_{i-1})^+ (J_i N_{i-1})      (projector onto null([J_1; ...; J_i])).
+
+    Unlike `solve_priority` (each task inverted alone, then projected), level i is solved for what
+    the higher levels left of it, on the directions they left free: it is the lexicographic
+    least-squares solution, so adding a task that the solution already meets changes nothing
+    (what makes the switching-on of an inequality task continuous, see `avoidance`). For tasks with
+    J_i J_k^T = 0 (the paper's two) both forms agree, up to rounding.
+
+    ^# damps each singular value on its own (Maciejewski & Klein 1988; SPEC §3 item 2's profile per
+    singular value): sigma / (sigma^2 + lambda_k^2), lambda_k^2 = lambda_max^2 (1 - (sigma/eps)^2) for
+    sigma < eps, else 0. Directions a higher level has taken (sigma = 0 up to rounding) get ~0;
+    well-conditioned ones stay exact even when J_i N_{i-1} has lost rank. damped[i]: some singular value
+    of J_i N_{i-1} lay in (1e-10 max|J_i|, eps). Levels with no rows (shape (0, n)) are skipped.
+    """
+    if len(jacobians) != len(commands) or not jacobians:
+        raise ValueError(f"need one command per Jacobian, got {len(jacobians)} and {len(commands)}")
+    n = np.asarray(jacobians[0]).shape[1]
+    N = np.eye(n)
+    identity = True  # N is still I (no rows yet): J N = J
+    xdot = np.zeros(n)
+    damped: list[bool] = []
+    projectors: list[np.ndarray] = []
+    for J, v in zip(jacobians, commands, strict=True):
+        J = np.asarray(J, dtype=float)
+        if J.shape[0] == 0:
+            damped.append(False)
+            projectors.append(N.copy())
+            continue
+        JN = J if identity else J @ N
+        U, sig, Vt = np.linalg.svd(JN, full_matrices=False)
+        floor = _PINV_RTOL * float(np.abs(J).max())  # relative to J: J N ~ 1e-16 J is rank 0
+        small = sig < eps
+        lam2 = np.where(small, lambda_max**2 * (1.0 - (sig / eps) ** 2), 0.0)
+        inv = np.divide(sig, sig * sig + lam2, out=np.zeros_like(sig), where=sig > floor)  # 0: absent
+        damped.append(bool(np.any(small & (sig > floor) & (lam2 > 0.0))))
+        residual = np.asarray(v, dtype=float) - J @ xdot
+        xdot = xdot + (Vt.T * inv) @ (U.T @ residual)
+        # The row space of J N, put back inside range(N): a singular vector of a small singular value is
+        # accurate only to ~1e-16 / sigma, and a leak out of range(N) would let lower levels disturb
+        # this one's superiors (measured 1e-7 m/s on level 1 with 16 rows before).
+        keep = Vt[sig > floor] @ N
+        N = N - keep.T @ keep
+        identity = False
+        projectors.append(N)
+    return xdot, tuple(damped), tuple(projectors)

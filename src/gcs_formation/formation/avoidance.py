@@ -1,0 +1,756 @@
+"""Collision avoidance as the highest-priority task (issue 11; maths only, not wired into the station).
+
+N = 3k vehicles, k formations of three; positions world ENU, m; vehicle v = 3 f + r is robot r of
+formation f. Three strict-priority levels (docs/notes-avoidance.md):
+
+    level 1  avoidance: one row per distance that must not shrink any faster (inequality tasks)
+    level 2  every formation's shape + orientation task q1 = q[3:9] (SPEC §4), block-diagonal
+    level 3  every formation's centroid task q2 = q[0:3], block-diagonal
+
+Distance tasks (each a scalar sigma(x) with gradient rows, convex in x):
+
+    pair (i, j)     sigma = |x_j - x_i|,     J = [.. -u^T (at i) .. u^T (at j) ..], u = (x_j - x_i)/sigma
+    sphere (c, r)   sigma = |x_i - c| - r,   J = [.. n^T (at i) ..], n = (x_i - c)/|x_i - c|
+    cylinder        sigma = signed distance to the vertical (finite or infinite) cylinder, J = gradient
+
+Each one wants sigma >= s (s = d_safe for pairs, the obstacle's margin for obstacles) and is a
+candidate only while sigma < a (d_act, or the obstacle's activation clearance). A candidate is an
+inequality, the velocity damper (Faverjon & Tournassoud 1987; Kanoun et al. 2011), and becomes a
+level-1 row only where the command would otherwise violate it:
+
+    sigma_dot >= b(sigma) = xi (s - sigma) / (a - sigma)                                      (A1)
+
+i.e. the row's error is e = s - sigma with the distance-dependent gain xi / (a - sigma) (1/s), and its
+command is b. b -> -inf as sigma -> a (the damper switches on continuously), b = 0 at sigma = s, and
+(A1) keeps sigma - s from reaching zero: near s it decays at most like exp(-xi t / (a - s)).
+
+The avoidance level is engaged when eq. 21's command (each formation alone, `NullSpaceController`)
+violates (A1) for some candidate; if it does not, the command IS eq. 21, bit for bit. Engaged, the
+three levels are solved with `priority.solve_priority_augmented` (lexicographic form: a row the command
+already meets changes nothing, so rows switch on without a jump), and the rows of level 1 are chosen by
+a primal active-set iteration over the candidates (`AvoidanceController._active_set`): every iterate
+meets every (A1), rows the lower levels pull away from are dropped.
+
+Symmetric encounters (head-on, a formation aimed at a cylinder's axis) have no sideways component in
+that solution: the vehicles would stop nose to nose, safe but stuck. Engaged, each formation's centroid
+command (level 3, so it never disturbs levels 1 and 2) gets a "circulation" term to the right of its
+line of sight to the other formation or obstacle, as fast as the blocked approach (capped): a rule of
+the road, every encounter passed leaving the other on the left.
+
+Equation tags: (A1) here; eq. 21 and SPEC §3 item 2 (damping), §4 (J1 J2^T = 0) of the paper/SPEC.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .controller import ControlOutput, NullSpaceController
+from .priority import DLS_EPS, DLS_LAMBDA_MAX, solve_priority_augmented
+from .state import formation_state
+
+_TINY_M = 1e-9
+"""Below this distance (m) a unit direction is undefined; a fixed fallback axis is used."""
+_VIOLATION_TOL_M_S = 1e-9
+"""A candidate is violated when sigma_dot < b - tol (m/s): rounding never switches a row on."""
+STATUS_TOL_M_S = 1e-3
+"""`SeparationStatus.satisfied` allows sigma_dot this far below b (m/s). Undamped, level 1 is met to
+~1e-10 m/s (measured with up to 18 rows); damped rows (nearly dependent, sigma < eps) miss by more; a
+conflict misses by the speeds it cannot reconcile (0.0625 m/s in the tests' squeeze). 1 mm/s is far
+below what an autopilot tracks."""
+
+
+@dataclass(frozen=True)
+class AvoidanceParams:
+    """Pair separation and the avoidance level's tuning (SI: m, m/s).
+
+    safe_distance_m: d_safe, the separation every pair of vehicles keeps (m).
+    activation_distance_m: d_act > d_safe, pairs closer than this are candidates (m).
+    approach_speed_m_s: xi of (A1); at sigma = (s + a)/2 two vehicles may still close at xi m/s.
+    circulation_gain: sideways speed (m/s) per m/s of approach that the rows block (dimensionless).
+    max_circulation_m_s: cap on one formation's sideways circulation speed (m/s).
+    """
+
+    safe_distance_m: float = 1.0
+    activation_distance_m: float = 2.5
+    approach_speed_m_s: float = 1.0
+    circulation_gain: float = 1.0
+    max_circulation_m_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.safe_distance_m < self.activation_distance_m < math.inf):
+            raise ValueError(
+                f"need 0 <= safe_distance_m < activation_distance_m < inf, got "
+                f"{self.safe_distance_m!r} and {self.activation_distance_m!r}"
+            )
+        for name in ("approach_speed_m_s",):
+            v = getattr(self, name)
+            if not (v > 0.0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        for name in ("circulation_gain", "max_circulation_m_s"):
+            v = getattr(self, name)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+
+
+def _check_clearances(name: str, margin_m: float, activation_m: float) -> None:
+    if not (0.0 <= margin_m < activation_m < math.inf):
+        raise ValueError(
+            f"{name}: need 0 <= margin_m < activation_m < inf, got {margin_m!r} and {activation_m!r}"
+        )
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A spherical obstacle: centre world ENU (m), radius (m). Vehicles keep a clearance to its
+    surface of margin_m; the task is a candidate below activation_m of clearance (m)."""
+
+    centre_enu_m: tuple[float, float, float]
+    radius_m: float
+    margin_m: float = 1.0
+    activation_m: float = 2.5
+
+    def __post_init__(self) -> None:
+        c = tuple(float(v) for v in self.centre_enu_m)
+        if len(c) != 3 or not all(math.isfinite(v) for v in c):
+            raise ValueError(f"sphere centre must be 3 finite numbers (m), got {self.centre_enu_m!r}")
+        if not (self.radius_m >= 0.0 and math.isfinite(self.radius_m)):
+            raise ValueError(f"sphere radius must be finite and >= 0 (m), got {self.radius_m!r}")
+        _check_clearances("sphere", self.margin_m, self.activation_m)
+        object.__setattr__(self, "centre_enu_m", c)
+
+    def clearance(self, p_enu_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(clearance (M,) m, gradient (M, 3)) of points p (M, 3) world ENU m: |p - c| - r and the
+        outward unit normal (e_z at the centre). Negative inside."""
+        p = np.asarray(p_enu_m, dtype=float).reshape(-1, 3)
+        d = p - np.asarray(self.centre_enu_m)
+        rho = np.sqrt((d * d).sum(axis=1))
+        ok = rho > _TINY_M
+        n = np.where(ok[:, None], d / np.where(ok, rho, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
+        return rho - self.radius_m, n
+
+    def centre_near(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """The obstacle's centre (3,), world ENU m (the line of sight of the circulation)."""
+        return np.asarray(self.centre_enu_m, dtype=float)
+
+
+@dataclass(frozen=True)
+class VerticalCylinder:
+    """A vertical cylinder (mast, building): axis at (x_m, y_m) world ENU, radius (m), from z_min_m to
+    z_max_m (m; +-inf for an infinite one). Clearance is the signed distance to the capped cylinder."""
+
+    x_m: float
+    y_m: float
+    radius_m: float
+    z_min_m: float = -math.inf
+    z_max_m: float = math.inf
+    margin_m: float = 1.0
+    activation_m: float = 2.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.x_m) and math.isfinite(self.y_m)):
+            raise ValueError(f"cylinder axis must be finite (m), got {self.x_m!r}, {self.y_m!r}")
+        if not (self.radius_m >= 0.0 and math.isfinite(self.radius_m)):
+            raise ValueError(f"cylinder radius must be finite and >= 0 (m), got {self.radius_m!r}")
+        if not (self.z_min_m < self.z_max_m) or math.isnan(self.z_min_m) or math.isnan(self.z_max_m):
+            raise ValueError(f"cylinder needs z_min_m < z_max_m, got {self.z_min_m!r}, {self.z_max_m!r}")
+        _check_clearances("cylinder", self.margin_m, self.activation_m)
+
+    def clearance(self, p_enu_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(clearance (M,) m, gradient (M, 3)) of points p (M, 3) world ENU m.
+
+        With dr = rho - r (rho the horizontal distance to the axis) and dz = max(z_min - z, z - z_max):
+        outside both, hypot(dr, dz) (nearest point on a rim); else max(dr, dz) (side, cap, or inside).
+        This is the signed distance of a convex set: convex, C1 outside, gradient of unit norm.
+        """
+        p = np.asarray(p_enu_m, dtype=float).reshape(-1, 3)
+        hx, hy = p[:, 0] - self.x_m, p[:, 1] - self.y_m
+        rho = np.hypot(hx, hy)
+        ok = rho > _TINY_M
+        safe_rho = np.where(ok, rho, 1.0)
+        nx, ny = np.where(ok, hx / safe_rho, 1.0), np.where(ok, hy / safe_rho, 0.0)
+        dr = rho - self.radius_m
+        below, above = self.z_min_m - p[:, 2], p[:, 2] - self.z_max_m
+        dz = np.maximum(below, above)  # -inf for an infinite cylinder
+        sz = np.where(above >= below, 1.0, -1.0)
+        rim = (dr > 0.0) & (dz > 0.0)
+        dz_f = np.where(np.isfinite(dz), dz, 0.0)
+        d_rim = np.hypot(dr, dz_f)
+        safe_rim = np.where(rim, d_rim, 1.0)
+        side = ~rim & (dr >= dz)
+        d = np.where(rim, d_rim, np.where(side, dr, dz_f))
+        gr = np.where(rim, dr / safe_rim, np.where(side, 1.0, 0.0))  # radial component
+        gz = np.where(rim, dz_f / safe_rim, np.where(side, 0.0, 1.0)) * sz
+        return d, np.stack((gr * nx, gr * ny, gz), axis=1)
+
+    def centre_near(self, p_enu_m: np.ndarray) -> np.ndarray:
+        """The axis point (3,) at the height of p (clamped to the cylinder), world ENU m."""
+        z = min(max(float(np.asarray(p_enu_m, dtype=float).reshape(3)[2]), self.z_min_m), self.z_max_m)
+        return np.array([self.x_m, self.y_m, z])
+
+
+Obstacle = Sphere | VerticalCylinder
+
+
+def damper_bound(sigma_m: float, safe_m: float, activation_m: float, xi_m_s: float) -> float:
+    """b(sigma) of (A1), m/s: the slowest allowed sigma_dot, xi (s - sigma)/(a - sigma) for sigma < a,
+    -inf at and beyond a (no constraint)."""
+    if sigma_m >= activation_m:
+        return -math.inf
+    return xi_m_s * (safe_m - sigma_m) / (activation_m - sigma_m)
+
+
+@dataclass(frozen=True, eq=False)
+class DistanceRow:
+    """One candidate distance task at one instant.
+
+    vehicles: (i, j) for a pair (i < j), (i,) for a vehicle and an obstacle.
+    obstacle: index into the obstacle list, None for a pair.
+    sigma_m: separation (pair) or clearance (obstacle), m. safe_m, activation_m: s and a of (A1), m.
+    gradients: (len(vehicles), 3), d sigma / d x_v (unit vectors), world ENU.
+    bound_m_s: b(sigma) of (A1), m/s.
+    """
+
+    vehicles: tuple[int, ...]
+    obstacle: int | None
+    sigma_m: float
+    safe_m: float
+    activation_m: float
+    gradients: np.ndarray
+    bound_m_s: float
+
+    @property
+    def key(self) -> tuple[tuple[int, ...], int | None]:
+        """(vehicles, obstacle): the same distance task from one step to the next."""
+        return self.vehicles, self.obstacle
+
+    @property
+    def error_m(self) -> float:
+        """e = s - sigma (m): positive when the distance is already below the safe one."""
+        return self.safe_m - self.sigma_m
+
+    def jacobian(self, n_vehicles: int) -> np.ndarray:
+        """d sigma / dx, (3 N,) over all N vehicles' world ENU positions."""
+        J = np.zeros(3 * n_vehicles)
+        for v, g in zip(self.vehicles, self.gradients, strict=True):
+            J[3 * v : 3 * v + 3] = g
+        return J
+
+    def rate(self, xdot_vehicles: np.ndarray) -> float:
+        """sigma_dot (m/s) for velocities xdot (N, 3) world ENU m/s."""
+        return float(sum(g @ xdot_vehicles[v] for v, g in zip(self.vehicles, self.gradients, strict=True)))
+
+
+def _as_vehicles(x_enu) -> np.ndarray:
+    """x as (N, 3) floats, world ENU m."""
+    x = np.asarray(x_enu, dtype=float)
+    if x.size % 3 or x.size == 0:
+        raise ValueError(f"positions must be (N, 3) or (3N,), got shape {x.shape}")
+    x = x.reshape(-1, 3)
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"non-finite positions: {x.tolist()}")
+    return x
+
+
+def pair_distance(x_enu, i: int, j: int) -> tuple[float, np.ndarray]:
+    """(sigma_ij m, J_ij (3N,)): |x_j - x_i| and [.. -u^T .. u^T ..], u = (x_j - x_i)/sigma (e_x if the
+    two coincide). x_enu (N, 3) or (3N,), world ENU m."""
+    x = _as_vehicles(x_enu)
+    d = x[j] - x[i]
+    sigma = float(np.linalg.norm(d))
+    u = d / sigma if sigma > _TINY_M else np.array([1.0, 0.0, 0.0])
+    J = np.zeros(x.size)
+    J[3 * i : 3 * i + 3] -= u
+    J[3 * j : 3 * j + 3] += u
+    return sigma, J
+
+
+def obstacle_distance(x_enu, i: int, obstacle: Obstacle) -> tuple[float, np.ndarray]:
+    """(clearance m, J (3N,)) of vehicle i to `obstacle`; x_enu (N, 3) or (3N,), world ENU m."""
+    x = _as_vehicles(x_enu)
+    d, g = obstacle.clearance(x[i])
+    J = np.zeros(x.size)
+    J[3 * i : 3 * i + 3] = g[0]
+    return float(d[0]), J
+
+
+@dataclass(frozen=True)
+class Closest:
+    """The smallest pair separation and obstacle clearance at one instant (m; inf if none)."""
+
+    separation_m: float
+    pair: tuple[int, int] | None
+    clearance_m: float
+    vehicle_obstacle: tuple[int, int] | None
+    breached: bool
+    """Some pair is closer than d_safe or some vehicle nearer an obstacle than its margin."""
+
+
+@functools.cache
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) index arrays of the n (n - 1)/2 pairs i < j."""
+    return np.triu_indices(n, 1)
+
+
+class SeparationTask:
+    """Level 1 in the style of `tasks`: the candidate distance tasks of N vehicles, their Jacobian
+    rows, errors e = s - sigma and commands b(sigma) of (A1). Stateless; x is (N, 3) world ENU m."""
+
+    def __init__(self, obstacles: Sequence[Obstacle] = (), params: AvoidanceParams | None = None) -> None:
+        self.obstacles = tuple(obstacles)
+        self.params = params or AvoidanceParams()
+
+    def measure(self, x_enu) -> tuple[list[DistanceRow], Closest]:
+        """(candidate rows, closest distances): every pair closer than d_act and every vehicle-obstacle
+        clearance below the obstacle's activation_m."""
+        return self._measure(_as_vehicles(x_enu))
+
+    def _measure(self, x: np.ndarray) -> tuple[list[DistanceRow], Closest]:
+        p = self.params
+        n = len(x)
+        rows: list[DistanceRow] = []
+        sep, pair = math.inf, None
+        breached = False
+        if n >= 2:
+            iu, ju = _pairs(n)
+            diff = x[ju] - x[iu]  # x_j - x_i for every pair i < j
+            du = np.sqrt((diff * diff).sum(axis=1))
+            k = int(np.argmin(du))
+            sep, pair = float(du[k]), (int(iu[k]), int(ju[k]))
+            breached = sep < p.safe_distance_m
+            for m in np.flatnonzero(du < p.activation_distance_m).tolist():
+                i, j, s = int(iu[m]), int(ju[m]), float(du[m])
+                g = np.empty((2, 3))
+                g[1] = diff[m] / s if s > _TINY_M else (1.0, 0.0, 0.0)
+                g[0] = -g[1]
+                b = damper_bound(s, p.safe_distance_m, p.activation_distance_m, p.approach_speed_m_s)
+                rows.append(DistanceRow((i, j), None, s, p.safe_distance_m, p.activation_distance_m, g, b))
+        clr, vo = math.inf, None
+        for k_obs, obs in enumerate(self.obstacles):
+            d, g = obs.clearance(x)
+            v = int(np.argmin(d))
+            if d[v] < clr:
+                clr, vo = float(d[v]), (v, k_obs)
+            breached |= bool(np.any(d < obs.margin_m))
+            for v in np.flatnonzero(d < obs.activation_m):
+                s = float(d[v])
+                b = damper_bound(s, obs.margin_m, obs.activation_m, p.approach_speed_m_s)
+                rows.append(DistanceRow((int(v),), k_obs, s, obs.margin_m, obs.activation_m, g[v : v + 1], b))
+        return rows, Closest(sep, pair, clr, vo, breached)
+
+    def rows(self, x_enu) -> list[DistanceRow]:
+        """The candidate rows at x (N, 3) world ENU m."""
+        return self.measure(x_enu)[0]
+
+    def jacobian(self, x_enu) -> np.ndarray:
+        """(m, 3N) stacked candidate rows."""
+        x = _as_vehicles(x_enu)
+        rows = self.rows(x)
+        return np.array([r.jacobian(len(x)) for r in rows]).reshape(len(rows), x.size)
+
+    def error(self, x_enu) -> np.ndarray:
+        """(m,) e = s - sigma, m."""
+        return np.array([r.error_m for r in self.rows(x_enu)])
+
+    def command(self, x_enu) -> np.ndarray:
+        """(m,) b(sigma) of (A1), m/s."""
+        return np.array([r.bound_m_s for r in self.rows(x_enu)])
+
+
+@dataclass(frozen=True)
+class SeparationStatus:
+    """What a caller must check before sending a command (hold and land when not `ok`).
+
+    min_separation_m, closest_pair: the closest two vehicles (m; inf, None with one vehicle).
+    min_clearance_m, closest_obstacle: (vehicle, obstacle index) nearest an obstacle surface (m).
+    breached: some pair below d_safe or some clearance below its obstacle's margin, now.
+    worst_margin_m_s: min over the candidate rows of sigma_dot - b(sigma) (m/s; inf without any):
+        negative means the command closes a distance faster than (A1) allows.
+    satisfied: worst_margin_m_s >= -tol, the avoidance level is met by this command.
+    """
+
+    min_separation_m: float
+    closest_pair: tuple[int, int] | None
+    min_clearance_m: float
+    closest_obstacle: tuple[int, int] | None
+    breached: bool
+    worst_margin_m_s: float
+    satisfied: bool
+
+    @property
+    def ok(self) -> bool:
+        """Safe to fly on: nothing breached and the command meets every distance inequality."""
+        return self.satisfied and not self.breached
+
+
+def _status(closest: Closest, worst: float, tol_m_s: float) -> SeparationStatus:
+    return SeparationStatus(
+        closest.separation_m, closest.pair, closest.clearance_m, closest.vehicle_obstacle,
+        closest.breached, worst, worst >= -tol_m_s,
+    )  # fmt: skip
+
+
+def separation_status(
+    x_enu,
+    xdot_enu,
+    obstacles: Sequence[Obstacle] = (),
+    params: AvoidanceParams | None = None,
+    tol_m_s: float = STATUS_TOL_M_S,
+) -> SeparationStatus:
+    """Minimum separation and clearance at positions x (N, 3) world ENU m, and whether the velocities
+    xdot (N, 3) world ENU m/s meet every distance inequality (A1) within tol_m_s (m/s)."""
+    x = _as_vehicles(x_enu)
+    xdot = np.asarray(xdot_enu, dtype=float).reshape(x.shape)
+    rows, closest = SeparationTask(obstacles, params).measure(x)
+    worst = min((r.rate(xdot) - r.bound_m_s for r in rows), default=math.inf)
+    return _status(closest, worst, tol_m_s)
+
+
+@dataclass(frozen=True)
+class AvoidanceOutput:
+    """One step of the three-level solver.
+
+    xdot_d: (3N,) commanded velocities [v_0, ..., v_{N-1}], world ENU m/s, after saturation.
+    error: (k, 9) each formation's q_d - q (q order, angles wrapped), as `ControlOutput.error`.
+    active: the level-1 rows (the working set the active-set iteration ended with).
+    engaged: the candidates eq. 21's command violates; empty: the avoidance level is off and xdot_d
+        is eq. 21 per formation, bit for bit (then `active` is empty too).
+    candidates: every distance task inside its activation distance.
+    status: `SeparationStatus` of the command before saturation (what level 1 achieved).
+    damped: (level 1, level 2, level 3) some damped least-squares inverse was active; with no active
+        row, levels 2 and 3 report eq. 21's flag (`ControlOutput.damped`).
+    speed_scale: (k,) the saturation factor of each formation (1.0 when not saturated).
+    circulation_m_s: (k, 3) the sideways term added to each centroid command, world ENU m/s (zero
+        unless engaged).
+    formations: each formation's eq. 21 output without avoidance and saturation.
+    """
+
+    xdot_d: np.ndarray
+    error: np.ndarray
+    active: tuple[DistanceRow, ...]
+    engaged: tuple[DistanceRow, ...]
+    candidates: tuple[DistanceRow, ...]
+    status: SeparationStatus
+    damped: tuple[bool, bool, bool]
+    speed_scale: np.ndarray
+    circulation_m_s: np.ndarray
+    formations: tuple[ControlOutput, ...] = field(repr=False)
+
+    @property
+    def saturated(self) -> bool:
+        """Some formation's command was scaled down to the speed limit."""
+        return bool(np.any(self.speed_scale < 1.0))
+
+
+class _Union:
+    """Union-find over formation indices."""
+
+    def __init__(self, n: int) -> None:
+        self.parent = list(range(n))
+
+    def find(self, a: int) -> int:
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
+        return a
+
+    def join(self, a: int, b: int) -> None:
+        self.parent[self.find(a)] = self.find(b)
+
+
+class AvoidanceController:
+    """k formations of three under eq. 21 each, with collision avoidance above them (module docstring).
+
+    lambda1 (6,) and lambda2 (3,) are eq. 21's gains (1/s), the same for every formation;
+    max_speed_m_s caps the fastest vehicle (m/s) with one factor per group of formations that have a
+    candidate pair between them (scaling sigma_dot by k <= 1 keeps every (A1) with b <= 0, i.e. above
+    the safe distance; two different factors could not); eps, lambda_max are the damping parameters
+    (SPEC §3 item 2) for eq. 21 and for the three levels (there per singular value).
+    State: each formation's held frame (one `NullSpaceController` each) and the last step's level-1
+    rows (the warm start of the active set).
+    """
+
+    def __init__(
+        self,
+        lambda1,
+        lambda2,
+        n_formations: int = 1,
+        obstacles: Sequence[Obstacle] = (),
+        params: AvoidanceParams | None = None,
+        max_speed_m_s: float | None = None,
+        eps: float = DLS_EPS,
+        lambda_max: float = DLS_LAMBDA_MAX,
+        orientation_error: str = "euler",
+    ) -> None:
+        if not (isinstance(n_formations, int) and n_formations >= 1):
+            raise ValueError(f"n_formations must be an integer >= 1, got {n_formations!r}")
+        if max_speed_m_s is not None and not (max_speed_m_s > 0 and math.isfinite(max_speed_m_s)):
+            raise ValueError(f"max_speed_m_s must be a positive number of m/s, got {max_speed_m_s!r}")
+        self.k = n_formations
+        self.n_vehicles = 3 * n_formations
+        self.max_speed_m_s = None if max_speed_m_s is None else float(max_speed_m_s)
+        self.eps, self.lambda_max = float(eps), float(lambda_max)
+        self.separation = SeparationTask(obstacles, params)
+        self.params = self.separation.params
+        self.controllers = [
+            NullSpaceController(lambda1, lambda2, None, eps, lambda_max, orientation_error)
+            for _ in range(n_formations)
+        ]
+        self._last_active: frozenset[tuple[tuple[int, ...], int | None]] = frozenset()
+
+    @property
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        return self.separation.obstacles
+
+    def reset(self) -> None:
+        """Forget every formation's held frame and the last step's level-1 rows."""
+        for c in self.controllers:
+            c.reset()
+        self._last_active = frozenset()
+
+    def step(self, x_enu, q_d, qdot_d) -> AvoidanceOutput:
+        """One step: positions x (N, 3) or (3N,) world ENU m; references q_d, qdot_d (k, 9) in q order
+        (m, rad; m/s, rad/s) -> AvoidanceOutput (velocities world ENU m/s)."""
+        x = _as_vehicles(x_enu)
+        if len(x) != self.n_vehicles:
+            raise ValueError(f"expected {self.n_vehicles} vehicles for {self.k} formations, got {len(x)}")
+        qd = np.asarray(q_d, dtype=float).reshape(self.k, 9)
+        qdd = np.asarray(qdot_d, dtype=float).reshape(self.k, 9)
+        outs = tuple(
+            c.step(x[3 * f : 3 * f + 3].reshape(9), qd[f], qdd[f]) for f, c in enumerate(self.controllers)
+        )
+        free = np.concatenate([o.xdot_d for o in outs])  # eq. 21 per formation, unsaturated, (3N,)
+        rows, closest = self.separation._measure(x)
+        Jc = np.zeros((len(rows), 3 * self.n_vehicles))  # the candidates' rows, (m, 3N)
+        for m, r in enumerate(rows):
+            for v, g in zip(r.vehicles, r.gradients, strict=True):
+                Jc[m, 3 * v : 3 * v + 3] = g
+        bc = np.array([r.bound_m_s for r in rows])
+
+        def slack(xdot: np.ndarray) -> np.ndarray:
+            return Jc @ xdot - bc  # sigma_dot - b per candidate, m/s
+
+        engaged = np.flatnonzero(slack(free) < -_VIOLATION_TOL_M_S).tolist() if rows else []
+        circulation = np.zeros((self.k, 3))
+        damped = (False, any(o.damped for o in outs), False)
+        W: tuple[int, ...] = ()
+        xdot = free
+        if engaged:
+            circulation = self._circulation(x, [rows[i] for i in engaged], free)
+            target = free + np.repeat(circulation, 3, axis=0).reshape(-1)  # eq. 21, centroid + circulation
+            blocks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+            solved: dict[tuple[int, ...], tuple[np.ndarray, tuple[bool, bool, bool]]] = {(): (target, damped)}
+
+            def solve(W: tuple[int, ...]) -> np.ndarray:
+                if W not in solved:
+                    solved[W] = self._solve(x, target, qd, qdd, [rows[i] for i in W], circulation, blocks)
+                return solved[W][0]
+
+            W, xdot = self._active_set(self._start(rows, bc, solve, slack), solve, slack, Jc)
+            solve(W)
+            damped = solved[W][1]
+        self._last_active = frozenset(rows[i].key for i in W)
+        status = _status(closest, float(slack(xdot).min()) if rows else math.inf, STATUS_TOL_M_S)
+        xdot_sat, scale = self._saturate(xdot.reshape(-1, 3), rows)
+        return AvoidanceOutput(
+            xdot_d=xdot_sat.reshape(-1),
+            error=np.array([o.error for o in outs]),
+            active=tuple(rows[i] for i in W),
+            engaged=tuple(rows[i] for i in engaged),
+            candidates=tuple(rows),
+            status=status,
+            damped=damped,
+            speed_scale=scale,
+            circulation_m_s=circulation,
+            formations=outs,
+        )
+
+    def _start(
+        self,
+        rows: Sequence[DistanceRow],
+        bc: np.ndarray,
+        solve: Callable[[tuple[int, ...]], np.ndarray],
+        slack: Callable[[np.ndarray], np.ndarray],
+    ) -> tuple[tuple[int, ...], np.ndarray]:
+        """A feasible start (W, xdot) for `_active_set`, W's rows met with equality: the last step's set,
+        else standing still (feasible unless some distance is below its safe one), else the breached
+        rows, else every candidate. If none is feasible, the breached rows (a conflict: level 1 cannot
+        be met, `SeparationStatus.satisfied` will say so)."""
+        n = len(bc)
+        warm = tuple(i for i in range(n) if rows[i].key in self._last_active)
+        breached = tuple(i for i in range(n) if bc[i] > 0.0)
+        if warm:
+            v = solve(warm)
+            if slack(v).min() >= -_VIOLATION_TOL_M_S:
+                return warm, v
+        zero = np.zeros(3 * self.n_vehicles)
+        if not breached:
+            return (), zero
+        for W in (breached, tuple(range(n))):
+            v = solve(W)
+            if slack(v).min() >= -_VIOLATION_TOL_M_S:
+                return W, v
+        return breached, solve(breached)
+
+    @staticmethod
+    def _active_set(
+        start: tuple[tuple[int, ...], np.ndarray],
+        solve: Callable[[tuple[int, ...]], np.ndarray],
+        slack: Callable[[np.ndarray], np.ndarray],
+        Jc: np.ndarray,
+    ) -> tuple[tuple[int, ...], np.ndarray]:
+        """(W, xdot): a primal active-set iteration on the inequalities (A1) (Nocedal & Wright, Alg. 16.3),
+        with the three levels as the objective: solve(W) is their lexicographic optimum with W's rows
+        as equalities.
+
+        From a feasible xdot, step towards p = solve(W) as far as every candidate stays met; a
+        candidate that blocks the step joins W. At p, drop a row of W that solve(W without it) meets
+        anyway (its multiplier has the wrong sign: the lower levels pull away from the bound); if
+        there is none, stop. Every iterate is feasible, so the result is, whenever the start was. From
+        an infeasible start (a conflict) the most violated candidate joins W until none outside W is.
+        """
+        W, v = tuple(sorted(start[0])), start[1]
+        m = Jc.shape[0]
+        for _ in range(8 * m + 8):
+            out = np.ones(m, dtype=bool)
+            out[list(W)] = False
+            sl = slack(v)
+            if (sl[out] < -_VIOLATION_TOL_M_S).any():  # infeasible start (a conflict): add the worst
+                W = tuple(sorted((*W, int(np.argmin(np.where(out, sl, np.inf))))))
+                v = solve(W)
+                continue
+            p = solve(W)
+            d = p - v
+            rate = Jc @ d
+            sl = np.maximum(sl, 0.0)
+            block = np.flatnonzero(out & (rate < -1e-12))
+            if block.size:
+                steps = sl[block] / -rate[block]
+                k = int(np.argmin(steps))
+                if steps[k] < 1.0:
+                    v = v + steps[k] * d
+                    W = tuple(sorted((*W, int(block[k]))))
+                    continue
+            v = p
+            for i in W:
+                W2 = tuple(j for j in W if j != i)
+                if slack(solve(W2))[i] > _VIOLATION_TOL_M_S:
+                    W = W2  # not needed: drop it
+                    break
+            else:
+                return W, v
+        return W, v
+
+    def _circulation(self, x: np.ndarray, engaged: Sequence[DistanceRow], free: np.ndarray) -> np.ndarray:
+        """(k, 3) sideways centroid terms, world ENU m/s, for the rows eq. 21 violates (module docstring).
+
+        An encounter is a formation f and another formation g or an obstacle, with engaged rows
+        between them; viol = max over those rows of b - sigma_dot_free (m/s), how fast the eq. 21
+        command would close in beyond (A1). f veers at s = min(c_max, kappa viol) to the right of the
+        horizontal line of sight from its centroid to g's centroid (or to the sphere's centre, the
+        cylinder's axis): t = l x e_z. The sum over f's encounters is capped at c_max. A rule of the
+        road: every encounter is passed leaving the other on the left; for two formations the two
+        terms are opposite. Intra-formation rows and vertical lines of sight ask nothing.
+        """
+        p = self.params
+        viol: dict[tuple[int, int, bool], float] = {}  # (f, other, is_obstacle) -> blocked speed
+        free = free.reshape(-1, 3)
+        for r in engaged:
+            blocked = r.bound_m_s - r.rate(free)
+            if blocked <= 0.0:
+                continue
+            if r.obstacle is not None:
+                keys = [(r.vehicles[0] // 3, r.obstacle, True)]
+            else:
+                f, g = r.vehicles[0] // 3, r.vehicles[1] // 3
+                keys = [] if f == g else [(f, g, False), (g, f, False)]
+            for key in keys:
+                viol[key] = max(viol.get(key, 0.0), blocked)
+        out = np.zeros((self.k, 3))
+        for (f, other, is_obstacle), v in viol.items():
+            c_f = x[3 * f : 3 * f + 3].mean(axis=0)
+            if is_obstacle:
+                target = self.obstacles[other].centre_near(c_f)
+            else:
+                target = x[3 * other : 3 * other + 3].mean(axis=0)
+            lx, ly = target[0] - c_f[0], target[1] - c_f[1]
+            h = math.hypot(lx, ly)
+            if h > _TINY_M:
+                s = min(p.max_circulation_m_s, p.circulation_gain * v)
+                out[f] += (s / h) * np.array([ly, -lx, 0.0])  # s l x e_z
+        norms = np.linalg.norm(out, axis=1)
+        big = norms > p.max_circulation_m_s
+        out[big] *= (p.max_circulation_m_s / norms[big])[:, None]
+        return out
+
+    def _solve(
+        self,
+        x: np.ndarray,
+        target: np.ndarray,
+        qd: np.ndarray,
+        qdd: np.ndarray,
+        active: Sequence[DistanceRow],
+        circulation: np.ndarray,
+        blocks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    ) -> tuple[np.ndarray, tuple[bool, bool, bool]]:
+        """(xdot (3N,), damped per level): the three levels with `active` as level 1 on the formations
+        the rows touch (centroid commands plus `circulation`); the others keep `target`. blocks caches
+        each formation's (J1, J2, v1, v2 + circulation) for the step."""
+        involved = sorted({v // 3 for r in active for v in r.vehicles})
+        col = {f: 9 * m for m, f in enumerate(involved)}
+        n = 9 * len(involved)
+        A = np.zeros((len(active), n))
+        for m, r in enumerate(active):
+            for v, g in zip(r.vehicles, r.gradients, strict=True):
+                c0 = col[v // 3] + 3 * (v % 3)
+                A[m, c0 : c0 + 3] = g
+        b = np.array([r.bound_m_s for r in active])
+        S, C = np.zeros((6 * len(involved), n)), np.zeros((3 * len(involved), n))
+        vs, vc = np.zeros(6 * len(involved)), np.zeros(3 * len(involved))
+        for m, f in enumerate(involved):
+            if f not in blocks:
+                ctrl = self.controllers[f]
+                st = formation_state(x[3 * f : 3 * f + 3].reshape(9), ctrl.held_frame)
+                ctrl.task1.set_target(qd[f, 3:9], qdd[f, 3:9])
+                ctrl.task2.set_target(qd[f, 0:3], qdd[f, 0:3])
+                blocks[f] = (
+                    ctrl.task1.jacobian(st),
+                    ctrl.task2.jacobian(st),
+                    ctrl.task1.command(st),
+                    ctrl.task2.command(st) + circulation[f],
+                )
+            S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = blocks[f][0]
+            C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = blocks[f][1]
+            vs[6 * m : 6 * m + 6] = blocks[f][2]
+            vc[3 * m : 3 * m + 3] = blocks[f][3]
+        sol, damped, _ = solve_priority_augmented([A, S, C], [b, vs, vc], self.eps, self.lambda_max)
+        xdot = target.copy()
+        for m, f in enumerate(involved):
+            xdot[9 * f : 9 * f + 9] = sol[9 * m : 9 * m + 9]
+        return xdot, (damped[0], damped[1], damped[2])
+
+    def _saturate(self, xdot: np.ndarray, rows: Sequence[DistanceRow]) -> tuple[np.ndarray, np.ndarray]:
+        """One factor per group of formations linked by candidate pairs (as `priority.saturate`)."""
+        scale = np.ones(self.k)
+        vmax = self.max_speed_m_s
+        if vmax is None or float((xdot * xdot).sum(axis=1).max()) < vmax * vmax * (1.0 - 1e-9):
+            return xdot, scale  # nobody near the limit (the exact test below decides near it)
+        groups = _Union(self.k)
+        for r in rows:
+            if len(r.vehicles) == 2:
+                groups.join(r.vehicles[0] // 3, r.vehicles[1] // 3)
+        fastest2: dict[int, float] = {}
+        for v, (a, b_, c) in enumerate(xdot.tolist()):
+            g = groups.find(v // 3)
+            fastest2[g] = max(fastest2.get(g, 0.0), a * a + b_ * b_ + c * c)
+        out = xdot.copy()
+        for f in range(self.k):
+            f2 = fastest2[groups.find(f)]
+            if f2 > vmax * vmax:
+                scale[f] = vmax / math.sqrt(f2)
+                out[3 * f : 3 * f + 3] = xdot[3 * f : 3 * f + 3] * scale[f]
+        return out, scale
