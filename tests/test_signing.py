@@ -244,3 +244,24 @@ async def test_udpout_drops_datagrams_from_anyone_but_its_peer():
     finally:
         vehicle.close()
         intruder.close()
+
+
+def test_fly_with_a_bad_key_file_exits_2_with_one_line_before_any_socket(tmp_path):
+    import subprocess
+    import sys
+
+    from test_fly_helpers import PAPER, ROOT
+
+    bad = tmp_path / "key"
+    bad.write_bytes(b"\xff\xfe")
+    for path, what in ((tmp_path / "missing", "no such file"), (bad, "not ASCII")):
+        r = subprocess.run(
+            [sys.executable, "-m", "gcs_formation.cli", "fly", "--vehicles",
+             "udpin:127.0.0.1:0,udpin:127.0.0.1:0,udpin:127.0.0.1:0", "--mission", str(PAPER),
+             "--signing-key-file", str(path), "--log", str(tmp_path / "log")],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0] and str(path) in lines[0], r.stderr
+        assert not (tmp_path / "log").exists()  # refused before the flight began
