@@ -955,35 +955,26 @@ class Station:
                         self.status.message(
                             f"fly: back in formation: mission time runs again from t = {t:.2f} s"
                         )
-                    else:
-                        if self.status.due():
-                            self._show_live(t, silences, ())
-                        next_elapsed = self._pace_step(next_elapsed, period)
-                        await asyncio.sleep(clock.wall_s(max(0.0, next_elapsed - clock.elapsed(mono()))))
-                        continue
-                out = self.fly_tick(t, now)
-                if t >= mission.end_s and self._descent_t0 is None:
-                    self._final_out = out  # the latest before LAND or the descent: the verdict's
-                if t >= mission.end_s and (
-                    self._descended(t) if self._under_control else self._settled(t, out)
-                ):
-                    break
-                self._tick_wall.append(perf() - w0)
-                self._tick_cpu.append(cpu() - c0)
+                if regroup is None:  # regrouping: no mission tick (the regroup sent the setpoints)
+                    out = self.fly_tick(t, now)
+                    if t >= mission.end_s and self._descent_t0 is None:
+                        self._final_out = out  # the latest before LAND or the descent: the verdict's
+                    if t >= mission.end_s and (
+                        self._descended(t) if self._under_control else self._settled(t, out)
+                    ):
+                        break
+                    self._tick_wall.append(perf() - w0)
+                    self._tick_cpu.append(cpu() - c0)
                 if self.status.due():
                     self._show_live(t, silences, ())
-            next_elapsed = self._pace_step(next_elapsed, period)
-            await asyncio.sleep(clock.wall_s(max(0.0, next_elapsed - clock.elapsed(mono()))))
-
-    def _pace_step(self, next_elapsed: float, period: float) -> float:
-        """The next tick's elapsed simulated time: every ``period`` (holding and regrouping
-        included), never in bursts: a late tick is counted and the schedule restarts from now."""
-        next_elapsed += period
-        e_now = self.clock.elapsed(time.monotonic())
-        if next_elapsed < e_now:
-            self.report.late_ticks += 1
-            next_elapsed = e_now
-        return next_elapsed
+            # Ticks every `period` of elapsed simulated time (holding and regrouping included),
+            # never in bursts.
+            next_elapsed += period
+            e_now = clock.elapsed(mono())
+            if next_elapsed < e_now:
+                self.report.late_ticks += 1
+                next_elapsed = e_now
+            await asyncio.sleep(clock.wall_s(next_elapsed - e_now))
 
     def _regroup_tick(self, t_held: float, now: float) -> float:
         """After a hold, before mission time runs again: each vehicle straight to its place in the
