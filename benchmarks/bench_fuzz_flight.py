@@ -20,13 +20,13 @@ import asyncio
 import hashlib
 import io
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+from fuzz_datagrams import fuzz_during  # noqa: E402
 from test_fly_helpers import ORIGIN, PAPER, SitlProcess, free_out_base, paper_homes  # noqa: E402
 
 from gcs_formation.figures import figures  # noqa: E402
@@ -43,25 +43,13 @@ async def _flight(ports: list[int], log_dir: Path, fuzz_args: list[str] | None, 
     cfg = FlightConfig(origin=ORIGIN, signing_key=KEY if signed else None)
     station = Station(load_mission(PAPER), eps, log_dir, cfg, StatusLine(io.StringIO(), tty=False))
     task = asyncio.ensure_future(fly(station, plots=False))
-    while len(station.links) < 3 and not task.done():
-        await asyncio.sleep(0.01)
-    fuzz = None
-    if fuzz_args is not None:
-        fuzz = await asyncio.create_subprocess_exec(
-            sys.executable, str(ROOT / "tests" / "fuzz_datagrams.py"), "--ports", ",".join(map(str, ports)),
-            *fuzz_args, stdout=subprocess.PIPE,
-        )  # fmt: skip
-    outcome = None
-    try:
-        await task
-    except Exception as e:  # the figures say what happened
-        outcome = f"{type(e).__name__}: {e}"
     sent = None
-    if fuzz is not None:
-        if fuzz.returncode is None:
-            fuzz.terminate()  # the process this script started, by its PID
-        out, _ = await fuzz.communicate()
-        sent = json.loads(out.decode().splitlines()[-1])
+    if fuzz_args is not None:
+        sent = await fuzz_during(task, station, ports, fuzz_args, finish=False)
+    else:
+        await asyncio.wait({task})
+    e = task.exception()
+    outcome = None if e is None else f"{type(e).__name__}: {e}"  # the figures say what happened
     return station.report, sent, outcome
 
 

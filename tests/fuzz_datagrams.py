@@ -18,6 +18,7 @@ prints one JSON line with what it sent per kind when done (or on SIGTERM).
 from __future__ import annotations
 
 import argparse
+import asyncio
 import hashlib
 import json
 import random
@@ -25,6 +26,7 @@ import signal
 import socket
 import sys
 import time
+from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 from pymavlink.generator.mavcrc import x25crc
@@ -80,6 +82,28 @@ def datagram(rng: random.Random, kind: str, avoid: frozenset[int]) -> bytes:
     if kind == "forged":
         return _frame(rng, rng.randint(1, 255), sign=rng.random() < 0.5)
     raise ValueError(f"unknown kind {kind!r}; choose from {', '.join(KINDS)}")
+
+
+async def fuzz_during(
+    task: asyncio.Future, station, ports: list[int], args: list[str], *, finish: bool = True
+) -> dict:
+    """Once ``station`` has opened its three links, this script in a child process sends its
+    fuzz (``args``: --count, --seconds, --kinds ...) to ``ports`` while ``task`` (the flight)
+    runs. When the flight is over: wait for the fuzz to end (``finish``) or stop it (by its
+    PID). Returns the fuzz's JSON report; the flight's outcome stays in ``task``."""
+    while len(station.links) < 3 and not task.done():
+        await asyncio.sleep(0.01)  # polling for the sockets, not a synchronisation
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, str(Path(__file__).resolve()), "--ports", ",".join(map(str, ports)), *args,
+        stdout=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        await asyncio.wait({task})
+    finally:
+        if not finish and proc.returncode is None:
+            proc.terminate()
+        out, _ = await asyncio.wait_for(proc.communicate(), 60)
+    return json.loads(out.decode().splitlines()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,13 +13,11 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import io
-import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from test_fly_helpers import ORIGIN, PAPER, ROOT, SPEC6_FINAL_XY, SitlProcess, free_out_base, paper_homes
+from fuzz_datagrams import fuzz_during
+from test_fly_helpers import ORIGIN, PAPER, SPEC6_FINAL_XY, SitlProcess, free_out_base, paper_homes
 
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
@@ -48,20 +46,20 @@ def test_a_flight_under_100000_hostile_datagrams_completes_and_lands_in_formatio
 
         async def scenario():
             task = asyncio.ensure_future(fly(station, plots=False))
-            while len(station.links) < 3:
-                assert not task.done(), "the flight ended before its links opened"
-                await asyncio.sleep(0.01)  # polling for the sockets, not a synchronisation
-            fuzz = await asyncio.create_subprocess_exec(
-                sys.executable, str(ROOT / "tests" / "fuzz_datagrams.py"),
-                "--ports", ",".join(map(str, ports)), "--count", str(COUNT), "--seconds", "12",
-                "--kinds", kinds, "--avoid", avoid, "--seed", "9",
-                stdout=subprocess.PIPE,
-            )  # fmt: skip
-            try:
-                report = await task
-            finally:
-                out, _ = await asyncio.wait_for(fuzz.communicate(), 60)
-            return report, json.loads(out.decode().splitlines()[-1])
+            fuzz = [
+                "--count",
+                str(COUNT),
+                "--seconds",
+                "12",
+                "--kinds",
+                kinds,
+                "--avoid",
+                avoid,
+                "--seed",
+                "9",
+            ]
+            sent = await fuzz_during(task, station, ports, fuzz)
+            return task.result(), sent
 
         report, sent = asyncio.run(scenario())
 
