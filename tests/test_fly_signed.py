@@ -17,7 +17,6 @@ import hashlib
 import io
 import re
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -35,6 +34,7 @@ from test_fly_helpers import (
 from gcs_formation.errors import FlightAborted
 from gcs_formation.mavlink import mavlink2 as mav2
 from gcs_formation.mavlink import parse_connection_string
+from gcs_formation.mavlink.signing import now_10us
 from gcs_formation.mission import load_mission
 from gcs_formation.station.flight import FlightConfig, Station, fly
 from gcs_formation.station.status import StatusLine
@@ -65,13 +65,19 @@ class _Recorder:
         return getattr(self._sock, name)
 
 
-def _forged(key: bytes | None) -> list[bytes]:
-    """The third party's frames to R1, as the station's system id: unsigned, or signed with ``key``."""
-    mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+def _mav(system: int, component: int, key: bytes | None, link_id: int) -> mav2.MAVLink:
+    """A third party's encoder: unsigned, or signing with ``key`` (and a timestamp 100 s ahead of
+    the clock, newer than anything genuine, so only the signature can refuse it)."""
+    mav = mav2.MAVLink(None, srcSystem=system, srcComponent=component)
     if key is not None:
         s = mav.signing
-        s.secret_key, s.sign_outgoing, s.link_id = key, True, 0
-        s.timestamp = int((time.time() - 1420070400) * 1e5) + 10**7  # newer than anything real
+        s.secret_key, s.sign_outgoing, s.link_id, s.timestamp = key, True, link_id, now_10us() + 10**7
+    return mav
+
+
+def _forged(key: bytes | None) -> list[bytes]:
+    """The third party's frames to R1, as the station's system id: unsigned, or signed with ``key``."""
+    mav = _mav(255, 190, key, 0)
     cmd = mav2.MAV_CMD_COMPONENT_ARM_DISARM
     msgs = [
         mav.command_long_encode(1, 1, cmd, 0, 0, 21196, 0, 0, 0, 0, 0),  # force-disarm in flight
@@ -86,11 +92,7 @@ def _forged(key: bytes | None) -> list[bytes]:
 
 def _fake_r2(key: bytes | None) -> list[bytes]:
     """HEARTBEAT and a GLOBAL_POSITION_INT 10 m off, with R2's system id, to the station."""
-    mav = mav2.MAVLink(None, srcSystem=2, srcComponent=1)
-    if key is not None:
-        s = mav.signing
-        s.secret_key, s.sign_outgoing, s.link_id = key, True, 9
-        s.timestamp = int((time.time() - 1420070400) * 1e5) + 10**7
+    mav = _mav(2, 1, key, 9)
     hb = mav.heartbeat_encode(2, 3, 0x81 | 0x08, 4, 4)
     lat, lon = int(ORIGIN[0] * 1e7) + 900, int(ORIGIN[1] * 1e7)
     pos = mav.global_position_int_encode(0, lat, lon, int(ORIGIN[2] * 1000) + 2000, 2000, 0, 0, 0, 0)
@@ -103,6 +105,9 @@ def _vehicle_counters(stderr: str, sysid: int) -> dict[str, int]:
 
 
 def _fly(signed: bool, tmp_path):
+    """(station, the flight's report or FlightAborted, the emulator's stderr, each link's unsigned
+    frames taken by the time the injection began)."""
+    bootstrap: list[int] = []
     q = free_out_base()
     with (
         SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
@@ -121,6 +126,7 @@ def _fly(signed: bool, tmp_path):
             task = asyncio.ensure_future(fly(station, plots=False))
             await wait_until(lambda: station.report.mission_time_s >= 5.0 or task.done(), 60, "t = 5 s")
             early = list(relay.captured)  # genuine signed frames of the station's, to replay
+            bootstrap[:] = [link.counters.unsigned_accepted for link in station.links]
             for frame in _forged(None) + _forged(WRONG):
                 third.sendto(frame, ("127.0.0.1", sitl.ports[0]))  # straight to R1's port
             if signed:
@@ -138,12 +144,12 @@ def _fly(signed: bool, tmp_path):
             result = asyncio.run(scenario())
         finally:
             third.close()
-    return station, result, sitl.stderr
+    return station, result, sitl.stderr, bootstrap
 
 
 @pytest.mark.timeout(120)
 def test_a_signed_flight_ignores_forged_replayed_and_injected_traffic_and_lands_in_formation(tmp_path):
-    _, report, stderr = _fly(True, tmp_path)
+    _, report, stderr, bootstrap = _fly(True, tmp_path)
     assert not isinstance(report, BaseException), repr(report)
     assert report.outcome == "landed" and report.exit_code == 0, report.reason
     assert report.verdict["in_formation"], report.verdict
@@ -157,10 +163,13 @@ def test_a_signed_flight_ignores_forged_replayed_and_injected_traffic_and_lands_
     links = report.links
     # At the station: udpout takes only its vehicle's address; the fakes were counted there.
     assert links["R2"]["foreign"] >= 4, links["R2"]
-    assert links["R1"]["unsigned_accepted"] + links["R2"]["unsigned_accepted"] < 20  # the bootstrap only
+    # Unsigned frames were taken only before each vehicle signed (SETUP_SIGNING's bootstrap, in
+    # preflight): none after, whatever reached the links then.
+    assert all(n >= 1 for n in bootstrap), bootstrap
+    assert [links[n]["unsigned_accepted"] for n in ("R1", "R2", "R3")] == bootstrap, (links, bootstrap)
 
 
 @pytest.mark.timeout(120)
 def test_unsigned_the_same_forged_disarm_is_obeyed(tmp_path):
-    _station, result, _ = _fly(False, tmp_path)
+    _station, result, _, _ = _fly(False, tmp_path)
     assert isinstance(result, FlightAborted) and "R1" in str(result), repr(result)
