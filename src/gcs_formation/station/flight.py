@@ -774,7 +774,7 @@ class Station:
         cfg = self.config
         params = dict(cfg.vehicle_params.get(v.flavour.name, {}))
         params.update(v.flavour.failsafe_params(cfg.gcs_loss_timeout_s, cfg.setpoint_timeout_s))
-        if self.config.simulator_compensation:
+        if cfg.simulator_compensation:
             sim = await v.flavour.simulator_compensation(v)
             self._drag[self.vehicles.index(v)] = sim.drag_1_s
             if sim.drag_1_s:
