@@ -2,7 +2,7 @@
 several formations, obstacles and the minimum separation: `load_plan` -> `MissionPlan`."""
 
 from gcs_formation.mission.errors import MissionError
-from gcs_formation.mission.loader import check_flyable, load_mission, load_plan
+from gcs_formation.mission.loader import check_flyable, load_flight_plan, load_mission, load_plan, plan_of
 from gcs_formation.mission.model import (
     AxisSignal,
     CentroidReference,
@@ -39,6 +39,8 @@ __all__ = [
     "SinusoidTerm",
     "SphereObstacle",
     "check_flyable",
+    "load_flight_plan",
     "load_mission",
     "load_plan",
+    "plan_of",
 ]

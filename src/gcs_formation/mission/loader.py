@@ -773,6 +773,33 @@ def load_plan(path: Path | str) -> MissionPlan:
     )
 
 
+def load_flight_plan(path: Path | str) -> MissionPlan:
+    """What `fly` and `demo` fly from a file: a plan. A one-formation file without anything only a
+    plan carries ([[formations]], [[obstacles]], ``[flight] min_separation_m`` /
+    ``obstacle_margin_m``) is read as `load_mission` reads it, its checks only, into a plan of one
+    (`plan_of`); any other file as `load_plan`."""
+    path = Path(path)
+    root = Table(path, "", read_toml(path), (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
+    flight = root.data.get("flight")
+    plan_keys = any(root.has(k) for k in ("formations", "obstacles")) or (
+        isinstance(flight, dict) and any(k in flight for k in _PLAN_FLIGHT_KEYS)
+    )
+    return load_plan(path) if plan_keys else plan_of(load_mission(path))
+
+
+def plan_of(mission: Mission) -> MissionPlan:
+    """A plan of the one formation ``mission``, without obstacles (the default minimum separation)."""
+    return MissionPlan(
+        source=mission.source,
+        name=mission.name,
+        end_s=mission.end_s,
+        formations=(mission,),
+        obstacles=(),
+        min_separation_m=DEFAULT_MIN_SEPARATION_M,
+        obstacle_margin_m=DEFAULT_OBSTACLE_MARGIN_M,
+    )
+
+
 def _formations(root: Table) -> tuple[_Shared, tuple[Mission, ...]]:
     """A ``[[formations]]`` file: the shared tables, then each formation's name, start positions and
     phases (as a one-formation file's, under ``formations[i].``)."""

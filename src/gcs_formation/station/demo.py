@@ -1,4 +1,5 @@
-"""`gcs-formation demo`: three bundled SITL vehicles, sped up, fly a mission with the `fly` code path.
+"""`gcs-formation demo`: bundled SITL vehicles (three per formation), sped up, fly a mission with
+the `fly` code path.
 
 mission validated -> homes = the world origin + the mission's initial positions (so the
 vehicles start where the mission says, in its world frame) -> `python -m sitl` started
@@ -24,15 +25,15 @@ import numpy as np
 from gcs_formation.errors import UserError
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import parse_connection_string
-from gcs_formation.mission import Mission, load_mission
+from gcs_formation.mission import Mission, MissionPlan, load_flight_plan, plan_of
 from gcs_formation.station.flight import (
-    VEHICLE_NAMES,
     FlightConfig,
     FlightReport,
     Station,
     fly,
     summary_lines,
 )
+from gcs_formation.station.plan_tick import vehicle_names
 
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), deg, deg, m AMSL
 DEFAULT_START_ENU = ((0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0, 3.0, 0.0))  # when the mission has none
@@ -54,13 +55,14 @@ def default_mission_path() -> Path:
 
 
 def homes_for(
-    mission: Mission, origin: tuple[float, float, float]
+    mission: Mission | MissionPlan, origin: tuple[float, float, float]
 ) -> tuple[list[tuple[float, float, float]], bool]:
-    """Geodetic homes (deg, deg, m AMSL) that put the vehicles at the mission's initial positions
-    in the world frame at ``origin``; True if the mission gave them (else DEFAULT_START_ENU)."""
+    """Geodetic homes (deg, deg, m AMSL) that put the vehicles (3 per formation) at the mission's
+    initial positions in the world frame at ``origin``; True if the mission gave them (else
+    DEFAULT_START_ENU, one formation only)."""
     given = mission.initial_positions_enu is not None
     start = np.asarray(mission.initial_positions_enu if given else DEFAULT_START_ENU, dtype=float).reshape(
-        3, 3
+        -1, 3
     )
     plane = LocalTangentPlane(*origin)
     lat, lon, alt = plane.to_geodetic(start)
@@ -76,22 +78,23 @@ class FinalErrors:
     z_m: list[float]  # landed altitude in the world frame (the ground: 0)
 
 
-def final_errors(mission: Mission, report: FlightReport) -> FinalErrors | None:
-    """Landed x-y against the final reference formation x_d = f^-1(q_d(end_s)) (SPEC §2; for
+def final_errors(mission: Mission | MissionPlan, report: FlightReport) -> FinalErrors | None:
+    """Landed x-y against each final reference formation x_d = f^-1(q_d(end_s)) (SPEC §2; for
     configs/paper.toml that is SPEC §6's R1, R2, R3)."""
     if not report.landed_positions_enu_m:
         return None
     from gcs_formation.formation import inverse
 
-    x_d = inverse(mission.reference(mission.end_s).q_d).reshape(3, 3)
+    plan = mission if isinstance(mission, MissionPlan) else plan_of(mission)
+    x_d = np.concatenate([inverse(m.reference(m.end_s).q_d).reshape(3, 3) for m in plan.formations])
     landed = np.asarray(report.landed_positions_enu_m, dtype=float)
     expected = [(float(r[0]), float(r[1])) for r in x_d]
-    horiz = [float(np.hypot(*(landed[i, :2] - x_d[i, :2]))) for i in range(3)]
+    horiz = [float(np.hypot(*(landed[i, :2] - x_d[i, :2]))) for i in range(len(x_d))]
     return FinalErrors(expected, horiz, [float(z) for z in landed[:, 2]])
 
 
 def _is_paper(expected_xy: list[tuple[float, float]]) -> bool:
-    return all(
+    return len(expected_xy) == len(PAPER_FINAL_XY) and all(
         math.isclose(a, b, abs_tol=1e-9)
         for e, p in zip(expected_xy, PAPER_FINAL_XY, strict=True)
         for a, b in zip(e, p, strict=True)
@@ -105,8 +108,10 @@ class Sitl:
     def __init__(
         self, flavour: str, speedup: float, homes: list[tuple[float, float, float]], log: Path
     ) -> None:
+        self.count = len(homes)
         self.args = [
-            sys.executable, "-m", "sitl", "--count", "3", "--flavour", flavour, "--speedup", f"{speedup:g}",
+            sys.executable, "-m", "sitl", "--count", str(self.count), "--flavour", flavour,
+            "--speedup", f"{speedup:g}",
             "--base-port", "0", "--out-base", "0",
             "--homes=" + ";".join(f"{a:.9f},{b:.9f},{c:.3f}" for a, b, c in homes),
         ]  # fmt: skip
@@ -139,8 +144,8 @@ class Sitl:
                 self.ports.append(int(m.group(1)))
             if line.startswith("SITL ready"):
                 break
-        if len(self.ports) != 3:
-            raise UserError(f"demo: the SITL announced {len(self.ports)} vehicles, expected 3")
+        if len(self.ports) != self.count:
+            raise UserError(f"demo: the SITL announced {len(self.ports)} vehicles, expected {self.count}")
         return self.ports
 
     async def stop(self) -> int | None:
@@ -164,7 +169,7 @@ class Sitl:
 
 
 async def run_demo(
-    mission: Mission,
+    mission: Mission | MissionPlan,
     *,
     speedup: float,
     flavour: str,
@@ -176,11 +181,8 @@ async def run_demo(
     (its ``report``); raises as ``Station.run`` when the flight did not end landed (``holder``
     then has the station under "station")."""
     holder = holder if holder is not None else {}
-    origin = (
-        (mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_m)
-        if mission.origin is not None
-        else DEFAULT_ORIGIN
-    )
+    given = (mission if isinstance(mission, Mission) else mission.formations[0]).origin  # shared by a plan's
+    origin = (given.lat_deg, given.lon_deg, given.alt_m) if given is not None else DEFAULT_ORIGIN
     homes, _ = homes_for(mission, origin)
     sitl = Sitl(flavour, speedup, homes, out_dir / "sitl.log")
     try:  # start inside: a failed start or a Ctrl-C while it starts still stops the process
@@ -207,7 +209,7 @@ def run_demo_cli(args) -> int:
     """`gcs-formation demo [--mission FILE] [--speedup S] [--flavour F] [--out DIR]` -> 0, or raises."""
     started = time.monotonic()
     mission_path = Path(args.mission) if args.mission else default_mission_path()
-    mission = load_mission(mission_path)
+    mission = load_flight_plan(mission_path)
     _check_speedup(args.speedup)
     out_dir = Path(args.out)
     if mission.initial_positions_enu is None:
@@ -224,17 +226,21 @@ def run_demo_cli(args) -> int:
     return 0
 
 
-def _print_outcome(mission: Mission, station: Station | None, out_dir: Path, wall_s: float) -> None:
+def _print_outcome(mission: MissionPlan, station: Station | None, out_dir: Path, wall_s: float) -> None:
     if station is None:
         return
     report = station.report
-    print(f"demo: {mission.name}, 3 bundled SITL vehicles: {report.outcome}; wall time {wall_s:.1f} s")
+    print(
+        f"demo: {mission.name}, {mission.n_vehicles} bundled SITL vehicles: {report.outcome}; "
+        f"wall time {wall_s:.1f} s"
+    )
     for line in summary_lines(report):
         print(line)
     fe = final_errors(mission, report)
     if fe is not None:
         against = "SPEC §6" if _is_paper(fe.expected_xy) else "the mission's final formation"
-        for name, (ex, ey), dh, z in zip(VEHICLE_NAMES, fe.expected_xy, fe.horizontal_m, fe.z_m, strict=True):
+        names = vehicle_names(mission.formation_names)
+        for name, (ex, ey), dh, z in zip(names, fe.expected_xy, fe.horizontal_m, fe.z_m, strict=True):
             print(
                 f"{name}: final x-y error {dh:.3f} m against {against} ({ex:.3f}, {ey:.3f}); "
                 f"landed z {z:.3f} m"

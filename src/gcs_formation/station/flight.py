@@ -24,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
-import json
 import math
 import signal
 import sys
@@ -32,35 +31,41 @@ import time
 import traceback
 from collections.abc import Coroutine, Sequence
 from dataclasses import asdict, dataclass, field
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gcs_formation.errors import FlightAborted, UserError
-from gcs_formation.formation import inverse
+from gcs_formation.formation.avoidance import SeparationStatus
 from gcs_formation.formation.braking import braking_scale
 from gcs_formation.frames import LocalTangentPlane
-from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
+from gcs_formation.logs import (
+    SEPARATION_CSV_NAME,
+    FormationCsvWriter,
+    SeparationCsvWriter,
+    formation_csv_name,
+)
 from gcs_formation.mavlink import Endpoint, Link, TlogWriter, mavlink2, parse_connection_list
 from gcs_formation.mavlink.signing import SigningState, load_key
-from gcs_formation.mission import Mission, check_flyable, load_mission
+from gcs_formation.mission import Mission, MissionPlan, check_flyable, load_flight_plan, plan_of
+from gcs_formation.simulate_plan import plan_summary
 from gcs_formation.station.clock import MissionClock
 from gcs_formation.station.integral import VehicleIntegral
+from gcs_formation.station.plan_tick import PlanCommand, PlanTick, vehicle_names
 from gcs_formation.station.regroup import Regroup, RegroupRule
+from gcs_formation.station.report import FlightReport, PhaseEnd, default_log_dir, summary_lines
 from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, limit_speed, too_close
 from gcs_formation.station.settle import SettleTolerance, SettleWatch
 from gcs_formation.station.status import LinkHealth, StatusLine, error_norms, format_status
-from gcs_formation.station.tick import FormationTick, TickOutput
+from gcs_formation.station.tick import TickOutput
 from gcs_formation.station.verdict import EXIT_OFF_FORMATION, FormationTolerance, judge
 from gcs_formation.vehicles.vehicle import Vehicle, VehicleError
 
-VEHICLE_NAMES = ("R1", "R2", "R3")
+VEHICLE_NAMES = vehicle_names(("",))  # one formation's; a plan's: plan_tick.vehicle_names
 TLOG_NAME = "flight.tlog"
 SUMMARY_NAME = "summary.json"
 
-EXIT_OK = 0
 EXIT_ABORTED = FlightAborted.exit_code  # 3
 EXIT_PREFLIGHT = 4
 EXIT_SIGINT = 130
@@ -146,6 +151,9 @@ class FlightConfig:
     formation_tolerance: FormationTolerance = field(default_factory=FormationTolerance)
     speedup_timeout_s: float = 5.0  # wall: to measure the vehicles' clock rate
     min_separation_m: float = 0.5  # preflight: vehicles closer than this are refused
+    # sim: a plan's avoidance task unable to meet its distance inequalities for this long (a
+    # conflict, the speed limit): all hold and land, exit 3 (a breach of the minimum: at once).
+    separation_grace_s: float = 0.25
     origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL); else mission/R1 home
     vehicle_params: dict[str, dict[str, float]] = field(default_factory=lambda: dict(DEFAULT_VEHICLE_PARAMS))
     # MAVLink 2 signing (mavlink/signing.py): the 32-byte secret, or None for none. Never printed.
@@ -173,75 +181,6 @@ def flight_speed_limit(mission: Mission, override_m_s: float | None = None) -> t
     return value, source
 
 
-@dataclass
-class PhaseEnd:
-    """The last tick of a phase: task errors q_d - q (SPEC order, angles wrapped)."""
-
-    phase: str
-    t_s: float
-    error: list[float]
-    shape: float  # |[d1, d2, beta]| (m, rad)
-    orientation_rad: float  # |[phi, theta, psi]|
-    centroid_m: float  # |[x, y, z]|
-
-
-@dataclass
-class FlightReport:
-    """What happened; written to DIR/summary.json."""
-
-    log_dir: str
-    outcome: str = "not started"  # "landed", "aborted", "interrupted", "preflight failed", "error"
-    exit_code: int = EXIT_OK
-    reason: str = ""
-    vehicles: list[dict] = field(default_factory=list)
-    origin: list[float] | None = None
-    speedup: float | None = None
-    speed_limit_m_s: float | None = None
-    speed_limit_source: str = ""  # "--max-speed", "mission [flight] max_speed_m_s", ...
-    ticks: int = 0
-    late_ticks: int = 0
-    holds: int = 0
-    tick_wall_us_p50: float | None = None
-    tick_wall_us_p99: float | None = None
-    tick_cpu_us_mean: float | None = None
-    mission_time_s: float = 0.0
-    phase_ends: list[PhaseEnd] = field(default_factory=list)
-    landed_positions_enu_m: list[list[float]] | None = None  # each where it disarmed
-    final_positions_enu_m: list[list[float]] | None = None  # each as last reported (estimates drift)
-    # Each vehicle's clock (time_boot, s) when mission time was 0: mission time t is that + t on
-    # every vehicle while no link was lost (maps the log onto a simulator's ground truth).
-    mission_start_time_boot_s: list[float | None] | None = None
-    wall_s: dict[str, float] = field(default_factory=dict)
-    files: list[str] = field(default_factory=list)
-    log_errors: list[str] = field(default_factory=list)  # a log file given up mid-flight (disk full...)
-    # What the link-loss policy did, stamped in the vehicles' time: {"elapsed_s": simulated s
-    # since the mission started (holds included), "mission_time_s",
-    # "event": "hold" | "regroup" | "resume" | "land"}.
-    events: list[dict] = field(default_factory=list)
-    # Before LAND: {"settled": bool, "waited_s" after end_s, "worst_position_m", "worst_speed_m_s"}.
-    settle: dict | None = None
-    # Landing under formation control: {"descended": all disarmed on touchdown, "waited_s", "down"}.
-    descent: dict | None = None
-    # Landed: in formation at the end and on the ground? (station/verdict.py Verdict.as_dict)
-    verdict: dict | None = None
-    # Per vehicle link: what was received and dropped (LinkCounters), and with signing on the
-    # frames rejected as unsigned, forged, replayed or stale (SigningCounters, all links).
-    links: dict[str, dict] = field(default_factory=dict)
-    signing: dict | None = None
-
-    def write(self, path: Path) -> None:
-        path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
-
-
-def default_log_dir(now: datetime | None = None) -> Path:
-    """runs/fly-YYYYmmdd-HHMMSS (with -2, -3, ... if taken)."""
-    base = Path("runs") / f"fly-{(now or datetime.now()).strftime('%Y%m%d-%H%M%S')}"
-    p, k = base, 2
-    while p.exists():
-        p, k = Path(f"{base}-{k}"), k + 1
-    return p
-
-
 def check_rate(mission: Mission, rate_hz: float) -> None:
     """--rate: a positive number of Hz, above the largest gain (lambda / rate < 1), at most 200."""
     if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
@@ -262,20 +201,31 @@ def _positive(name: str, value: float | None) -> None:
 
 
 class Station:
-    """One flight of three vehicles. ``await Station(...).run()`` -> FlightReport (or raises)."""
+    """One flight of k formations of three vehicles (a `Mission` is a plan of one).
+    ``await Station(...).run()`` -> FlightReport (or raises)."""
 
     def __init__(
         self,
-        mission: Mission,
+        mission: Mission | MissionPlan,
         endpoints: Sequence[Endpoint],
         log_dir: Path,
         config: FlightConfig | None = None,
         status: StatusLine | None = None,
     ) -> None:
-        if len(endpoints) != 3:
-            raise UserError(f"--vehicles: need 3 connection strings, got {len(endpoints)}")
-        check_flyable(mission)  # a simulation-only file was not checked for flight limits
-        self.mission = mission
+        plan = mission if isinstance(mission, MissionPlan) else plan_of(mission)
+        n = plan.n_vehicles
+        if len(endpoints) != n:
+            k = len(plan.formations)
+            raise UserError(
+                f"--vehicles: need {n} connection strings ({k} formation{'s' if k > 1 else ''} of three, "
+                f"in {plan.source}'s order), got {len(endpoints)}"
+            )
+        for m in plan.formations:
+            check_flyable(m)  # a simulation-only file was not checked for flight limits
+        self.plan = plan
+        # What every formation shares (end time, take-off, limits, geofence, origin) is the first's.
+        self.mission = mission = plan.formations[0]
+        self.names = vehicle_names(plan.formation_names)
         self.endpoints = list(endpoints)
         self.log_dir = Path(log_dir)
         self.config = cfg = config or FlightConfig()
@@ -284,24 +234,28 @@ class Station:
         self.speed_limit_m_s, self.speed_limit_source = flight_speed_limit(mission, cfg.max_speed_m_s)
         self.report.speed_limit_m_s = self.speed_limit_m_s
         self.report.speed_limit_source = self.speed_limit_source
-        self.tick = FormationTick(
-            mission,
+        self.plan_tick = PlanTick(
+            plan,
             lead_s=cfg.lead_s,
             accel_feedforward=cfg.accel_feedforward,
             max_speed_m_s=self.speed_limit_m_s,
             braking_accel_m_s2=cfg.braking_accel_m_s2,
         )
-        self.clock = MissionClock(3)
+        self.tick = self.plan_tick.ticks[0]  # the first formation's (one formation: the flight's)
+        if self.plan_tick.avoiding:
+            self.report.plan = plan_summary(plan)
+        self.clock = MissionClock(n)
         self.links: list[Link] = []
         self.vehicles: list[Vehicle] = []
         self.tlog: TlogWriter | None = None
-        self.csv: FormationCsvWriter | None = None
+        self.csvs: list[FormationCsvWriter] = []  # one per formation
+        self.separation_csv: SeparationCsvWriter | None = None
         self._stage = "preflight"
         self._armed_any = False  # from the first arm command on, an abort lands or disarms
         self._signal: int | None = None
         self._signal_event = asyncio.Event()
-        self._last: TickOutput | None = None
-        self._phase_last: dict[int, TickOutput] = {}
+        self._last: list[TickOutput] | None = None  # per formation
+        self._phase_last: dict[tuple[int, int], TickOutput] = {}  # (formation, phase) -> its last tick
         self._tick_wall: list[float] = []
         self._tick_cpu: list[float] = []
         self._unsubscribe: list = []
@@ -310,15 +264,18 @@ class Station:
         self._lost: set[Vehicle] = set()  # not heard from: LAND is sent, no BRAKE first
         self._background: set[asyncio.Task] = set()  # fire-and-forget requests, kept referenced
         self._settle: SettleWatch | None = None  # after end_s: waiting for the formation to settle
-        self._x_now = np.zeros((3, 3))  # the latest tick's positions, world ENU m
-        self._drag = [0.0, 0.0, 0.0]  # per vehicle, 1/s: drag * v is added to the acceleration sent
-        self._integral: VehicleIntegral | None = None  # per flavour (station/integral.py), set at launch
+        self._x_now = np.zeros((n, 3))  # the latest tick's positions, world ENU m
+        self._drag = [0.0] * n  # per vehicle, 1/s: drag * v is added to the acceleration sent
+        self._integral: list[VehicleIntegral] | None = None  # per formation (station/integral.py), at launch
+        self._closest: dict | None = None  # the closest approach so far (report.separation)
+        self._sep_now: SeparationStatus | None = None  # the latest tick's closest pair and obstacle
+        self._unsatisfied_since: float | None = None  # mission s: the avoidance level not met since
         self._under_control = False  # land by descending under formation control (flavour), at launch
         self._descent_t0: float | None = None
         self._descent_timeout_s = math.inf  # set when the descent starts: its ramp + 15 s, or more
         self._down: set[Vehicle] = set()  # disarmed by their land detector during the descent
         self._integral_t: float | None = None
-        self._final_out: TickOutput | None = None  # the formation when the landing began (verdict)
+        self._final_out: list[TickOutput] | None = None  # the formations when the landing began (verdict)
         self.signing: SigningState | None = None  # with a key: every link's, one clock
 
     # ---- top level ---------------------------------------------------------------------------
@@ -365,19 +322,35 @@ class Station:
         """A landed flight: in formation at the end, and landed on the final positions? Else
         exit 5 and the reasons (``report.verdict``)."""
         r, m = self.report, self.mission
-        final = inverse(self.tick.reference(m.end_s).q_d).reshape(3, 3)
-        out = self._final_out
-        verdict = judge(
-            None if out is None else out.error,
-            r.landed_positions_enu_m,
-            final,
-            self.config.formation_tolerance,
-            tuple(v.name or f"R{i + 1}" for i, v in enumerate(self.vehicles)),
-        )
-        r.verdict = verdict.as_dict()
-        if not verdict.in_formation:
+        final = self.plan_tick.reference_positions(m.end_s)
+        outs, landed = self._final_out, r.landed_positions_enu_m
+        verdicts = [
+            judge(
+                None if outs is None else outs[f].error,
+                None if landed is None else landed[3 * f : 3 * f + 3],
+                final[3 * f : 3 * f + 3],
+                self.config.formation_tolerance,
+                self.names[3 * f : 3 * f + 3],
+            )
+            for f in range(self.plan_tick.k)
+        ]
+        if len(verdicts) == 1:
+            r.verdict = verdicts[0].as_dict()
+        else:
+            parts = [v.as_dict() for v in verdicts]
+            r.verdict = {
+                "in_formation": all(v.in_formation for v in verdicts),
+                "landed_xy_m": [d for p in parts for d in (p.get("landed_xy_m") or [])],
+                "reasons": [
+                    f"{name}: {why}"
+                    for name, p in zip(self.plan.formation_names, parts, strict=True)
+                    for why in p["reasons"]
+                ],
+                "formations": dict(zip(self.plan.formation_names, parts, strict=True)),
+            }
+        if not r.verdict["in_formation"]:
             r.outcome, r.exit_code = "landed off formation", EXIT_OFF_FORMATION
-            r.reason = "; ".join(verdict.reasons)
+            r.reason = "; ".join(r.verdict["reasons"])
             self.status.message(f"fly: landed, but off the formation: {r.reason}")
 
     def _event(self, what: str, elapsed_s: float, mission_time_s: float) -> None:
@@ -479,7 +452,7 @@ class Station:
             self.tlog = TlogWriter(self.log_dir / TLOG_NAME, on_error=self._log_failed)
         except OSError as e:
             raise self._fail(f"log directory {self.log_dir}: {e.strerror or e}") from None
-        self.status.message(f"fly: {self.mission.name} from {self.mission.source}; logs in {self.log_dir}")
+        self.status.message(f"fly: {self.plan.name} from {self.plan.source}; logs in {self.log_dir}")
         await self.connect()
 
         self._stage_is("preflight: readiness")
@@ -549,7 +522,7 @@ class Station:
             self.links.append(link)
         flown = frozenset({mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink2.MAV_AUTOPILOT_PX4})
         self.vehicles = [
-            Vehicle(link, name=n, autopilots=flown) for link, n in zip(self.links, VEHICLE_NAMES, strict=True)
+            Vehicle(link, name=n, autopilots=flown) for link, n in zip(self.links, self.names, strict=True)
         ]
 
         self._stage_is("preflight: waiting for heartbeats")
@@ -737,7 +710,7 @@ class Station:
         elif self.mission.origin is not None:
             o = self.mission.origin
             lat, lon, alt = o.lat_deg, o.lon_deg, o.alt_m
-            src = f"{self.mission.source} [origin]"
+            src = f"{self.plan.source} [origin]"
         else:
             v = self.vehicles[0]
             try:
@@ -753,7 +726,9 @@ class Station:
         return LocalTangentPlane(lat, lon, alt)
 
     def _check_start(self, x: np.ndarray) -> None:
-        """Geofence and spacing of the start positions (3, 3) world ENU m."""
+        """Geofence and spacing of the start positions (3k, 3) world ENU m. With the avoidance task
+        on, also the plan's minimum separation and obstacle margins: every take-off is a vertical
+        climb from here, so the x-y distances measured now are those of the climb."""
         fence = self.mission.geofence
         if fence is not None:
             breaches = geofence_breaches(x, fence.max_horizontal_m, fence.max_altitude_m)
@@ -767,6 +742,10 @@ class Station:
                 f"{self.vehicles[i]} and {self.vehicles[j]} are {d:.2f} m apart (need "
                 f"{self.config.min_separation_m:g} m): the same vehicle twice, or too close for a formation"
             )
+        if self.plan_tick.avoiding:
+            sep = self.plan_tick.separation(x)
+            if sep.breached:
+                raise self._fail(f"{self.plan.source}: at the start, {self._describe_separation(sep)}")
 
     async def _tune(self, v: Vehicle) -> None:
         """Set the flight's parameters for this flavour, remembering the old values; read the
@@ -880,7 +859,7 @@ class Station:
     async def _mission_ticks(self) -> None:
         cfg, clock, mission, vehicles = self.config, self.clock, self.mission, self.vehicles
         self._stage = "mission"
-        self.status.message(f"fly: flying {mission.name} ({mission.end_s:g} s)")
+        self.status.message(f"fly: flying {self.plan.name} ({mission.end_s:g} s)")
         self._under_control = all(v.flavour.lands_under_control for v in vehicles)
         lam = float(max(mission.lambda1.max(), mission.lambda2.max()))
 
@@ -890,14 +869,9 @@ class Station:
 
         gains = {integral_gain(v) for v in vehicles}
         if len(gains) == 1 and (gain := gains.pop()):
-            self._integral = VehicleIntegral(gain)
+            self._integral = [VehicleIntegral(gain) for _ in self.plan_tick.ticks]
             self.status.message(f"fly: integral action on each vehicle's position error, {gain:g} 1/s^2")
-        try:
-            self.csv = FormationCsvWriter(
-                self.log_dir / FORMATION_CSV_NAME, flush_every_s=1.0, on_error=self._log_failed
-            )
-        except OSError as e:
-            self._log_failed(self.log_dir / FORMATION_CSV_NAME, e)  # fly on without it
+        self._open_logs()
         policy = LinkLossPolicy(cfg.lost_after_s, cfg.land_after_s)
         period = 1.0 / cfg.rate_hz
         mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
@@ -911,7 +885,7 @@ class Station:
             w0, c0 = perf(), cpu()
             now = mono()
             elapsed = clock.elapsed(now)
-            silences = [clock.silence_s(i, now) for i in range(3)]
+            silences = [clock.silence_s(i, now) for i in range(len(vehicles))]
             decision = policy.update(elapsed, silences)
             if decision.action is LinkAction.LAND:
                 self._event("land", elapsed, clock.mission_time(now))
@@ -930,9 +904,9 @@ class Station:
                         f"mission time stopped at {t:.2f} s; all land in {cfg.land_after_s:g} s unless "
                         "it returns"
                     )
-                v0, a0 = self.tick.hold()
-                for v in vehicles:
-                    v.send_velocity_enu(v0[0], a0)
+                v0, a0 = self.plan_tick.hold()
+                for i, v in enumerate(vehicles):
+                    v.send_velocity_enu(v0[i], None if a0 is None else a0[i])
                 self._show_live(t, silences, decision.lost)
             else:
                 if decision.resumed:
@@ -956,11 +930,11 @@ class Station:
                             f"fly: back in formation: mission time runs again from t = {t:.2f} s"
                         )
                 if regroup is None:  # regrouping: no mission tick (the regroup sent the setpoints)
-                    out = self.fly_tick(t, now)
+                    self.fly_tick(t, now)
                     if t >= mission.end_s and self._descent_t0 is None:
-                        self._final_out = out  # the latest before LAND or the descent: the verdict's
+                        self._final_out = self._last  # the latest before LAND or the descent: the verdict's
                     if t >= mission.end_s and (
-                        self._descended(t) if self._under_control else self._settled(t, out)
+                        self._descended(t) if self._under_control else self._settled(t)
                     ):
                         break
                     self._tick_wall.append(perf() - w0)
@@ -984,7 +958,9 @@ class Station:
         formation's Jacobian is singular; straight lines to the places cross it without trouble.
         Returns the worst vehicle's distance to its place, m."""
         x_now, _ = self._predicted(now, 0.0)
-        x_ref = inverse(self.tick.reference(t_held).q_d).reshape(3, 3)
+        if self.plan_tick.avoiding:
+            self._check_separation(t_held, self.plan_tick.separation(x_now), None)
+        x_ref = self.plan_tick.reference_positions(t_held)
         err = x_ref - x_now
         corr = self.tick.gain_1_s * err
         accel = self.config.braking_accel_m_s2
@@ -1004,7 +980,9 @@ class Station:
         cfg = self.config
         if self._descent_t0 is None:
             self._descent_t0 = t
-            ramp_s = self.tick.descend(t, cfg.descent_rate_m_s, cfg.descent_bottom_m)
+            ramp_s = max(
+                tk.descend(t, cfg.descent_rate_m_s, cfg.descent_bottom_m) for tk in self.plan_tick.ticks
+            )
             self._descent_timeout_s = max(cfg.descent_timeout_s, ramp_s + 15.0)
             self.status.message(
                 f"fly: mission time {t:.2f} s: descending in formation at {cfg.descent_rate_m_s:g} m/s "
@@ -1025,7 +1003,7 @@ class Station:
             return True
         return False
 
-    def _settled(self, t: float, out: TickOutput) -> bool:
+    def _settled(self, t: float) -> bool:
         """After ``end_s``: the formation is held on its final reference until it has settled
         (``station.settle``), so that LAND, which brakes from the current velocity, lands it in
         formation; True once settled or after the settle timeout (noted in the report)."""
@@ -1037,7 +1015,7 @@ class Station:
                 f"(each vehicle within {tol.position_m:g} m, {tol.speed_m_s:g} m/s and a mean drift of "
                 f"{tol.drift_m_s:g} m/s for {tol.hold_s:g} s; at most {tol.timeout_s:g} s)"
             )
-        x_ref = inverse(out.reference.q_d).reshape(3, 3)
+        x_ref = self.plan_tick.reference_positions(t)
         vel = np.array([v.snapshot().velocity_enu_mps for v in self.vehicles], dtype=float)
         st = self._settle.update(t, self._x_now, x_ref, vel)
         if not (st.settled or st.timed_out):
@@ -1078,6 +1056,7 @@ class Station:
                 state = "armed" if v.armed else "disarmed"
                 raise _Abort(f"{v} left {want} (now {v.mode}, {state}): a pilot or a failsafe took over")
         h = self.config.lookahead_s
+        pt = self.plan_tick
         # Every position as of now (ages <= one telemetry period), and as of now + h for eq. 21.
         x_now, x_cmd = self._predicted(now, h)
         if descending:
@@ -1089,24 +1068,34 @@ class Station:
                     x_now[i] = x_cmd[i] = v.disarmed_snapshot.position_enu_m
             # The descent's vertical is its rate (below); a centroid altitude error must not shrink
             # the x-y corrections through the braking curve (PX4 SIH's altitude estimates read
-            # 0.7-1.2 m on the ground), so the command sees the formation at the reference height.
-            x_cmd[:, 2] += self.tick.reference(t + h).q_d[2] - x_cmd[:, 2].mean()
+            # 0.7-1.2 m on the ground), so the command sees each formation at its reference height.
+            for f, ref in enumerate(pt.references(t + h)):
+                rows = slice(3 * f, 3 * f + 3)
+                x_cmd[rows, 2] += ref.q_d[2] - x_cmd[rows, 2].mean()
         fence = self.mission.geofence
         if fence is not None:
             breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
             if breaches:
                 what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
                 raise _Abort(f"geofence breach: {what}")
-        cmd = self.tick.command(t, x_cmd.reshape(9), h)
+        cmd = pt.command(t, x_cmd, h)
+        sep = pt.separation(x_now) if pt.avoiding else None
+        if sep is not None:
+            self._check_separation(t, sep, cmd)
         vel, acc = cmd.velocity_enu, cmd.accel_enu
         if self._integral is not None:
-            # The integral on each vehicle's own error against the reference formation now.
-            x_ref = inverse(self.tick.reference(t).q_d).reshape(3, 3)
+            # The integral on each vehicle's own error against its reference formation now.
+            x_ref = pt.reference_positions(t)
             dt = t - self._integral_t if self._integral_t is not None else 0.0
             self._integral_t = t
             if descending:
                 dt = 0.0  # the descent's vertical is its rate, and on the ground nothing moves
-            vel = vel + self._integral.update(x_now, x_ref, dt)
+            vel = vel + np.concatenate(
+                [
+                    g.update(x_now[3 * f : 3 * f + 3], x_ref[3 * f : 3 * f + 3], dt)
+                    for f, g in enumerate(self._integral)
+                ]
+            )
             limit_speed(vel, self.speed_limit_m_s)
         if descending:
             # The descent's vertical command is the rate itself, not a correction on altitude
@@ -1120,25 +1109,132 @@ class Station:
                     vel[i, :2] = 0.0
             if acc is not None:
                 acc = acc.copy()
-                acc[2] = 0.0
+                acc[:, 2] = 0.0
         drag = self._drag
         for i, v in enumerate(vehicles):
             if v in down:
                 continue
-            k = drag[i]
-            v.send_velocity_enu(vel[i], acc + k * vel[i] if k and acc is not None else acc)
-        # Off the latency path: the formation as of now, for the log and the status line.
+            k, a = drag[i], (None if acc is None else acc[i])
+            v.send_velocity_enu(vel[i], a + k * vel[i] if k and a is not None else a)
+        # Off the latency path: the formations as of now, for the logs and the status line.
         self._x_now = x_now
-        x = x_now.reshape(9)
-        out = self.tick.observe(t, x, cmd)
-        if self.csv is not None:
-            self.csv.write_row(t, x, out.q, out.reference.q_d)
-        self._last = out
+        outs = pt.observe(t, x_now, cmd)
+        self._log_tick(t, x_now, outs, cmd, sep)
+        self._last = outs
         if not descending:  # the descent's ticks are logged, not a phase's end
-            self._phase_last[out.reference.phase_index] = out
+            for f, out in enumerate(outs):
+                self._phase_last[(f, out.reference.phase_index)] = out
         self.report.ticks += 1
         self.report.mission_time_s = t
-        return out
+        return outs[0]
+
+    def _check_separation(self, t: float, sep: SeparationStatus, cmd: PlanCommand | None) -> None:
+        """The closest approach so far (report.separation), and the hold-and-land rule of a plan
+        with the avoidance task: a pair closer than the mission's minimum or a vehicle inside an
+        obstacle's margin, now, or a command that has not met the avoidance level (conflicting
+        pairs, saturation) for ``separation_grace_s`` mission seconds: all hold and land, exit 3."""
+        self._sep_now = sep
+        c = self._closest
+        if c is None:
+            c = self._closest = {
+                "min_separation_m": math.inf, "pair": None, "t_s": None,
+                "required_m": self.plan.min_separation_m, "min_clearance_m": math.inf, "obstacle": None,
+            }  # fmt: skip
+        if sep.closest_pair is not None and sep.min_separation_m < c["min_separation_m"]:
+            i, j = sep.closest_pair
+            c |= {"min_separation_m": sep.min_separation_m, "pair": [self.names[i], self.names[j]], "t_s": t}
+        if sep.closest_obstacle is not None and sep.min_clearance_m < c["min_clearance_m"]:
+            c |= {
+                "min_clearance_m": sep.min_clearance_m,
+                "obstacle": self._obstacle_name(sep.closest_obstacle[1]),
+            }
+        if sep.breached:
+            raise _Abort(f"separation lost at t = {t:.2f} s: {self._describe_separation(sep)}")
+        if cmd is None or cmd.avoidance is None:
+            return
+        if cmd.avoidance.status.satisfied:
+            self._unsatisfied_since = None
+            return
+        if self._unsatisfied_since is None:
+            self._unsatisfied_since = t
+        if t - self._unsatisfied_since >= self.config.separation_grace_s:
+            st = cmd.avoidance.status
+            raise _Abort(
+                f"the avoidance task cannot keep the separation (conflicting pairs or the speed limit) "
+                f"since t = {self._unsatisfied_since:.2f} s: distances close {-st.worst_margin_m_s:.2f} m/s "
+                f"faster than it allows; closest {st.min_separation_m:.2f} m"
+            )
+
+    def _obstacle_name(self, index: int) -> str:
+        o = self.plan.obstacles[index]
+        return getattr(o, "name", None) or f"obstacles[{index}]"
+
+    def _who(self, i: int) -> str:
+        return str(self.vehicles[i]) if self.vehicles else self.names[i]
+
+    def _describe_separation(self, sep) -> str:
+        """One line: which pair or obstacle is too close, against the mission's limits."""
+        parts = []
+        if sep.closest_pair is not None and sep.min_separation_m < self.plan.min_separation_m:
+            i, j = sep.closest_pair
+            parts.append(
+                f"{self._who(i)} and {self._who(j)} are {sep.min_separation_m:.2f} m apart "
+                f"(the mission's min_separation_m is {self.plan.min_separation_m:g} m)"
+            )
+        if sep.closest_obstacle is not None:
+            v, k = sep.closest_obstacle
+            margin = self.plan.obstacles[k].margin_m
+            if sep.min_clearance_m < margin:
+                parts.append(
+                    f"{self._who(v)} is {sep.min_clearance_m:.2f} m from "
+                    f"{self._obstacle_name(k)}'s surface (margin {margin:g} m)"
+                )
+        return "; ".join(parts) or "separation breached"
+
+    def _open_logs(self) -> None:
+        """formation.csv (one formation) or formation-<name>.csv each, and separation.csv with the
+        avoidance task on; a file that cannot be opened is reported and the flight goes on."""
+        names = self.plan.formation_names if self.plan_tick.k > 1 else (None,)
+        for name in names:
+            path = self.log_dir / formation_csv_name(name)
+            try:
+                self.csvs.append(FormationCsvWriter(path, flush_every_s=1.0, on_error=self._log_failed))
+            except OSError as e:
+                self._log_failed(path, e)  # fly on without it
+        if self.plan_tick.avoiding:
+            path = self.log_dir / SEPARATION_CSV_NAME
+            try:
+                self.separation_csv = SeparationCsvWriter(path, flush_every_s=1.0, on_error=self._log_failed)
+            except OSError as e:
+                self._log_failed(path, e)
+
+    def _log_tick(
+        self,
+        t: float,
+        x_now: np.ndarray,
+        outs: list[TickOutput],
+        cmd: PlanCommand,
+        sep: SeparationStatus | None,
+    ) -> None:
+        if len(self.csvs) == len(outs):
+            for f, (w, out) in enumerate(zip(self.csvs, outs, strict=True)):
+                w.write_row(t, x_now[3 * f : 3 * f + 3].reshape(9), out.q, out.reference.q_d)
+        w = self.separation_csv
+        if w is not None and sep is not None:
+            pair = (
+                None
+                if sep.closest_pair is None
+                else (self.names[sep.closest_pair[0]], self.names[sep.closest_pair[1]])
+            )
+            ob = None if sep.closest_obstacle is None else self._obstacle_name(sep.closest_obstacle[1])
+            engaged = cmd.avoidance is not None and bool(cmd.avoidance.engaged)
+            w.write_row(t, sep.min_separation_m, pair, sep.min_clearance_m, ob, engaged)
+
+    def _close_logs(self) -> None:
+        for w in (*self.csvs, self.separation_csv):
+            if w is not None:
+                with contextlib.suppress(Exception):  # a failing disk is reported by _log_failed
+                    w.close()
 
     async def _resume(self, now: float) -> None:
         """Every lost vehicle is back: put any that left its offboard mode back into it (PX4 leaves
@@ -1158,7 +1254,12 @@ class Station:
         )
 
     def _show_live(self, t: float, silences: Sequence[float], lost: Sequence[int]) -> None:
-        out = self._last
+        outs = self._last
+        # Several formations: the one furthest off its reference (the sum of its three norms).
+        out = None if not outs else max(outs, key=lambda o: sum(error_norms(o.error)))
+        note = "saturated" if outs and any(o.command.control.saturated for o in outs) else ""
+        if self._sep_now is not None:
+            note = f"sep {self._sep_now.min_separation_m:.2f} m" + (f"  {note}" if note else "")
         links = [
             LinkHealth(v.name or "?", silences[i], "LOST" if i in lost else "ok")
             for i, v in enumerate(self.vehicles)
@@ -1170,7 +1271,7 @@ class Station:
             self.mission.end_s,
             out.error if out is not None else None,
             links,
-            "saturated" if out is not None and out.command.control.saturated else "",
+            note,
         )
         self.status.show(line)
 
@@ -1179,8 +1280,7 @@ class Station:
         """End of the mission: LAND all where they are (vertical descent), wait for disarm."""
         self._stage = "landing"
         self.status.message(f"fly: mission time {self.report.mission_time_s:.2f} s: landing all")
-        if self.csv is not None:
-            self.csv.close()
+        self._close_logs()
         flying = [v for v in self.vehicles if v not in self._down]
         results = await asyncio.gather(*(v.land() for v in flying), return_exceptions=True)
         errors = [r for r in results if isinstance(r, Exception)]
@@ -1205,8 +1305,7 @@ class Station:
         bounded, for them to disarm. Never raises; ``_landing_summary`` says what happened."""
         self._stage = "emergency landing"
         self.status.message(f"fly: {reason}: stopping and landing all")
-        if self.csv is not None:
-            self.csv.close()
+        self._close_logs()
         for v in self.vehicles:
             if v.system_id is not None:
                 with contextlib.suppress(Exception):
@@ -1270,22 +1369,30 @@ class Station:
         for link in self.links:
             with contextlib.suppress(Exception):
                 await link.close()
-        for writer in (self.csv, self.tlog):
+        self._close_logs()
+        for writer in (self.tlog,):
             if writer is not None:
                 with contextlib.suppress(Exception):  # a failing disk is reported by _log_failed
                     writer.close()
 
     def _finish_report(self) -> None:
         r = self.report
-        for name, link in zip(VEHICLE_NAMES, self.links, strict=False):
+        for name, link in zip(self.names, self.links, strict=False):
             r.links[name] = asdict(link.counters)
         if self.signing is not None:
             r.signing = asdict(self.signing.counters)
-        for idx in sorted(self._phase_last):
-            out = self._phase_last[idx]
+        several = self.plan_tick.k > 1
+        for f, idx in sorted(self._phase_last):
+            out = self._phase_last[(f, idx)]
             s, o, c = error_norms(out.error)
             err = [round(e, 6) for e in out.error.tolist()]
-            r.phase_ends.append(PhaseEnd(out.reference.phase_name, round(out.t_s, 4), err, s, o, c))
+            name = self.plan.formation_names[f] if several else None
+            r.phase_ends.append(PhaseEnd(out.reference.phase_name, round(out.t_s, 4), err, s, o, c, name))
+        if self._closest is not None:
+            r.separation = {
+                k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v)
+                for k, v in self._closest.items()
+            }
         if self._tick_wall:
             w = np.array(self._tick_wall) * 1e6
             r.tick_wall_us_p50 = round(float(np.percentile(w, 50)), 1)
@@ -1293,7 +1400,13 @@ class Station:
             r.tick_cpu_us_mean = round(float(np.mean(self._tick_cpu)) * 1e6, 1)
         if self.log_dir.exists():
             r.files = [
-                str(p) for p in (self.log_dir / TLOG_NAME, self.log_dir / FORMATION_CSV_NAME) if p.exists()
+                str(p)
+                for p in (
+                    self.log_dir / TLOG_NAME,
+                    *(Path(w.path) for w in self.csvs),
+                    *((Path(self.separation_csv.path),) if self.separation_csv is not None else ()),
+                )
+                if p.exists()
             ]
             with contextlib.suppress(OSError):
                 r.write(self.log_dir / SUMMARY_NAME)
@@ -1315,46 +1428,6 @@ def write_plots(station: Station) -> list[Path]:
     with contextlib.suppress(OSError):
         report.write(station.log_dir / SUMMARY_NAME)
     return paths
-
-
-def summary_lines(report: FlightReport) -> list[str]:
-    """The human summary: errors at each phase end, landed positions, tick figures."""
-    lines = [
-        f"phase {p.phase} end (t = {p.t_s:.2f} s): |e| shape {p.shape:.3f}, orientation "
-        f"{p.orientation_rad:.3f} rad, centroid {p.centroid_m:.3f} m"
-        for p in report.phase_ends
-    ]
-    st = report.settle
-    if st is not None:
-        how = "settled" if st["settled"] else "NOT settled (landed anyway)"
-        lines.append(
-            f"before LAND: {how} {st['waited_s']:.2f} s after the end, worst vehicle "
-            f"{st['worst_position_m']:.3f} m from its final position, {st['worst_speed_m_s']:.3f} m/s"
-        )
-    d = report.descent
-    if d is not None:
-        how = (
-            "all touched down and disarmed"
-            if d["descended"]
-            else f"only {', '.join(d['down']) or 'none'} down"
-        )
-        lines.append(f"descent under formation control: {how} {d['waited_s']:.2f} s after the end")
-    for name, row in zip(VEHICLE_NAMES, report.landed_positions_enu_m or [], strict=False):
-        lines.append(f"{name} on the ground at ({row[0]:.3f}, {row[1]:.3f}, {row[2]:.3f}) m ENU")
-    vd = report.verdict
-    if vd is not None:
-        if vd["in_formation"]:
-            worst = max(vd["landed_xy_m"] or [0.0])
-            lines.append(f"verdict: in formation (landed within {worst:.3f} m of the final positions)")
-        else:
-            lines.append(f"verdict: OFF FORMATION (exit {EXIT_OFF_FORMATION}): {'; '.join(vd['reasons'])}")
-    if report.ticks:
-        lines.append(
-            f"{report.ticks} ticks over {report.mission_time_s:.2f} s of mission time at speed-up "
-            f"{report.speedup}, {report.late_ticks} late; tick {report.tick_wall_us_p50} us p50, "
-            f"{report.tick_wall_us_p99} us p99"
-        )
-    return lines
 
 
 async def fly(station: Station, *, plots: bool = True) -> FlightReport:
@@ -1392,9 +1465,9 @@ def config_from_args(args, **overrides) -> FlightConfig:
 
 def run_fly_cli(args) -> int:
     """`gcs-formation fly --vehicles A,B,C --mission FILE [--rate HZ] [--log DIR] ...` -> 0, or raises."""
-    mission = load_mission(Path(args.mission))  # first: a bad mission never opens a socket
-    endpoints = parse_connection_list(args.vehicles, count=3)
-    check_rate(mission, args.rate)
+    mission = load_flight_plan(Path(args.mission))  # first: a bad mission never opens a socket
+    endpoints = parse_connection_list(args.vehicles, count=mission.n_vehicles)
+    check_rate(mission.formations[0], args.rate)
     config = config_from_args(args)
     station = Station(mission, endpoints, Path(args.log) if args.log else default_log_dir(), config)
     try:

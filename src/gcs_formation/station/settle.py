@@ -54,10 +54,11 @@ class SettleWatch:
         self._window: deque[tuple[float, np.ndarray]] = deque()  # (t, x (3, 3)) since inside
 
     def update(self, t_s: float, x_enu: ArrayLike, x_ref_enu: ArrayLike, v_enu: ArrayLike) -> SettleStatus:
-        """``x_enu``, ``x_ref_enu``, ``v_enu``: (3, 3) rows R1..R3 (m, m, m/s) at mission time ``t_s``."""
-        x = np.asarray(x_enu, float).reshape(3, 3)
-        v = np.asarray(v_enu, float).reshape(3, 3)
-        pos = float(np.linalg.norm(x - np.asarray(x_ref_enu, float).reshape(3, 3), axis=1).max())
+        """``x_enu``, ``x_ref_enu``, ``v_enu``: (N, 3), a row per vehicle (m, m, m/s) at mission
+        time ``t_s``."""
+        x = np.asarray(x_enu, float).reshape(-1, 3)
+        v = np.asarray(v_enu, float).reshape(-1, 3)
+        pos = float(np.linalg.norm(x - np.asarray(x_ref_enu, float).reshape(-1, 3), axis=1).max())
         spd = float(np.linalg.norm(v, axis=1).max())
         tol, w = self.tol, self._window
         if pos <= tol.position_m and spd <= tol.speed_m_s and math.isfinite(pos + spd):
