@@ -15,9 +15,9 @@ from gcs_formation.errors import FlightAborted, UserError
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from gcs_formation.simulate import run_simulation_cli
+    from gcs_formation.simulate_plan import run_simulate_cli
 
-    return run_simulation_cli(Path(args.mission), dt_s=args.dt, out_dir=Path(args.out), plot=args.plot)
+    return run_simulate_cli(Path(args.mission), dt_s=args.dt, out_dir=Path(args.out), plot=args.plot)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -61,15 +61,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gcs-formation", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("simulate", help="offline kinematic simulation of a mission")
-    s.add_argument("mission", help="mission file (TOML)")
+    s = sub.add_parser(
+        "simulate",
+        help="offline kinematic simulation of a mission (several formations: with collision avoidance)",
+    )
+    s.add_argument("mission", help="mission file (TOML); [[formations]] / [[obstacles]]: a plan")
     s.add_argument("--dt", type=float, default=0.01, help="integration step, s (default 0.01)")
     s.add_argument("--out", default="runs/simulate", help="output directory (default runs/simulate)")
-    s.add_argument("--plot", action="store_true", help="also write errors.png and formation3d.png")
+    s.add_argument(
+        "--plot", action="store_true",
+        help="also write errors.png and formation3d.png (a plan: errors-<name>.png per formation, "
+        "formation3d.png, topview.png, separation.png)",
+    )  # fmt: skip
     s.set_defaults(func=_cmd_simulate)
 
-    s = sub.add_parser("plot", help="write errors.png and formation3d.png from a run directory")
-    s.add_argument("dir", help="directory holding formation.csv")
+    s = sub.add_parser("plot", help="write the plots of a run directory (errors.png, formation3d.png, ...)")
+    s.add_argument("dir", help="directory holding formation.csv, or formation-<name>.csv and separation.csv")
     s.set_defaults(func=_cmd_plot)
 
     s = sub.add_parser(

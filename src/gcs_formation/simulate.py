@@ -6,10 +6,11 @@ Robots are ideal integrators, ẋ = ẋ_d, stepped with forward Euler: x(k+1) = 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -90,6 +91,16 @@ def check_step(mission: Mission, dt_s: float) -> None:
         )
 
 
+def require_initial_positions(mission: Mission) -> None:
+    """MissionError unless the mission gives its start positions (simulate starts there)."""
+    if mission.initial_positions_enu is None:
+        raise MissionError(
+            mission.source,
+            f"{mission.key_prefix}initial_positions",
+            "missing: simulate needs r1_enu_m, r2_enu_m, r3_enu_m",
+        )
+
+
 def run_simulation(
     mission: Mission, dt_s: float = 0.01, *, progress: Callable[[float], None] | None = None
 ) -> SimulationResult:
@@ -99,10 +110,7 @@ def run_simulation(
     """
     from gcs_formation.formation import NullSpaceController
 
-    if mission.initial_positions_enu is None:
-        raise MissionError(
-            mission.source, "initial_positions", "missing: simulate needs r1_enu_m, r2_enu_m, r3_enu_m"
-        )
+    require_initial_positions(mission)
     check_step(mission, dt_s)
     ctrl = NullSpaceController(
         lambda1=mission.lambda1,
@@ -159,27 +167,41 @@ class Progress:
         self.stream.flush()
 
 
+@contextlib.contextmanager
+def writable_out(out_dir: Path, probe: Path) -> Iterator[None]:
+    """Make the --out directory and check that ``probe`` (a file in it) can be written, before a
+    run, so a bad --out costs no simulation (UserError naming it); a run that fails inside the
+    block leaves no empty ``probe`` behind."""
+    try:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--out {out_dir}: cannot make the directory: {e.strerror or e}") from None
+    existed = probe.exists()
+    try:
+        probe.open("a").close()  # the probe a permission check cannot be (root, read-only mounts)
+    except OSError as e:
+        raise UserError(f"--out {out_dir}: cannot write {probe}: {e.strerror or e}") from None
+    try:
+        yield
+    except BaseException:
+        if not existed:
+            probe.unlink(missing_ok=True)
+        raise
+
+
+def out_error(out_dir: Path, e: OSError, path: Path) -> UserError:
+    """A write into --out that failed, as the one-line error (the file named, else ``path``)."""
+    return UserError(f"--out {out_dir}: cannot write {e.filename or path}: {e.strerror or e}")
+
+
 def run_simulation_cli(mission_path: Path, dt_s: float, out_dir: Path, plot: bool) -> int:
     """`gcs-formation simulate`: load, simulate, write DIR/formation.csv (and the plots). Returns 0."""
     started = time.perf_counter()
     mission = load_mission(mission_path)
     check_step(mission, dt_s)
     csv_path = formation_csv_path(out_dir)
-    try:  # before the run, so a bad --out costs no simulation
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"--out {out_dir}: cannot make the directory: {e.strerror or e}") from None
-    existed = csv_path.exists()
-    try:
-        csv_path.open("a").close()  # the probe a permission check cannot be (root, read-only mounts)
-    except OSError as e:
-        raise UserError(f"--out {out_dir}: cannot write {csv_path}: {e.strerror or e}") from None
-    try:
+    with writable_out(out_dir, csv_path):
         result = run_simulation(mission, dt_s, progress=Progress("simulate"))
-    except BaseException:
-        if not existed:
-            csv_path.unlink(missing_ok=True)
-        raise
     try:
         write_formation_csv(csv_path, result.t, result.x, result.q, result.q_d)
         written = [csv_path]
@@ -188,8 +210,7 @@ def run_simulation_cli(mission_path: Path, dt_s: float, out_dir: Path, plot: boo
 
             written += plot_run_dir(out_dir)
     except OSError as e:
-        where = e.filename or csv_path
-        raise UserError(f"--out {out_dir}: cannot write {where}: {e.strerror or e}") from None
+        raise out_error(out_dir, e, csv_path) from None
     print(f"{_summary(mission, result, dt_s)}; wall time {time.perf_counter() - started:.2f} s")
     for p in written:
         print(f"wrote {p}")
