@@ -3,19 +3,36 @@
 Reads only DIR/formation.csv, so a simulated and a flown run plot the same way whatever their
 length or sample period. matplotlib is imported on first use (the CLI's other commands skip it),
 and only its object-oriented API is used (no pyplot, no global backend state): PNGs via Agg.
+
+A run of several formations (DIR/formation-<name>.csv each, DIR/separation.csv, DIR/summary.json's
+"plan"): errors-<name>.png per formation, formation3d.png with every formation, topview.png (x-y
+paths, obstacles, reference triangles) and separation.png (closest pair and obstacle against the
+mission's minimum). A one-formation run with separation.csv (obstacles) gets the last two as well.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
 from pathlib import Path
 
 import numpy as np
 
-from gcs_formation.formation import wrap_angle
-from gcs_formation.logs import FormationLog, formation_csv_path, read_formation_csv
+from gcs_formation.formation import inverse, wrap_angle
+from gcs_formation.logs import (
+    SEPARATION_CSV_NAME,
+    FormationLog,
+    SeparationLog,
+    formation_csv_paths,
+    read_formation_csv,
+    read_run_plan,
+    read_separation_csv,
+)
 
 ERRORS_PNG = "errors.png"
 FORMATION3D_PNG = "formation3d.png"
+TOPVIEW_PNG = "topview.png"
+SEPARATION_PNG = "separation.png"
 
 _ROBOT_COLOURS = ("tab:red", "tab:green", "tab:blue")
 _TRIANGLE_EVERY_S = 1.0  # one drawn formation per second of mission time (plus start and end)
@@ -54,7 +71,12 @@ def _new_figure(width_in: float, height_in: float):
     return Figure(figsize=(width_in, height_in), dpi=110, layout="constrained")
 
 
-def plot_errors(log: FormationLog, path: Path) -> Path:
+def errors_png_name(formation: str | None) -> str:
+    """errors.png for a one-formation run (None), errors-<name>.png for formation <name>."""
+    return ERRORS_PNG if formation is None else f"errors-{formation}.png"
+
+
+def plot_errors(log: FormationLog, path: Path, formation: str | None = None) -> Path:
     """Fig. 4: shape, orientation and centroid errors against time, reference changes marked."""
     e = task_errors(log)
     changes = reference_changes(log)
@@ -86,7 +108,8 @@ def plot_errors(log: FormationLog, path: Path) -> Path:
             f"{tc:.3g} s", (tc, 1.0), xycoords=("data", "axes fraction"), xytext=(0, 2),
             textcoords="offset points", fontsize=8, color="0.3", ha="center", va="bottom",
         )  # fmt: skip
-    fig.suptitle(f"Control errors $\\tilde q = q_d - q$ ({_run_name(log)})", fontsize=11)
+    what = _run_name(log) if formation is None else f"formation {formation}, {_run_name(log)}"
+    fig.suptitle(f"Control errors $\\tilde q = q_d - q$ ({what})", fontsize=11)
     fig.savefig(path)
     return path
 
@@ -157,10 +180,279 @@ def _run_name(log: FormationLog) -> str:
 
 
 def plot_run_dir(run_dir: Path | str) -> list[Path]:
-    """Read DIR/formation.csv and write DIR/errors.png and DIR/formation3d.png; returns their paths.
+    """Write the figures of a run directory; returns their paths.
 
-    Raises UserError (naming the file) if the CSV is missing or garbled.
+    One formation (DIR/formation.csv): errors.png and formation3d.png, plus topview.png and
+    separation.png when DIR/separation.csv is there. Several (DIR/formation-<name>.csv, in
+    summary.json's order): errors-<name>.png each, formation3d.png, topview.png and, with
+    DIR/separation.csv, separation.png. Raises UserError (naming the file) if a CSV is missing or
+    garbled.
     """
     run_dir = Path(run_dir)
-    log = read_formation_csv(formation_csv_path(run_dir))
-    return [plot_errors(log, run_dir / ERRORS_PNG), plot_formation3d(log, run_dir / FORMATION3D_PNG)]
+    logs = [(name, read_formation_csv(path)) for name, path in formation_csv_paths(run_dir)]
+    sep_path = run_dir / SEPARATION_CSV_NAME
+    separation = read_separation_csv(sep_path) if sep_path.exists() else None
+    plan = read_run_plan(run_dir) or {}
+    if logs[0][0] is None:
+        log = logs[0][1]
+        written = [plot_errors(log, run_dir / ERRORS_PNG), plot_formation3d(log, run_dir / FORMATION3D_PNG)]
+        if separation is None:
+            return written
+    else:
+        written = [plot_errors(log, run_dir / errors_png_name(name), name) for name, log in logs]
+        written.append(plot_plan3d(logs, plan, run_dir / FORMATION3D_PNG))
+    written.append(plot_topview(logs, plan, separation, run_dir / TOPVIEW_PNG))
+    if separation is not None:
+        written.append(plot_separation(separation, plan, run_dir / SEPARATION_PNG))
+    return written
+
+
+# -- several formations ---------------------------------------------------------------------------------
+_FORMATION_COLOURS = (
+    "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple",
+    "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray",
+)  # fmt: skip
+_VEHICLE_STYLES = ("-", "--", ":")  # R1, R2, R3 of a formation, in its colour
+_PLAN_TRIANGLE_EVERY_S = 2.0  # formation3d.png of a plan: a triangle per formation every 2 s
+_TOPVIEW_INSTANTS = 5  # topview.png: the reference triangles at this many instants
+_OBSTACLE_FACE = (0.35, 0.35, 0.35, 0.35)
+
+
+def _colour(f: int) -> str:
+    return _FORMATION_COLOURS[f % len(_FORMATION_COLOURS)]
+
+
+def _label(name: str | None) -> str:
+    return "formation" if name is None else name
+
+
+def _plan_title(logs: list[tuple[str | None, FormationLog]]) -> str:
+    k = len(logs)
+    return f"{_run_name(logs[0][1])}, {k} formation{'s' if k > 1 else ''}"
+
+
+def plot_plan3d(logs: list[tuple[str | None, FormationLog]], plan: dict, path: Path) -> Path:
+    """Every formation's vehicle paths in 3D, each formation in its colour, its triangle every
+    few seconds, start (dashed) and end (solid) triangles; obstacles from summary.json's plan."""
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the "3d" projection)
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = _new_figure(9.0, 7.5)
+    ax = fig.add_subplot(projection="3d")
+    everything = []
+    for f, (name, log) in enumerate(logs):
+        p, c = log.positions_enu, _colour(f)
+        everything.append(p.reshape(-1, 3))
+        for i, ls in enumerate(_VEHICLE_STYLES):
+            ax.plot(p[:, i, 0], p[:, i, 1], p[:, i, 2], color=c, ls=ls, lw=1.1,
+                    label=f"{_label(name)} R1 (solid), R2, R3" if i == 0 else None)  # fmt: skip
+        marks = np.arange(log.t[0], log.t[-1], _PLAN_TRIANGLE_EVERY_S)
+        rows = np.unique(np.searchsorted(log.t, marks).clip(0, len(log.t) - 1))
+        tris = [p[k] for k in rows if np.isfinite(p[k]).all()]
+        if tris:
+            ax.add_collection3d(Poly3DCollection(tris, facecolors=c, edgecolors=c, alpha=0.12, lw=0.6))
+        for k, ls in ((0, "--"), (len(log.t) - 1, "-")):
+            if np.isfinite(p[k]).all():
+                ax.add_collection3d(
+                    Poly3DCollection([p[k]], facecolors=(0, 0, 0, 0), edgecolors=c, lw=1.6, linestyles=ls)
+                )
+    points = np.concatenate(everything)
+    _equal_xy(ax, np.concatenate([points, _draw_obstacles_3d(ax, plan.get("obstacles", ()), points)]))
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_zlabel("z up (m)")
+    ax.view_init(elev=30, azim=-60)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(
+        f"Trajectories, world ENU ({_plan_title(logs)}); triangles every {_PLAN_TRIANGLE_EVERY_S:g} s, "
+        "start dashed, end solid",
+        fontsize=10,
+    )
+    fig.savefig(path)
+    return path
+
+
+def _draw_obstacles_3d(ax, obstacles, points: np.ndarray) -> np.ndarray:
+    """Cylinders as translucent surfaces (cut 0.5 m beyond the paths' heights), spheres as
+    wireframes; returns the corners of what was drawn (M, 3), for the axis limits."""
+    finite = points[np.isfinite(points).all(axis=1)]
+    z_lo, z_hi = (finite[:, 2].min() - 0.5, finite[:, 2].max() + 0.5) if len(finite) else (0.0, 1.0)
+    a = np.linspace(0.0, 2.0 * np.pi, 40)
+    corners = [np.empty((0, 3))]
+    for o in obstacles:
+        geometry = _obstacle_circle(o)
+        if geometry is None:
+            continue
+        (cx, cy), r = geometry
+        if o.get("kind") == "cylinder":
+            z0, z1 = o.get("z_min_m"), o.get("z_max_m")
+            z = np.array([z_lo if z0 is None else max(z0, z_lo), z_hi if z1 is None else min(z1, z_hi)])
+            if z[0] >= z[1]:
+                continue  # entirely above or below the flight
+            aa, zz = np.meshgrid(a, z)
+            ax.plot_surface(cx + r * np.cos(aa), cy + r * np.sin(aa), zz, color=_OBSTACLE_FACE, lw=0)
+        else:
+            cz = float(o["centre_enu_m"][2])
+            u, v = np.meshgrid(a, np.linspace(0.0, np.pi, 16))
+            x, y, z = cx + r * np.cos(u) * np.sin(v), cy + r * np.sin(u) * np.sin(v), cz + r * np.cos(v)
+            ax.plot_wireframe(x, y, z, color="0.4", lw=0.4)
+            z = np.array([cz - r, cz + r])
+        corners.append(np.array([[cx - r, cy - r, z[0]], [cx + r, cy + r, z[1]]]))
+    return np.concatenate(corners)
+
+
+def _obstacle_circle(o) -> tuple[tuple[float, float], float] | None:
+    """An obstacle of summary.json's plan as ((x, y) world ENU m, radius m) seen from above; None
+    if it is not one this version knows."""
+    try:
+        if o["kind"] == "cylinder":
+            return (float(o["x_m"]), float(o["y_m"])), float(o["radius_m"])
+        if o["kind"] == "sphere":
+            c = o["centre_enu_m"]
+            return (float(c[0]), float(c[1])), float(o["radius_m"])
+    except (KeyError, TypeError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _reference_triangle(q_d: np.ndarray) -> np.ndarray | None:
+    """(3, 3) the reference formation f^-1(q_d) (world ENU m), None where q_d is not finite."""
+    return inverse(q_d).reshape(3, 3) if np.isfinite(q_d).all() else None
+
+
+def plot_topview(
+    logs: list[tuple[str | None, FormationLog]], plan: dict, separation: SeparationLog | None, path: Path
+) -> Path:
+    """x-y paths of every vehicle (each formation its colour), obstacles as circles with their
+    margins (summary.json's plan), the reference triangles (dashed) and the flown ones (filled) at
+    a few instants, and the closest approach of the run (separation.csv)."""
+    from matplotlib.patches import Circle, Polygon
+
+    fig = _new_figure(8.5, 8.0)
+    ax = fig.add_subplot()
+    t0 = min(log.t[0] for _, log in logs)
+    t1 = max(log.t[-1] for _, log in logs)
+    instants = np.linspace(t0, t1, _TOPVIEW_INSTANTS)
+    for f, (name, log) in enumerate(logs):
+        p, c = log.positions_enu, _colour(f)
+        for i in range(3):
+            ax.plot(p[:, i, 0], p[:, i, 1], color=c, lw=1.5 if i == 0 else 0.8, alpha=1.0 if i == 0 else 0.6,
+                    label=_label(name) if i == 0 else None)  # fmt: skip
+        if np.isfinite(p[0]).all():
+            ax.scatter(p[0, :, 0], p[0, :, 1], color=c, marker="o", s=14, zorder=3)
+        for tk in instants:
+            k = min(int(np.searchsorted(log.t, tk)), len(log.t) - 1)
+            ref = _reference_triangle(log.q_d[k])
+            if ref is not None:
+                ax.add_patch(Polygon(ref[:, :2], closed=True, fill=False, ec=c, ls="--", lw=0.9))
+            if np.isfinite(p[k]).all():
+                ax.add_patch(Polygon(p[k, :, :2], closed=True, fc=c, ec=c, alpha=0.25, lw=0.6))
+                ax.plot(*p[k, 0, :2], marker=">", color=c, ms=4)  # R1
+            if f == 0:
+                ax.annotate(f"{log.t[k]:.3g} s", p[k, 0, :2], xytext=(4, 4), textcoords="offset points",
+                            fontsize=7, color="0.3")  # fmt: skip
+    for o in plan.get("obstacles", ()):
+        geometry = _obstacle_circle(o)
+        if geometry is None:
+            continue
+        centre, r = geometry
+        ax.add_patch(Circle(centre, r, fc=_OBSTACLE_FACE, ec="0.2", lw=1.0))
+        margin = o.get("margin_m")
+        if isinstance(margin, int | float) and margin > 0:
+            ax.add_patch(Circle(centre, r + margin, fill=False, ec="0.3", ls=":", lw=0.9))
+        ax.annotate(f"{o.get('name') or o['kind']} ({o['kind']})", centre, ha="center", va="center",
+                    fontsize=7, color="0.1")  # fmt: skip
+    if separation is not None and np.isfinite(separation.min_separation_m).any():
+        _mark_closest_pair(ax, logs, separation)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(
+        f"Top view ({_plan_title(logs)}): vehicle paths (R1 bold, > its heading)\nat {_TOPVIEW_INSTANTS} "
+        "instants the reference (dashed) and flown (filled) triangles; obstacles, margins dotted",
+        fontsize=10,
+    )
+    fig.savefig(path)
+    return path
+
+
+def _vehicle_xy(logs: list[tuple[str | None, FormationLog]], name: str, t_s: float) -> np.ndarray | None:
+    """Where vehicle ``name`` (R1 or <formation>.R1, as separation.csv names it) was at t_s."""
+    formation, _, robot = name.rpartition(".")
+    for f_name, log in logs:
+        if (f_name or "") == formation and robot in ("R1", "R2", "R3"):
+            k = min(int(np.searchsorted(log.t, t_s)), len(log.t) - 1)
+            return log.positions_enu[k, int(robot[1]) - 1, :2]
+    return None
+
+
+def _mark_closest_pair(ax, logs, separation: SeparationLog) -> None:
+    k = int(np.nanargmin(separation.min_separation_m))
+    a, b = separation.pair_a[k], separation.pair_b[k]
+    if a is None or b is None:
+        return
+    pa, pb = _vehicle_xy(logs, a, separation.t[k]), _vehicle_xy(logs, b, separation.t[k])
+    if pa is None or pb is None:
+        return
+    label = f"closest: {a}-{b} {separation.min_separation_m[k]:.2f} m at {separation.t[k]:.2f} s"
+    ax.plot([pa[0], pb[0]], [pa[1], pb[1]], color="k", lw=1.6, marker="x", ms=6, zorder=4, label=label)
+
+
+def plot_separation(separation: SeparationLog, plan: dict, path: Path) -> Path:
+    """(a) the smallest vehicle-vehicle distance against time with the mission's minimum, (b) the
+    smallest obstacle clearance with each obstacle's margin; steps where avoidance acted shaded."""
+    fig = _new_figure(9.5, 6.5)
+    has_obstacles = bool(np.isfinite(separation.min_clearance_m).any())
+    axes = fig.subplots(2 if has_obstacles else 1, 1, sharex=True, squeeze=False)[:, 0]
+    t = separation.t
+    required = plan.get("min_separation_m")
+    panels = [(axes[0], separation.min_separation_m, "(a) closest two vehicles", "separation (m)")]
+    if has_obstacles:
+        panels.append((axes[1], separation.min_clearance_m, "(b) closest obstacle approach", "clearance (m)"))
+    for ax, d, title, ylabel in panels:
+        ax.plot(t, d, color="tab:blue", lw=1.3, label="smallest over all" if ax is axes[0] else "smallest")
+        _shade_engaged(ax, t, separation.engaged)
+        ax.set_title(title, loc="left", fontsize=10)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+    if isinstance(required, int | float):
+        axes[0].axhline(required, color="tab:red", ls="--", lw=1.2, label=f"mission minimum {required:g} m")
+    margins: dict[float, list[str]] = {}
+    if has_obstacles:
+        for o in plan.get("obstacles", ()):
+            if isinstance(o.get("margin_m"), int | float):
+                margins.setdefault(float(o["margin_m"]), []).append(o.get("name") or o.get("kind", "?"))
+        for (m, names), ls in zip(sorted(margins.items()), itertools.cycle(("--", "-.", ":")), strict=False):
+            axes[1].axhline(m, color="tab:red", ls=ls, lw=1.0, label=f"margin {m:g} m ({', '.join(names)})")
+    for ax, d, _, _ in panels:
+        finite = d[np.isfinite(d)]
+        if finite.size:
+            floor = required if ax is axes[0] and isinstance(required, int | float) else min(margins or [0.0])
+            top = min(float(finite.max()), max(3.0 * float(floor), 2.0 * float(finite.min()), 1.0))
+            ax.set_ylim(0.0, top * 1.08)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    axes[-1].set_xlabel("time t (s)")
+    if t[-1] > t[0]:
+        axes[-1].set_xlim(t[0], t[-1])
+    finite = separation.min_separation_m[np.isfinite(separation.min_separation_m)]
+    lowest = float(finite.min()) if finite.size else math.nan
+    fig.suptitle(
+        f"Separation ({separation.path.parent.name}): smallest {lowest:.3f} m; shaded: avoidance engaged",
+        fontsize=11,
+    )
+    fig.savefig(path)
+    return path
+
+
+def _shade_engaged(ax, t: np.ndarray, engaged: np.ndarray) -> None:
+    """Shade each run of consecutive engaged steps (once labelled)."""
+    if not engaged.any():
+        return
+    edges = np.diff(np.concatenate([[0], engaged.astype(int), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    for n, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        ax.axvspan(t[a], t[min(b + 1, len(t) - 1)], color="tab:orange", alpha=0.18, lw=0,
+                   label="avoidance engaged" if n == 0 else None)  # fmt: skip
