@@ -68,7 +68,7 @@ def test_a_full_disk_mid_flight_costs_the_log_not_the_flight(tmp_path):
     assert len(report.log_errors) == 1 and "formation.csv" in report.log_errors[0]
     assert "No space left on device" in report.log_errors[0]
     assert "logging stopped" in status.getvalue()
-    assert station.csv is not None and station.csv.dropped > 300
+    assert len(station.csvs) == 1 and station.csvs[0].dropped > 300
     assert (tmp_path / "flight.tlog").stat().st_size > 100_000  # the other log kept going
 
 

@@ -257,20 +257,17 @@ def test_load_mission_refuses_the_showcase_naming_load_plan():
     assert isinstance(err, UserError)
 
 
-def test_simulate_and_fly_refuse_the_showcase_with_one_line_and_exit_2(tmp_path):
-    for args in (
-        ["simulate", str(SHOWCASE), "--out", str(tmp_path / "out")],
-        ["fly", "--vehicles", "udpin:127.0.0.1:0,udpin:127.0.0.1:0,udpin:127.0.0.1:0",
+def test_fly_wants_three_connection_strings_per_formation_before_opening_anything(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs_formation.cli", "fly",
+         "--vehicles", "udpin:127.0.0.1:0,udpin:127.0.0.1:0,udpin:127.0.0.1:0",
          "--mission", str(SHOWCASE), "--log", str(tmp_path / "log")],
-    ):  # fmt: skip
-        r = subprocess.run(
-            [sys.executable, "-m", "gcs_formation.cli", *args],
-            cwd=ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-        lines = r.stderr.strip().splitlines()
-        assert len(lines) == 1 and "formations: the file holds 3 formations" in lines[0], r.stderr
-    assert not (tmp_path / "out").exists() and not (tmp_path / "log").exists()
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "3 connection strings, need 9" in lines[0], r.stderr
+    assert not (tmp_path / "log").exists()
 
 
 def test_the_showcase_references_cross_below_the_minimum_separation(showcase: MissionPlan):
