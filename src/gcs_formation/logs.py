@@ -58,13 +58,15 @@ def _format_row(t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequenc
 
 
 class _CsvRowWriter:
-    """A CSV streamed one row per tick to a `LogFile` (header first), flushed at most every
-    ``flush_every_s`` wall s; a failing disk is reported once and later rows dropped (never raised)."""
+    """A CSV streamed one row per tick to a `LogFile` (the header ``COLUMNS`` first), flushed at
+    most every ``flush_every_s`` wall s; a failing disk is reported once and later rows dropped
+    (never raised)."""
+
+    COLUMNS: tuple[str, ...] = ()
 
     def __init__(
         self,
         path: Path | str,
-        columns: Sequence[str],
         *,
         flush_every_s: float = 0.0,
         clock=time.monotonic,
@@ -72,7 +74,7 @@ class _CsvRowWriter:
     ) -> None:
         self._file: LogFile[str] = LogFile(path, "w", on_error=on_error)
         self.path = self._file.path
-        self._file.write(",".join(columns) + "\n")
+        self._file.write(",".join(self.COLUMNS) + "\n")
         self.rows = 0  # rows buffered; a flush that fails loses those not yet on disk
         self.flush_every_s = flush_every_s
         self._clock = clock
@@ -118,17 +120,7 @@ class FormationCsvWriter(_CsvRowWriter):
     and nothing raises, so a flight goes on without its log rather than stopping mid-air.
     """
 
-    def __init__(
-        self,
-        path: Path | str,
-        *,
-        flush_every_s: float = 0.0,
-        clock=time.monotonic,
-        on_error: OnError | None = None,
-    ) -> None:
-        super().__init__(
-            path, FORMATION_CSV_COLUMNS, flush_every_s=flush_every_s, clock=clock, on_error=on_error
-        )
+    COLUMNS = FORMATION_CSV_COLUMNS
 
     def write_row(self, t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequence[float]) -> None:
         """One tick: mission time t_s (s), x (9,) world ENU m, measured q (9,) and reference q_d (9,)."""
@@ -270,24 +262,6 @@ def _distance_field(d_m: float) -> str:
     return "" if math.isinf(d_m) and d_m > 0 else repr(float(d_m))
 
 
-def _format_separation_row(
-    t_s: float,
-    min_separation_m: float,
-    pair: tuple[str, str] | None,
-    min_clearance_m: float,
-    obstacle: str | None,
-    engaged: bool,
-) -> str:
-    a, b = (None, None) if pair is None else pair
-    if pair is None:
-        min_separation_m = math.inf
-    fields = (
-        repr(float(t_s)), _distance_field(min_separation_m), _text_field(a), _text_field(b),
-        _distance_field(min_clearance_m), _text_field(obstacle), "1" if engaged else "0",
-    )  # fmt: skip
-    return ",".join(fields) + "\n"
-
-
 class SeparationCsvWriter(_CsvRowWriter):
     """Streams separation.csv, one row per tick: the closest pair of vehicles, the closest obstacle
     approach and whether the avoidance level acted. Same flushing and failure semantics as
@@ -296,17 +270,7 @@ class SeparationCsvWriter(_CsvRowWriter):
     a comma or a quote. With ``pair`` None (a single vehicle) its three fields are empty; so are
     an infinite clearance and an ``obstacle`` of None (no obstacles)."""
 
-    def __init__(
-        self,
-        path: Path | str,
-        *,
-        flush_every_s: float = 0.0,
-        clock=time.monotonic,
-        on_error: OnError | None = None,
-    ) -> None:
-        super().__init__(
-            path, SEPARATION_CSV_COLUMNS, flush_every_s=flush_every_s, clock=clock, on_error=on_error
-        )
+    COLUMNS = SEPARATION_CSV_COLUMNS
 
     def write_row(
         self,
@@ -319,9 +283,13 @@ class SeparationCsvWriter(_CsvRowWriter):
     ) -> None:
         """One tick: mission time t_s (s), the closest pair (names) and its distance (m), the
         closest obstacle (name) and its clearance (m), whether avoidance acted."""
-        self._write_line(
-            _format_separation_row(t_s, min_separation_m, pair, min_clearance_m, obstacle, engaged)
-        )
+        a, b = (None, None) if pair is None else pair
+        fields = (
+            repr(float(t_s)), _distance_field(math.inf if pair is None else min_separation_m),
+            _text_field(a), _text_field(b), _distance_field(min_clearance_m), _text_field(obstacle),
+            "1" if engaged else "0",
+        )  # fmt: skip
+        self._write_line(",".join(fields) + "\n")
 
     def __enter__(self) -> SeparationCsvWriter:
         return self

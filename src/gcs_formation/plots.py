@@ -149,9 +149,7 @@ def plot_formation3d(log: FormationLog, path: Path) -> Path:
             ax.scatter(*p[k, i], color=colour, marker=style, s=36, depthshade=False,
                        label=f"{name}" if i == 0 else None, edgecolors="k")  # fmt: skip
     _equal_xy(ax, p)
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_zlabel("z up (m)")
+    _world_labels(ax)
     ax.view_init(elev=24, azim=-60)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(
@@ -173,6 +171,14 @@ def _equal_xy(ax, p: np.ndarray) -> None:
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - zhalf, centre[2] + zhalf)
     ax.set_box_aspect((1.0, 1.0, max(min(zhalf / half, 1.0), 0.45)))
+
+
+def _world_labels(ax) -> None:
+    """World ENU axis labels (z too on a 3D axes)."""
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    if hasattr(ax, "set_zlabel"):
+        ax.set_zlabel("z up (m)")
 
 
 def _run_name(log: FormationLog) -> str:
@@ -226,6 +232,14 @@ def _label(name: str | None) -> str:
     return "formation" if name is None else name
 
 
+def _finish(ax, legend_loc: str, title: str, path: Path) -> Path:
+    """Legend, title, and the figure saved to ``path``."""
+    ax.legend(loc=legend_loc, fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.figure.savefig(path)
+    return path
+
+
 def _plan_title(logs: list[tuple[str | None, FormationLog]]) -> str:
     k = len(logs)
     return f"{_run_name(logs[0][1])}, {k} formation{'s' if k > 1 else ''}"
@@ -258,18 +272,13 @@ def plot_plan3d(logs: list[tuple[str | None, FormationLog]], plan: dict, path: P
                 )
     points = np.concatenate(everything)
     _equal_xy(ax, np.concatenate([points, _draw_obstacles_3d(ax, plan.get("obstacles", ()), points)]))
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_zlabel("z up (m)")
+    _world_labels(ax)
     ax.view_init(elev=30, azim=-60)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(
+    title = (
         f"Trajectories, world ENU ({_plan_title(logs)}); triangles every {_PLAN_TRIANGLE_EVERY_S:g} s, "
-        "start dashed, end solid",
-        fontsize=10,
+        "start dashed, end solid"
     )
-    fig.savefig(path)
-    return path
+    return _finish(ax, "upper left", title, path)
 
 
 def _draw_obstacles_3d(ax, obstacles, points: np.ndarray) -> np.ndarray:
@@ -366,17 +375,13 @@ def plot_topview(
         _mark_closest_pair(ax, logs, separation)
     ax.set_aspect("equal", adjustable="datalim")
     ax.autoscale_view()
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
+    _world_labels(ax)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(
+    title = (
         f"Top view ({_plan_title(logs)}): vehicle paths (R1 bold, > its heading)\nat {_TOPVIEW_INSTANTS} "
-        "instants the reference (dashed) and flown (filled) triangles; obstacles, margins dotted",
-        fontsize=10,
+        "instants the reference (dashed) and flown (filled) triangles; obstacles, margins dotted"
     )
-    fig.savefig(path)
-    return path
+    return _finish(ax, "best", title, path)
 
 
 def _vehicle_xy(logs: list[tuple[str | None, FormationLog]], name: str, t_s: float) -> np.ndarray | None:
