@@ -249,7 +249,7 @@ def showcase_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     out = tmp_path_factory.mktemp("showcase") / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "gcs_formation.cli", "simulate", str(SHOWCASE), "--dt", str(DT_S),
-         "--out", str(out), "--plot"],
+         "--out", str(out)],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -311,14 +311,15 @@ def test_simulate_a_plan_prints_a_short_report(showcase_run):
 
 
 def test_the_plots_of_a_plan_directory(showcase_run):
+    """`gcs-formation plot DIR` (simulate --plot calls the same): six figures, in this order."""
     out, _ = showcase_run
     expected = [out / f"errors-{n}.png" for n in ("west", "south", "east")] + [
         out / "formation3d.png", out / "topview.png", out / "separation.png",
     ]  # fmt: skip
+    assert plot_run_dir(out) == expected
     for p in expected:
         assert p.read_bytes()[:8] == PNG and p.stat().st_size > 20_000, p
     assert not (out / "errors.png").exists()
-    assert plot_run_dir(out) == expected  # `gcs-formation plot DIR` again: the same six
 
 
 def test_a_one_formation_file_keeps_simulate_exactly(tmp_path: Path, capsys):

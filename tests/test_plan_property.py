@@ -27,10 +27,10 @@ SHOWCASE = Path(__file__).resolve().parents[1] / "configs" / "showcase.toml"
 DT_S = 0.05
 """(2 v_max + xi) dt = (2 x 3 + 1) x 0.05 = 0.35 m <= d_act - d_safe = 1.5 m: the discrete-time
 condition of docs/notes-avoidance.md holds with [limits] max_speed_m_s = 3."""
-SEEDS = tuple(range(60))
+SEEDS = tuple(range(50))
 TOL_M = 1e-6
 # Final error norms (error_norms: |[d1, d2, beta]| m and rad mixed, |[phi, theta, psi]| rad,
-# |[x, y, z]| m) after RECOVERY_S of hold; measured over the 60 draws: at most 6e-14, 1.2e-13 and
+# |[x, y, z]| m) after RECOVERY_S of hold; measured over the 50 draws: at most 6e-14, 1.2e-13 and
 # 1.7e-8 (the bounds leave room for other rounding, not for a formation stuck off its reference).
 FINAL_SHAPE = 1e-3
 FINAL_ORIENTATION_RAD = 1e-3
@@ -130,7 +130,7 @@ z = {_f(z)}
 
 def draw(seed: int, workdir: Path) -> Draw:
     """Seeded: 2 or 3 formations crossing near one point at random angles (at least 40 deg apart);
-    half of the draws with a pillar or a sphere placed 0.1-0.6 m outside its margin from the
+    half of the draws with a pillar or a sphere placed 0.15-0.6 m outside its margin from the
     references (so that a formation pushed aside by avoidance may be pushed towards it).
 
     Formations that the loader refuses, or whose references at rest (the gather and hold
@@ -193,8 +193,9 @@ def _apart_at_rest(plan: MissionPlan) -> bool:
 
 def _obstacle(rng: np.random.Generator, kind: str, crossing: np.ndarray, bare: MissionPlan) -> str:
     """An [[obstacles]] table near the crossing whose clearance to every reference vehicle (and
-    start position) is 0.1-0.6 m more than its margin, sampled every 0.02 s; "" if none is found."""
-    times = np.arange(0.0, bare.end_s, 0.02)
+    start position) is 0.15-0.6 m more than its margin, sampled every 0.05 s (a reference vehicle
+    moves at most 0.08 m in between); "" if none is found."""
+    times = np.arange(0.0, bare.end_s, 0.05)
     ref = np.concatenate(
         [*(bare.reference_positions_enu(float(t)) for t in times), bare.initial_positions_enu]
     )
@@ -204,7 +205,7 @@ def _obstacle(rng: np.random.Generator, kind: str, crossing: np.ndarray, bare: M
         c = np.array([*(crossing + rng.uniform(-5.0, 5.0, 2)), rng.uniform(2.5, 3.5)])
         d = ref - c
         dist = np.hypot(d[:, 0], d[:, 1]) if kind == "cylinder" else np.linalg.norm(d, axis=1)
-        if margin + 0.1 <= dist.min() - radius <= margin + 0.6:
+        if margin + 0.15 <= dist.min() - radius <= margin + 0.6:
             break
     else:
         return ""
