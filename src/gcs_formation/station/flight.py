@@ -52,7 +52,7 @@ from gcs_formation.mission import Mission, MissionPlan, check_flyable, load_flig
 from gcs_formation.simulate_plan import plan_summary
 from gcs_formation.station.clock import MissionClock
 from gcs_formation.station.integral import VehicleIntegral
-from gcs_formation.station.plan_tick import PlanCommand, PlanTick, vehicle_names
+from gcs_formation.station.plan_tick import SEPARATION_BUFFER_M, PlanCommand, PlanTick, vehicle_names
 from gcs_formation.station.regroup import Regroup, RegroupRule
 from gcs_formation.station.report import FlightReport, PhaseEnd, default_log_dir, summary_lines
 from gcs_formation.station.safety import LinkAction, LinkLossPolicy, geofence_breaches, limit_speed, too_close
@@ -71,6 +71,7 @@ EXIT_PREFLIGHT = 4
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
+MAX_EXTRAPOLATION_S = 0.1  # sim: a position is moved along its velocity for at most this (_predicted)
 FLIGHT_SPEED_CAP_M_S = 3.0  # flight speed limit when the mission's [flight] gives none (flight_speed_limit)
 # Set before arming, restored after landing. ArduCopter shapes GUIDED velocity targets with a
 # time constant WPNAV_ACCEL / PSC_JERK_XY: 2.5 / 5 = 0.5 s by default, 0.125 s at 20 (MAVLINK.md).
@@ -154,6 +155,9 @@ class FlightConfig:
     # sim: a plan's avoidance task unable to meet its distance inequalities for this long (a
     # conflict, the speed limit): all hold and land, exit 3 (a breach of the minimum: at once).
     separation_grace_s: float = 0.25
+    # m: the avoidance task keeps the mission's minimum + this (station/plan_tick.py: the vehicles
+    # trail their setpoints); the hold-and-land rule judges the minimum itself.
+    separation_buffer_m: float = SEPARATION_BUFFER_M
     origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL); else mission/R1 home
     vehicle_params: dict[str, dict[str, float]] = field(default_factory=lambda: dict(DEFAULT_VEHICLE_PARAMS))
     # MAVLink 2 signing (mavlink/signing.py): the 32-byte secret, or None for none. Never printed.
@@ -240,6 +244,7 @@ class Station:
             accel_feedforward=cfg.accel_feedforward,
             max_speed_m_s=self.speed_limit_m_s,
             braking_accel_m_s2=cfg.braking_accel_m_s2,
+            separation_buffer_m=cfg.separation_buffer_m,
         )
         self.tick = self.plan_tick.ticks[0]  # the first formation's (one formation: the flight's)
         if self.plan_tick.avoiding:
@@ -804,7 +809,9 @@ class Station:
             if s is None:
                 raise VehicleError(f"{v}: no position in the common frame yet")
             t_v = vc.now(now)
-            age = max(0.0, t_v - s.time_boot_s) if t_v is not None else 0.0
+            # Capped: telemetry older than a few periods (a starved process, a burst of late
+            # datagrams) is stale, and its velocity is not the one commanded since.
+            age = min(max(0.0, t_v - s.time_boot_s), MAX_EXTRAPOLATION_S) if t_v is not None else 0.0
             (px, py, pz), (vx, vy, vz) = s.position_enu_m, s.velocity_enu_mps
             rows_now.append((px + age * vx, py + age * vy, pz + age * vz))
             if ahead_s:

@@ -28,18 +28,19 @@ from gcs_formation.formation.avoidance import (
     AvoidanceOutput,
     AvoidanceParams,
     SeparationStatus,
-    separation_status,
 )
 from gcs_formation.mission import MissionPlan, Reference
 from gcs_formation.simulate_plan import avoidance_obstacles
 from gcs_formation.station.safety import limit_speed
 from gcs_formation.station.tick import Command, FormationTick, TickOutput
 
-SEPARATION_BUFFER_M = 0.5
+SEPARATION_BUFFER_M = 0.25
 """m added to the plan's minimum separation (and to each obstacle margin) for the avoidance task
-in flight: vehicles trail their setpoints (~0.1 s, and they brake at a few m/s^2), so a task that
-aimed at the minimum itself lets the real vehicles dip below it (by 0.07 m with 0.25 m of
-buffer on the emulator: measured); the hold-and-land rule judges the minimum itself."""
+in flight: vehicles trail their setpoints (~0.1 s) and brake at a few m/s^2, so a task that aimed
+at the minimum itself would let them dip below it (0.07 m below the buffered distance at 10x with
+a third of the ticks late, measured on the emulator); the hold-and-land rule judges the minimum
+itself. More costs detours: with 0.5 m, "south" of configs/showcase.toml strays 10.7 m from its
+reference while it passes "west" (0.25 m: 6.3 m; the kinematic simulation, /tmp/pt4.py)."""
 ACTIVATION_SPAN_M = 1.5
 """m: in flight a distance task is a candidate within this of its (buffered) safe distance (the
 kinematic simulation's span; 2.0 left "south" of configs/showcase.toml 0.8 m short of its end)."""
@@ -97,7 +98,7 @@ class PlanTick:
         self.avoiding = self.k > 1 or bool(plan.obstacles)
         # The minimum itself, for the log and the hold-and-land rule.
         self.obstacles = avoidance_obstacles(plan)
-        self.params = AvoidanceParams(safe_distance_m=plan.min_separation_m)
+        self._pairs = np.triu_indices(self.n_vehicles, 1)
         self.avoidance: AvoidanceController | None = None
         if self.avoiding:
             m = plan.formations[0]
@@ -168,10 +169,24 @@ class PlanTick:
         ]
 
     def separation(self, x_enu: NDArray[np.float64]) -> SeparationStatus:
-        """The closest pair and obstacle at positions ``x_enu`` (3k, 3), against the plan's own
-        minimum and margins (``breached``); the rates are not judged here."""
+        """The closest pair and obstacle at positions ``x_enu`` (3k, 3) world ENU m, ``breached``
+        against the plan's own minimum and margins (not the buffered ones); no rates are judged
+        (``satisfied`` True). Distances only: no candidate rows are built."""
         x = np.asarray(x_enu, dtype=float).reshape(self.n_vehicles, 3)
-        return separation_status(x, np.zeros_like(x), self.obstacles, self.params)
+        iu, ju = self._pairs
+        d = x[ju] - x[iu]
+        du = np.sqrt((d * d).sum(axis=1))
+        m = int(np.argmin(du))
+        sep, pair = float(du[m]), (int(iu[m]), int(ju[m]))
+        breached = sep < self.plan.min_separation_m
+        clr, closest = math.inf, None
+        for k, obs in enumerate(self.obstacles):
+            c, _ = obs.clearance(x)
+            v = int(np.argmin(c))
+            if c[v] < clr:
+                clr, closest = float(c[v]), (v, k)
+            breached |= bool(c[v] < obs.margin_m)
+        return SeparationStatus(sep, pair, clr, closest, breached, math.inf, True)
 
     def hold(self) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
         """Zero velocity (and zero acceleration) for every vehicle, (3k, 3)."""
