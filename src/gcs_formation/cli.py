@@ -124,9 +124,15 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     s.set_defaults(func=_cmd_fly)
 
-    s = sub.add_parser("demo", help="fly the paper's mission against three bundled SITL vehicles")
+    s = sub.add_parser(
+        "demo", help="fly a mission (default the paper's) against bundled SITL vehicles, three per formation"
+    )
     s.add_argument("--mission", default=None, help="mission file (default configs/paper.toml)")
-    s.add_argument("--speedup", type=float, default=10.0, help="SITL speed-up (default 10)")
+    s.add_argument(
+        "--speedup", type=float, default=None,
+        help="SITL speed-up (default 10 for one formation, 3 for several: the vehicles and the station "
+        "share the cores)",
+    )  # fmt: skip
     s.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot")
     s.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
     s.set_defaults(func=_cmd_demo)

@@ -200,6 +200,13 @@ async def run_demo(
         await sitl.stop()
 
 
+def default_speedup(plan: MissionPlan) -> float:
+    """10x for one formation; 3x for several: at 10x nine vehicles' emulator and the station's
+    avoidance ticks do not fit in two cores (56 of 152 ticks late and the separation lost, measured;
+    3x: 1-5 late of 550)."""
+    return 10.0 if len(plan.formations) == 1 else 3.0
+
+
 def _check_speedup(speedup: float) -> None:
     if not (math.isfinite(speedup) and 0.1 <= speedup <= 50.0):
         raise UserError(f"--speedup must be between 0.1 and 50, got {speedup!r}")
@@ -210,14 +217,15 @@ def run_demo_cli(args) -> int:
     started = time.monotonic()
     mission_path = Path(args.mission) if args.mission else default_mission_path()
     mission = load_flight_plan(mission_path)
-    _check_speedup(args.speedup)
+    speedup = args.speedup if args.speedup is not None else default_speedup(mission)
+    _check_speedup(speedup)
     out_dir = Path(args.out)
     if mission.initial_positions_enu is None:
         print(f"demo: {mission_path} has no [initial_positions]; starting from {DEFAULT_START_ENU}")
     holder: dict[str, Station] = {}
 
     async def main() -> None:
-        await run_demo(mission, speedup=args.speedup, flavour=args.flavour, out_dir=out_dir, holder=holder)
+        await run_demo(mission, speedup=speedup, flavour=args.flavour, out_dir=out_dir, holder=holder)
 
     try:
         asyncio.run(main())
