@@ -31,11 +31,9 @@ from gcs_formation.mission import load_plan
 from gcs_formation.plots import plot_run_dir
 from gcs_formation.simulate import run_simulation_cli
 from gcs_formation.simulate_plan import (
-    obstacle_names,
     plan_summary,
     run_simulate_cli,
     simulate_plan,
-    vehicle_names,
 )
 from gcs_formation.station.status import error_norms
 
@@ -225,10 +223,10 @@ def test_plan_summary_of_the_showcase_is_plain_json():
         ],
     }  # fmt: skip
     assert (
-        vehicle_names(plan)[:4] == ("west.R1", "west.R2", "west.R3", "south.R1")
-        and len(vehicle_names(plan)) == 9
+        plan.vehicle_names[:4] == ("west.R1", "west.R2", "west.R3", "south.R1")
+        and len(plan.vehicle_names) == 9
     )
-    assert obstacle_names(plan) == ("pillar", "balloon")
+    assert plan.obstacle_names == ("pillar", "balloon")
 
 
 def test_an_unnamed_infinite_pillar_is_named_by_its_index_and_its_caps_are_null(tmp_path: Path):
@@ -237,7 +235,7 @@ def test_an_unnamed_infinite_pillar_is_named_by_its_index_and_its_caps_are_null(
     )
     (tmp_path / "m.toml").write_text(text, encoding="utf-8")
     plan = load_plan(tmp_path / "m.toml")
-    assert vehicle_names(plan) == ("R1", "R2", "R3") and obstacle_names(plan) == ("obstacles[0]",)
+    assert plan.vehicle_names == ("R1", "R2", "R3") and plan.obstacle_names == ("obstacles[0]",)
     (o,) = plan_summary(plan)["obstacles"]
     assert o["z_min_m"] is None and o["z_max_m"] is None and o["name"] == ""
     json.dumps(plan_summary(plan), allow_nan=False)
@@ -273,7 +271,7 @@ def test_simulate_a_plan_writes_each_formations_csv_separation_and_summary(showc
     np.testing.assert_array_equal(sep.min_separation_m, sim.min_separation_m)
     np.testing.assert_array_equal(sep.min_clearance_m, sim.min_clearance_m)
     np.testing.assert_array_equal(sep.engaged, sim.engaged)
-    names = vehicle_names(plan)
+    names = plan.vehicle_names
     assert sep.pair_a == [names[a] for a in sim.closest_pair[:, 0]]
     assert set(sep.obstacle) <= {"pillar", "balloon"}
 

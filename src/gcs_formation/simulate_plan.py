@@ -137,19 +137,6 @@ def simulate_plan(
     )
 
 
-def vehicle_names(plan: MissionPlan) -> tuple[str, ...]:
-    """Vehicle v = 3 f + r's name in logs: R1..R3 for one formation, ``<formation>.R1`` ... for
-    several (as the station's `plan_tick.vehicle_names`)."""
-    if len(plan.formations) == 1:
-        return ("R1", "R2", "R3")
-    return tuple(f"{name}.R{r + 1}" for name in plan.formation_names for r in range(3))
-
-
-def obstacle_names(plan: MissionPlan) -> tuple[str, ...]:
-    """Each obstacle's name in logs: its ``name``, else ``obstacles[i]``."""
-    return tuple(o.name or f"obstacles[{i}]" for i, o in enumerate(plan.obstacles))
-
-
 def formation_log_names(plan: MissionPlan) -> tuple[str | None, ...]:
     """What `logs.formation_csv_name` takes per formation: (None,) for one formation (its log is
     formation.csv), else each formation's name (formation-<name>.csv)."""
@@ -255,7 +242,7 @@ def run_plan_cli(mission_path: Path, dt_s: float, out_dir: Path, plot: bool) -> 
 
 def write_separation_csv(path: Path, plan: MissionPlan, sim: PlanSimulation) -> Path:
     """DIR/separation.csv of a simulated plan (raises the writer's OSError, if any)."""
-    vehicles, obstacles = vehicle_names(plan), obstacle_names(plan)
+    vehicles, obstacles = plan.vehicle_names, plan.obstacle_names
     with SeparationCsvWriter(path) as w:
         for n, tn in enumerate(sim.t):
             (a, b), (v, o) = sim.closest_pair[n], sim.closest_obstacle[n]
@@ -280,7 +267,7 @@ def run_summary(plan: MissionPlan, sim: PlanSimulation, dt_s: float) -> dict:
     """
     from gcs_formation.station.status import error_norms
 
-    vehicles, obstacles = vehicle_names(plan), obstacle_names(plan)
+    vehicles, obstacles = plan.vehicle_names, plan.obstacle_names
     n = int(np.argmin(sim.min_separation_m))
     a, b = sim.closest_pair[n]
     separation: dict = {

@@ -399,6 +399,19 @@ class MissionPlan:
         return 3 * len(self.formations)
 
     @property
+    def vehicle_names(self) -> tuple[str, ...]:
+        """Vehicle v = 3 f + r's name in logs and messages: R1..R3 for one formation,
+        ``<formation>.R1`` ... for several."""
+        if len(self.formations) == 1:
+            return ("R1", "R2", "R3")
+        return tuple(f"{name}.R{r + 1}" for name in self.formation_names for r in range(3))
+
+    @property
+    def obstacle_names(self) -> tuple[str, ...]:
+        """Each obstacle's name: its ``name``, else ``obstacles[i]``."""
+        return tuple(o.name or f"obstacles[{i}]" for i, o in enumerate(self.obstacles))
+
+    @property
     def initial_positions_enu(self) -> np.ndarray | None:
         """(3k, 3) read-only, world ENU m, vehicle v = 3 f + r in row v; None if a formation has none
         (only a one-formation file may omit them)."""

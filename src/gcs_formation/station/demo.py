@@ -33,7 +33,6 @@ from gcs_formation.station.flight import (
     fly,
     summary_lines,
 )
-from gcs_formation.station.plan_tick import vehicle_names
 
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), deg, deg, m AMSL
 DEFAULT_START_ENU = ((0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0, 3.0, 0.0))  # when the mission has none
@@ -247,7 +246,7 @@ def _print_outcome(mission: MissionPlan, station: Station | None, out_dir: Path,
     fe = final_errors(mission, report)
     if fe is not None:
         against = "SPEC §6" if _is_paper(fe.expected_xy) else "the mission's final formation"
-        names = vehicle_names(mission.formation_names)
+        names = mission.vehicle_names
         for name, (ex, ey), dh, z in zip(names, fe.expected_xy, fe.horizontal_m, fe.z_m, strict=True):
             print(
                 f"{name}: final x-y error {dh:.3f} m against {against} ({ex:.3f}, {ey:.3f}); "

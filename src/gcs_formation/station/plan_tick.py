@@ -111,6 +111,11 @@ class PlanTick:
             )  # fmt: skip
 
     @property
+    def names(self) -> tuple[str, ...]:
+        """Vehicle v's name (`MissionPlan.vehicle_names`)."""
+        return self.plan.vehicle_names
+
+    @property
     def gain_1_s(self) -> float:
         return self.ticks[0].gain_1_s
 
@@ -204,7 +209,7 @@ def _with_margin(obstacle, margin_m: float):
 
 
 def vehicle_names(formation_names: Sequence[str]) -> tuple[str, ...]:
-    """R1..R3 for one formation; ``<formation>.R1`` ... for several (vehicle v = 3 f + r)."""
+    """`MissionPlan.vehicle_names` for formations named ``formation_names`` (no plan at hand)."""
     if len(formation_names) == 1:
         return ("R1", "R2", "R3")
     return tuple(f"{name}.R{r + 1}" for name in formation_names for r in range(3))
