@@ -2,8 +2,10 @@
 
 A flavour knows its mode numbers and names, how parameters are encoded, and the command
 sequences for "accept velocity setpoints", take-off, hold and land. The sequences call the
-``Vehicle``'s acknowledged commands; see ``../shared/MAVLINK.md`` for what real autopilots and
-clients do. Chosen from ``HEARTBEAT.autopilot``: 3 ARDUPILOTMEGA, 12 PX4.
+vehicle's acknowledged commands through ``interface.FlavourVehicle``, the part of ``Vehicle``
+they use (``vehicle`` imports this module, never the other way round); see
+``../shared/MAVLINK.md`` for what real autopilots and clients do. Chosen from
+``HEARTBEAT.autopilot``: 3 ARDUPILOTMEGA, 12 PX4.
 
 The launch is the same three calls for every flavour (``Vehicle.start_offboard``, ``arm``,
 ``takeoff``); what each does differs:
@@ -21,15 +23,13 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_formation.mavlink.errors import CommandDenied, VehicleError
+from gcs_formation.vehicles.interface import FlavourVehicle
 from gcs_formation.vehicles.setpoints import OffboardClimb
-
-if TYPE_CHECKING:
-    from gcs_formation.vehicles.vehicle import Vehicle
 
 _CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
@@ -99,20 +99,20 @@ class Flavour:
     def encode_param(self, value: float, param_type: int) -> float:
         return float(value)
 
-    async def start_offboard(self, v: Vehicle) -> None:
+    async def start_offboard(self, v: FlavourVehicle) -> None:
         """Before arming: put the vehicle in ``offboard_mode`` (acknowledged; the caller waits
         for the HEARTBEAT to show it)."""
         raise NotImplementedError(f"{self.name}: no offboard sequence")
 
-    async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
+    async def takeoff(self, v: FlavourVehicle, altitude_m: float) -> None:
         """Armed, on the ground, in ``offboard_mode``: start the climb to ``altitude_m`` above
         home (does not wait for it). Whatever the keep-alive repeats meanwhile is set here."""
         raise NotImplementedError(f"{self.name}: no take-off sequence")
 
-    async def hold(self, v: Vehicle) -> None:
+    async def hold(self, v: FlavourVehicle) -> None:
         raise NotImplementedError(f"{self.name}: no hold sequence")
 
-    async def simulator_compensation(self, v: Vehicle) -> SimulatorCompensation:
+    async def simulator_compensation(self, v: FlavourVehicle) -> SimulatorCompensation:
         """What a simulated vehicle's own controller and estimator leave out of its simulator:
         a drag the station feeds forward and estimator parameters for the flight. None of it
         for a real vehicle, nor unless the autopilot says it runs that simulator."""
@@ -125,12 +125,12 @@ class Flavour:
         brake after ``setpoint_loss_s`` without a setpoint (None: leave that one alone)."""
         return {}
 
-    def landing(self, v: Vehicle) -> bool:
+    def landing(self, v: FlavourVehicle) -> bool:
         """The vehicle's own state says it lands (or has): its land mode, LANDING, or down."""
         state = v.landed_state.value
         return v.mode == self.land_mode or state == "LANDING" or (state == "ON_GROUND" and not v.armed)
 
-    async def land(self, v: Vehicle) -> None:
+    async def land(self, v: FlavourVehicle) -> None:
         await v.command_long(
             mavlink2.MAV_CMD_NAV_LAND,
             0,
@@ -160,10 +160,10 @@ class ArduPilotFlavour(Flavour):
             raise ValueError(f"unknown ArduCopter mode {mode!r}; known: {', '.join(COPTER_MODES)}")
         return float(_CUSTOM), float(COPTER_MODES[mode]), 0.0
 
-    async def start_offboard(self, v: Vehicle) -> None:
+    async def start_offboard(self, v: FlavourVehicle) -> None:
         await v.set_mode("GUIDED")
 
-    async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
+    async def takeoff(self, v: FlavourVehicle, altitude_m: float) -> None:
         # No setpoint during the climb: ArduCopter's GUIDED take-off gives way to any velocity
         # target (the first version stalled on the ground that way). Takes off only in GUIDED
         # (an idempotent mode change costs one ack).
@@ -181,7 +181,7 @@ class ArduPilotFlavour(Flavour):
 
         await v.command_long(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, altitude_m, done=climbing)
 
-    async def hold(self, v: Vehicle) -> None:
+    async def hold(self, v: FlavourVehicle) -> None:
         await v.set_mode("BRAKE")
 
     def failsafe_params(self, gcs_loss_s: float | None, setpoint_loss_s: float | None) -> dict[str, float]:
@@ -195,7 +195,7 @@ class ArduPilotFlavour(Flavour):
             p["GUID_TIMEOUT"] = min(max(setpoint_loss_s, 0.1), 5.0)
         return p
 
-    async def land(self, v: Vehicle) -> None:
+    async def land(self, v: FlavourVehicle) -> None:
         try:
             await super().land(v)
         except CommandDenied as e:
@@ -247,7 +247,7 @@ class PX4Flavour(Flavour):
         raw = struct.pack(fmt, int(value)).ljust(4, b"\0")
         return struct.unpack("<f", raw)[0]
 
-    async def start_offboard(self, v: Vehicle) -> None:
+    async def start_offboard(self, v: FlavourVehicle) -> None:
         # PX4 refuses OFFBOARD unless setpoints arrived in the last ~0.5-1 s: stream first, and
         # keep streaming (the keep-alive) or it leaves OFFBOARD after COM_OF_LOSS_T.
         await v.prime_setpoints(self.prime_count)
@@ -262,7 +262,7 @@ class PX4Flavour(Flavour):
                 reason=e.reason,
             ) from None
 
-    async def takeoff(self, v: Vehicle, altitude_m: float) -> None:
+    async def takeoff(self, v: FlavourVehicle, altitude_m: float) -> None:
         # The offboard take-off: PX4 lifts off in OFFBOARD (never AUTO.TAKEOFF) on an upward
         # setpoint. A smooth trajectory straight up, then a position hold at the altitude
         # above where it stood (setpoints.OffboardClimb: no overshoot, x, y kept), streamed by
@@ -275,7 +275,7 @@ class PX4Flavour(Flavour):
         )
         v.stream_setpoints(climb.setpoint)
 
-    async def hold(self, v: Vehicle) -> None:
+    async def hold(self, v: FlavourVehicle) -> None:
         await v.set_mode("AUTO.LOITER")
 
     def failsafe_params(self, gcs_loss_s: float | None, setpoint_loss_s: float | None) -> dict[str, float]:
@@ -291,7 +291,7 @@ class PX4Flavour(Flavour):
             p |= {"COM_OBL_RC_ACT": 5, "COM_OF_LOSS_T": min(max(setpoint_loss_s, 1.0), 60.0)}
         return p
 
-    async def simulator_compensation(self, v: Vehicle) -> SimulatorCompensation:
+    async def simulator_compensation(self, v: FlavourVehicle) -> SimulatorCompensation:
         # Only a vehicle that runs SIH gets anything: SYS_HITL 2 (SIH on hardware) or a SITL SIH
         # airframe (SYS_AUTOSTART 10040-10049, e.g. sihsim_quadx); the SIH_* parameters exist
         # wherever the module is built in, so they alone say nothing.
