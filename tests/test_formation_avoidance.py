@@ -487,3 +487,109 @@ def test_random_crossings_keep_the_safe_distance(heading, cross, offset, dz, va,
 def test_bad_input_is_refused(make):
     with pytest.raises(ValueError):
         make()
+
+
+# ---- the structured three-level solve (issue 12: speed) ------------------------------------------
+
+
+def _random_formations(rng: np.random.Generator, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """k random triangles near each other (positions (3k, 3) world ENU m) and references off them."""
+    xs, qd = [], []
+    for _ in range(k):
+        c = rng.uniform(-3.0, 3.0, 3)
+        c[2] = 3.0 + rng.uniform(-0.5, 0.5)
+        q = np.array([*c, *rng.uniform(1.5, 3.0, 2), rng.uniform(0.6, 2.4), *rng.uniform(-0.3, 0.3, 2),
+                      rng.uniform(-3.0, 3.0)])  # fmt: skip
+        xs.append(np.asarray(inverse(q)).reshape(3, 3))
+        qd.append(
+            q + np.concatenate([rng.uniform(-2, 2, 3), rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.2, 0.2, 3)])
+        )
+    return np.concatenate(xs), np.array(qd)
+
+
+def test_the_structured_solve_is_the_general_solvers_and_is_the_one_taken(monkeypatch):
+    import gcs_formation.formation.avoidance as av
+
+    taken = {"structured": 0, "general": 0}
+    real = av._solve_structured
+
+    def counting(*args):
+        out = real(*args)
+        taken["structured" if out is not None else "general"] += 1
+        return out
+
+    monkeypatch.setattr(av, "_solve_structured", counting)
+    rng = np.random.default_rng(12)
+    engaged, worst = 0, 0.0
+    for _ in range(150):
+        k = int(rng.integers(2, 6))
+        x, qd = _random_formations(rng, k)
+        outs = []
+        for structured in (True, False):
+            ctl = AvoidanceController(LAMBDA1, LAMBDA2, k, (), PARAMS, None)
+            ctl.structured = structured
+            outs.append(ctl.step(x, qd, np.zeros_like(qd)))
+        engaged += bool(outs[0].engaged)
+        if any(outs[1].damped):
+            # The general solver damped a level on its way: its damped solutions are not the exact
+            # lexicographic ones the multipliers describe, so the two active-set paths may end on
+            # different feasible working sets (each command meets every inequality).
+            assert outs[0].status.satisfied and outs[1].status.satisfied
+            continue
+        worst = max(worst, float(np.abs(outs[0].xdot_d - outs[1].xdot_d).max()))
+        # The working sets may differ where rows are redundant (the multipliers skip re-solves the
+        # general path makes in another order); the commands may not.
+    assert engaged > 100 and worst < 1e-9, (engaged, worst)
+    # Both paths ran (these random piles of overlapping triangles damp often; the showcase and the
+    # benchmark's ring take the structured one nearly always).
+    assert taken["structured"] > 300 and taken["general"] > 0, taken
+
+
+def test_the_multipliers_say_which_rows_a_resolve_would_keep():
+    # Level 1's multipliers of the structured solve against the active-set's own test: a row is
+    # dropped when the lexicographic solution without it meets it anyway.
+    import gcs_formation.formation.avoidance as av
+
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(120):
+        k = int(rng.integers(1, 4))
+        blocks = {}
+        for f in range(k):
+            q = np.array([*rng.uniform(-3, 3, 3), *rng.uniform(1.5, 3.0, 2), rng.uniform(0.6, 2.4),
+                          *rng.uniform(-0.3, 0.3, 2), rng.uniform(-3, 3)])  # fmt: skip
+            ctrl = NullSpaceController(LAMBDA1, LAMBDA2)
+            st_ = formation_state(np.asarray(inverse(q)).reshape(9), None)
+            qd = q + rng.uniform(-0.3, 0.3, 9)
+            ctrl.task1.set_target(qd[3:9], np.zeros(6))
+            ctrl.task2.set_target(qd[0:3], np.zeros(3))
+            blocks[f] = (ctrl.task1.jacobian(st_), ctrl.task2.jacobian(st_), ctrl.task1.command(st_),
+                         ctrl.task2.command(st_))  # fmt: skip
+        parts = [av._structured_part(blocks, f, 0.1) for f in range(k)]
+        m = int(rng.integers(2, 6))
+        A = np.zeros((m, 9 * k))
+        for i in range(m):
+            v, u = rng.integers(0, 3 * k, 2)
+            g = rng.normal(size=3)
+            A[i, 3 * v : 3 * v + 3] = g / np.linalg.norm(g)
+            if u != v and rng.random() < 0.7:
+                A[i, 3 * u : 3 * u + 3] = -g / np.linalg.norm(g)
+        b = rng.normal(size=m)
+        full = av._solve_structured(A, b, av._stack(parts), 0.1)
+        if full is None:
+            continue
+        _, (lam, mu) = full
+        for i in range(m):
+            keep = np.arange(m) != i
+            without = av._solve_structured(A[keep], b[keep], av._stack(parts), 0.1)
+            if without is None:
+                continue
+            slack_i = float(A[i] @ without[0] - b[i])
+            tol = 1e-9 * (1.0 + np.abs(lam).max())
+            if abs(lam[i]) > tol:
+                assert (lam[i] > 0) == (slack_i < 0), (lam[i], slack_i)
+                checked += 1
+            elif abs(mu[i]) > 1e-9 * (1.0 + np.abs(mu).max()):
+                assert (mu[i] > 0) == (slack_i < 0), (mu[i], slack_i)
+                checked += 1
+    assert checked > 200

@@ -501,6 +501,7 @@ class AvoidanceController:
             for _ in range(n_formations)
         ]
         self._last_active: frozenset[tuple[tuple[int, ...], int | None]] = frozenset()
+        self.structured = True  # `_solve_structured` where it is exact; False: the general solver only
 
     @property
     def obstacles(self) -> tuple[Obstacle, ...]:
@@ -542,15 +543,30 @@ class AvoidanceController:
         if engaged:
             circulation = self._circulation(x, [rows[i] for i in engaged], free)
             target = free + np.repeat(circulation, 3, axis=0).reshape(-1)  # eq. 21, centroid + circulation
-            blocks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
-            solved: dict[tuple[int, ...], tuple[np.ndarray, tuple[bool, bool, bool]]] = {(): (target, damped)}
+            blocks: dict = {}
+            solved: dict[tuple[int, ...], tuple] = {(): (target, damped, None)}
 
             def solve(W: tuple[int, ...]) -> np.ndarray:
                 if W not in solved:
                     solved[W] = self._solve(x, target, qd, qdd, [rows[i] for i in W], circulation, blocks)
                 return solved[W][0]
 
-            W, xdot = self._active_set(self._start(rows, bc, solve, slack), solve, slack, Jc)
+            def needed(W: tuple[int, ...]) -> set[int]:
+                # The rows of W whose multipliers say the lower levels press against them (the
+                # structured solution's; none known from the general solver): no re-solve needed.
+                mult = solved[W][2]
+                if mult is None:
+                    return set()
+                lam, mu = mult
+                tol_l = 1e-9 * (1.0 + float(np.abs(lam).max()))
+                tol_m = 1e-9 * (1.0 + float(np.abs(mu).max()))
+                return {
+                    i
+                    for i, li, mi in zip(W, lam, mu, strict=True)
+                    if li > tol_l or (abs(li) <= tol_l and mi > tol_m)
+                }
+
+            W, xdot = self._active_set(self._start(rows, bc, solve, slack), solve, slack, Jc, needed)
             solve(W)
             damped = solved[W][1]
         self._last_active = frozenset(rows[i].key for i in W)
@@ -602,6 +618,7 @@ class AvoidanceController:
         solve: Callable[[tuple[int, ...]], np.ndarray],
         slack: Callable[[np.ndarray], np.ndarray],
         Jc: np.ndarray,
+        needed: Callable[[tuple[int, ...]], set[int]] = lambda W: set(),
     ) -> tuple[tuple[int, ...], np.ndarray]:
         """(W, xdot): a primal active-set iteration on the inequalities (A1) (Nocedal & Wright, Alg. 16.3),
         with the three levels as the objective: solve(W) is their lexicographic optimum with W's rows
@@ -610,7 +627,9 @@ class AvoidanceController:
         From a feasible xdot, step towards p = solve(W) as far as every candidate stays met; a
         candidate that blocks the step joins W. At p, drop a row of W that solve(W without it) meets
         anyway (its multiplier has the wrong sign: the lower levels pull away from the bound); if
-        there is none, stop. Every iterate is feasible, so the result is, whenever the start was. From
+        there is none, stop (``needed(W)``: rows whose Lagrange multipliers already say they must stay,
+        so that only the others are re-solved without them). Every iterate is feasible, so the result
+        is, whenever the start was. From
         an infeasible start (a conflict) the most violated candidate joins W until none outside W is.
         """
         W, v = tuple(sorted(start[0])), start[1]
@@ -636,7 +655,10 @@ class AvoidanceController:
                     W = tuple(sorted((*W, int(block[k]))))
                     continue
             v = p
+            keep = needed(W)
             for i in W:
+                if i in keep:
+                    continue
                 W2 = tuple(j for j in W if j != i)
                 if slack(solve(W2))[i] > _VIOLATION_TOL_M_S:
                     W = W2  # not needed: drop it
@@ -695,11 +717,14 @@ class AvoidanceController:
         qdd: np.ndarray,
         active: Sequence[DistanceRow],
         circulation: np.ndarray,
-        blocks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-    ) -> tuple[np.ndarray, tuple[bool, bool, bool]]:
-        """(xdot (3N,), damped per level): the three levels with `active` as level 1 on the formations
+        blocks: dict,
+    ) -> tuple[np.ndarray, tuple[bool, bool, bool], tuple[np.ndarray, np.ndarray] | None]:
+        """(xdot (3N,), damped per level, level 1's multipliers at levels 2 and 3 or None): the three
+        levels with `active` as level 1 on the formations
         the rows touch (centroid commands plus `circulation`); the others keep `target`. blocks caches
-        each formation's (J1, J2, v1, v2 + circulation) for the step."""
+        for the step each formation's (J1, J2, v1, v2 + circulation) under f, and what
+        `_solve_structured` needs of them. The structured solution where it is exact (no damping),
+        else `solve_priority_augmented` on the stacked levels."""
         involved = sorted({v // 3 for r in active for v in r.vehicles})
         col = {f: 9 * m for m, f in enumerate(involved)}
         n = 9 * len(involved)
@@ -709,9 +734,7 @@ class AvoidanceController:
                 c0 = col[v // 3] + 3 * (v % 3)
                 A[m, c0 : c0 + 3] = g
         b = np.array([r.bound_m_s for r in active])
-        S, C = np.zeros((6 * len(involved), n)), np.zeros((3 * len(involved), n))
-        vs, vc = np.zeros(6 * len(involved)), np.zeros(3 * len(involved))
-        for m, f in enumerate(involved):
+        for f in involved:
             if f not in blocks:
                 ctrl = self.controllers[f]
                 st = formation_state(x[3 * f : 3 * f + 3].reshape(9), ctrl.held_frame)
@@ -723,15 +746,30 @@ class AvoidanceController:
                     ctrl.task1.command(st),
                     ctrl.task2.command(st) + circulation[f],
                 )
-            S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = blocks[f][0]
-            C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = blocks[f][1]
-            vs[6 * m : 6 * m + 6] = blocks[f][2]
-            vc[3 * m : 3 * m + 3] = blocks[f][3]
-        sol, damped, _ = solve_priority_augmented([A, S, C], [b, vs, vc], self.eps, self.lambda_max)
+        sol, mult = None, None
+        damped: tuple[bool, ...] = (False, False, False)
+        if self.structured:
+            key = ("stack", tuple(involved))
+            if key not in blocks:
+                parts = [_structured_part(blocks, f, self.eps) for f in involved]
+                blocks[key] = _stack(parts) if all(p is not None for p in parts) else None
+            if blocks[key] is not None:
+                found = _solve_structured(A, b, blocks[key], self.eps)
+                if found is not None:
+                    sol, mult = found
+        if sol is None:
+            S, C = np.zeros((6 * len(involved), n)), np.zeros((3 * len(involved), n))
+            vs, vc = np.zeros(6 * len(involved)), np.zeros(3 * len(involved))
+            for m, f in enumerate(involved):
+                S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = blocks[f][0]
+                C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = blocks[f][1]
+                vs[6 * m : 6 * m + 6] = blocks[f][2]
+                vc[3 * m : 3 * m + 3] = blocks[f][3]
+            sol, damped, _ = solve_priority_augmented([A, S, C], [b, vs, vc], self.eps, self.lambda_max)
         xdot = target.copy()
         for m, f in enumerate(involved):
             xdot[9 * f : 9 * f + 9] = sol[9 * m : 9 * m + 9]
-        return xdot, (damped[0], damped[1], damped[2])
+        return xdot, (damped[0], damped[1], damped[2]), mult
 
     def _saturate(self, xdot: np.ndarray, rows: Sequence[DistanceRow]) -> tuple[np.ndarray, np.ndarray]:
         """One factor per group of formations linked by candidate pairs (as `priority.saturate`)."""
@@ -754,3 +792,120 @@ class AvoidanceController:
                 scale[f] = vmax / math.sqrt(f2)
                 out[3 * f : 3 * f + 3] = xdot[3 * f : 3 * f + 3] * scale[f]
         return out, scale
+
+
+_NU_ZERO = 1e-12
+"""`_solve_structured`: 1 - eig(W^T D^-1 W) below this is a direction level 1 has taken whole (an
+exact zero of J2 N1's spectrum, up to rounding)."""
+
+
+def _psd_pinv(G: np.ndarray, scale: float, rtol: float = 1e-10) -> np.ndarray:
+    """The pseudo-inverse of a symmetric positive semi-definite G, eigenvalues below rtol x scale
+    counted as zero (scale: the size of what G was projected from, so that a projection that
+    leaves ~1e-16 of it is rank 0, not a huge inverse)."""
+    w, U = np.linalg.eigh(G)
+    keep = w > rtol * scale
+    return (U[:, keep] / w[keep]) @ U[:, keep].T
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One formation's share of `_solve_structured`, fixed for a step: S (6, 9), S^+ (9, 6),
+    3 C^T (9, 3), D^-1 = (S S^T)^-1 (6, 6), min eig(D), and K^-1 v (9,), the formation's undamped
+    eq. 21 velocity (with the step's circulation)."""
+
+    S: np.ndarray
+    S_pinv: np.ndarray
+    C3T: np.ndarray
+    D_inv: np.ndarray
+    d_min: float
+    free: np.ndarray
+
+
+def _structured_part(blocks: dict, f: int, eps: float) -> _Part | None:
+    """Formation f's `_Part` (cached in ``blocks`` under (f, "part")), None if eq. 21 would damp its
+    shape and orientation task (eig(S S^T) <= eps^2, a near-collinear triangle)."""
+    key = (f, "part")
+    if key not in blocks:
+        S, C, vs, vc = blocks[f]
+        dw, dU = np.linalg.eigh(S @ S.T)
+        if not dw[0] > eps * eps:
+            blocks[key] = None
+        else:
+            D_inv = (dU / dw) @ dU.T
+            Sp = S.T @ D_inv
+            C3T = 3.0 * C.T
+            blocks[key] = _Part(S, Sp, C3T, D_inv, float(dw[0]), Sp @ vs + C3T @ vc)
+    return blocks[key]
+
+
+def _stack(parts: Sequence[_Part]) -> tuple[np.ndarray, ...]:
+    """The involved formations' parts as arrays (k, ...), in `_solve`'s column order."""
+    return (
+        np.array([p.S for p in parts]),
+        np.array([p.S_pinv for p in parts]),
+        np.array([p.C3T for p in parts]),
+        np.array([p.D_inv for p in parts]),
+        np.array([p.d_min for p in parts]),
+        np.concatenate([p.free for p in parts]),
+    )
+
+
+def _solve_structured(
+    A: np.ndarray,
+    b: np.ndarray,
+    parts: tuple[np.ndarray, ...],
+    eps: float,
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None:
+    """(xdot, (lambda, mu)): the three levels' lexicographic solution by the formations' structure, and
+    level 1's Lagrange multipliers at level 2 (lambda) and level 3 (mu), for L = f - lambda^T (A xdot
+    - b): a row with lambda > 0, or lambda = 0 and mu > 0, is pressed against; None where the
+    solution would differ from `solve_priority_augmented` (then the caller solves the general way).
+
+    A (m, 9k), b (m,): level 1; blocks[f] = (S_f (6, 9), C_f (3, 9), v_s (6,), v_c (3,)): formation
+    f's shape + orientation and centroid tasks. C_f = [I I I] / 3 (the centroid) and the shape and
+    orientation are translation invariant, so S_f C_f^T = 0 and K_f = [S_f; C_f] has the inverse
+    [S_f^+, 3 C_f^T]. In y = K xdot the levels read: A K^-1 y = [B_s B_c] y = b, then y_s as near
+    v_s as it allows, then y_c as near v_c: with r = b - A K^-1 v and P_c the projector off range(B_c),
+
+        d_s = (P_c B_s)^+ P_c r,    d_c = B_c^+ (r - B_s d_s),    xdot = K^-1 (v + d),
+
+    m x m algebra instead of the SVDs of (6k, 9k) and (3k, 9k) matrices. That is the exact
+    (undamped) lexicographic least-squares solution, which `solve_priority_augmented` also returns
+    when it damps nothing, so the structured form is used only when no singular value falls in its
+    damping band (sigma < eps): A's (eig(A A^T) > eps^2), each S_f's (eig(S_f S_f^T) > eps^2) and
+    those of S N_1, bounded below through the congruence S N_1 (S N_1)^T = D^(1/2) (I - W~ W~^T)
+    D^(1/2), W~ = D^(-1/2) S V_1 (Ostrowski: each eigenvalue is at least min eig(D) times the matching
+    eigenvalue of I - W~ W~^T, whose non-unit ones are 1 - eig(W~^T W~), an m x m problem). C N_2 has
+    only 0 and 1/sqrt(3) as singular values (S_f C_f^T = 0, C_f C_f^T = I / 3): level 3 is never
+    damped.
+    """
+    m, n = A.shape
+    k = n // 9
+    S, Sp, C3T, D_inv, d_min, free = parts
+    eps2 = eps * eps
+    w, U = np.linalg.eigh(A @ A.T)
+    if not w[0] > eps2:
+        return None  # level 1 damped (or rank deficient): the general solver decides
+    V1 = (A.T @ (U / np.sqrt(w))).reshape(k, 9, m)  # an orthonormal basis of A's row space
+    Ak = A.reshape(m, k, 9).transpose(1, 0, 2)  # (k, m, 9): each formation's columns of A
+    Bs = (Ak @ Sp).transpose(1, 0, 2).reshape(m, 6 * k)
+    Bc = (Ak @ C3T).transpose(1, 0, 2).reshape(m, 3 * k)
+    Wt = S @ V1  # (k, 6, m) S V_1, per formation
+    M = (Wt.transpose(0, 2, 1) @ (D_inv @ Wt)).sum(axis=0)
+    nu = 1.0 - np.linalg.eigvalsh(M)
+    if np.any((nu > _NU_ZERO) & (float(d_min.min()) * nu <= eps2)):
+        return None  # level 2 damped in the general solver
+    r = b - A @ free
+    # Zero is judged against A's size: a row within one formation has B_c = 0 up to rounding.
+    size = float((A * A).sum())
+    Gc = Bc @ Bc.T
+    Gc_pinv = _psd_pinv(Gc, size)
+    Pc = np.eye(m) - Gc @ Gc_pinv
+    Ps = Pc @ Bs
+    lam = _psd_pinv(Ps @ Ps.T, size + float((Bs * Bs).sum())) @ (Pc @ r)
+    d_s = Ps.T @ lam
+    mu = Gc_pinv @ (r - Bs @ d_s)
+    d_c = Bc.T @ mu
+    xdot = free + ((Sp @ d_s.reshape(k, 6, 1)) + (C3T @ d_c.reshape(k, 3, 1))).reshape(n)
+    return xdot, (lam, mu)
