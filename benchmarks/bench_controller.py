@@ -5,8 +5,10 @@
 The mission states come from a kinematic run (x += xdot_d dt) of the Section V mission, with the
 references of configs/paper.toml when the mission package is there, else those of SPEC §6 written out
 here. Each step is timed on its own (perf_counter_ns); median and p99 over all steps of all passes.
-Also timed: the general N-task solver on the same states, and, if `gcs_formation.simulate` exists, the
-wall time of one simulated mission.
+Also timed: the general N-task solver on the same states; the avoidance controller with 30 vehicles
+(10 formations) held apart by 10 active rows, with the general recursion and the structured solve side
+by side in the same run (issue 12, target 1 ms); and, if `gcs_formation.simulate` exists, the wall time
+of one simulated mission.
 """
 
 from __future__ import annotations
@@ -81,7 +83,38 @@ def time_steps(step, states, passes: int) -> list[float]:
 def summary(name: str, us: list[float]) -> str:
     us = sorted(us)
     p99 = us[min(len(us) - 1, int(0.99 * len(us)))]
-    return f"{name:<34s} median {statistics.median(us):7.2f} us   p99 {p99:7.2f} us   ({len(us)} steps)"
+    return f"{name:<44s} median {statistics.median(us):7.2f} us   p99 {p99:7.2f} us   ({len(us)} steps)"
+
+
+def ring_steps(
+    structured: bool, k: int = 10, steps: int = 80, dt: float = 0.05
+) -> tuple[list[float], list[int]]:
+    """AvoidanceController.step timed along a kinematic run of k formations (2 m equilateral
+    triangles) on a circle of radius 5 m, each referenced 30 % nearer the centre: their neighbours
+    close in until the avoidance task holds them ~1 m apart with one active row per neighbour pair
+    (10 for k = 10). Returns (us per step, active rows per step); structured=False times the general
+    recursion alone (issue 11's solver) on the same run."""
+    from gcs_formation.formation import inverse
+    from gcs_formation.formation.avoidance import AvoidanceController, AvoidanceParams
+
+    xs, qd = [], []
+    for f in range(k):
+        a = 2 * math.pi * f / k
+        c = np.array([5.0 * math.cos(a), 5.0 * math.sin(a), 3.0])
+        q = np.array([*c, 2.0, 2.0, math.pi / 3, 0.0, 0.0, a + math.pi])
+        xs.append(np.asarray(inverse(q)).reshape(3, 3))
+        qd.append(np.array([*(0.7 * c[:2]), 3.0, 2.0, 2.0, math.pi / 3, 0.0, 0.0, a + math.pi]))
+    x, qd = np.concatenate(xs), np.array(qd)
+    ctl = AvoidanceController(np.full(6, 2.5), np.full(3, 2.5), k, (), AvoidanceParams(), 3.0)
+    ctl.structured = structured
+    us, active = [], []
+    for _ in range(steps):
+        t0 = time.perf_counter_ns()
+        out = ctl.step(x, qd, np.zeros_like(qd))
+        us.append((time.perf_counter_ns() - t0) / 1e3)
+        active.append(len(out.active))
+        x = x + dt * out.xdot_d.reshape(-1, 3)
+    return us, active
 
 
 def main() -> None:
@@ -106,6 +139,11 @@ def main() -> None:
     if np.all(np.asarray(lam1)[3:] == np.asarray(lam1)[3]):
         rotation = NullSpaceController(lam1, lam2, max_speed_m_s=vmax, orientation_error="rotation")
         print(summary("rotation-error task 1 (§3.4)", time_steps(rotation.step, states[::10], 1)))
+
+    for structured in (False, True):
+        us, active = ring_steps(structured)
+        name = "structured" if structured else "general recursion"
+        print(summary(f"avoidance, 30 vehicles, {name}", us) + f"   active rows {min(active)}-{max(active)}")
 
     try:
         from gcs_formation.mission import load_mission
