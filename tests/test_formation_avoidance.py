@@ -593,3 +593,31 @@ def test_the_multipliers_say_which_rows_a_resolve_would_keep():
                 assert (mu[i] > 0) == (slack_i < 0), (mu[i], slack_i)
                 checked += 1
     assert checked > 200
+
+
+def test_the_batched_task_blocks_are_the_tasks_one_formation_at_a_time():
+    from gcs_formation.formation.batch import task_blocks
+
+    rng = np.random.default_rng(5)
+    lam1, lam2 = np.array([2.5, 2.0, 1.5, 3.0, 2.2, 1.1]), np.array([2.5, 1.0, 0.5])
+    x, qd, qdd = [], [], []
+    for _ in range(12):
+        q = np.array([*rng.uniform(-3, 3, 3), *rng.uniform(1.5, 3.0, 2), rng.uniform(0.6, 2.4),
+                      *rng.uniform(-0.6, 0.6, 2), rng.uniform(-3, 3)])  # fmt: skip
+        x.append(np.asarray(inverse(q)).reshape(9))
+        qd.append(q + rng.uniform(-1, 1, 9) * [1, 1, 1, 0.3, 0.3, 0.3, 3, 3, 3])  # angles off by up to 3 rad
+        qdd.append(rng.normal(size=9))
+    x, qd, qdd = np.array(x), np.array(qd), np.array(qdd)
+    J1, J2, v1, v2, ok = task_blocks(x, qd, qdd, lam1, lam2)
+    assert ok.all()
+    for f in range(len(x)):
+        t1, t2 = ShapeOrientationTask(lam1), CentroidTask(lam2)
+        t1.set_target(qd[f, 3:9], qdd[f, 3:9])
+        t2.set_target(qd[f, 0:3], qdd[f, 0:3])
+        st_ = formation_state(x[f])
+        np.testing.assert_allclose(J1[f], t1.jacobian(st_), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(J2[f], t2.jacobian(st_), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(v1[f], t1.command(st_), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(v2[f], t2.command(st_), rtol=0, atol=1e-13)
+    collinear = np.array([[0, 0, 0, 1, 0, 0, 2, 0, 0.0]])
+    assert not task_blocks(collinear, qd[:1], qdd[:1], lam1, lam2)[4][0]  # the held frame decides there

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .batch import task_blocks
 from .controller import ControlOutput, NullSpaceController
 from .priority import DLS_EPS, DLS_LAMBDA_MAX, solve_priority_augmented
 from .state import formation_state
@@ -502,6 +503,9 @@ class AvoidanceController:
         ]
         self._last_active: frozenset[tuple[tuple[int, ...], int | None]] = frozenset()
         self.structured = True  # `_solve_structured` where it is exact; False: the general solver only
+        self._euler = orientation_error == "euler"
+        self._lambda1 = np.broadcast_to(np.asarray(lambda1, dtype=float), (6,)).copy()
+        self._lambda2 = np.broadcast_to(np.asarray(lambda2, dtype=float), (3,)).copy()
 
     @property
     def obstacles(self) -> tuple[Obstacle, ...]:
@@ -535,15 +539,16 @@ class AvoidanceController:
         def slack(xdot: np.ndarray) -> np.ndarray:
             return Jc @ xdot - bc  # sigma_dot - b per candidate, m/s
 
-        engaged = np.flatnonzero(slack(free) < -_VIOLATION_TOL_M_S).tolist() if rows else []
+        slack_free = slack(free) if rows else np.zeros(0)
+        engaged = np.flatnonzero(slack_free < -_VIOLATION_TOL_M_S).tolist()
         circulation = np.zeros((self.k, 3))
         damped = (False, any(o.damped for o in outs), False)
         W: tuple[int, ...] = ()
         xdot = free
         if engaged:
-            circulation = self._circulation(x, [rows[i] for i in engaged], free)
+            circulation = self._circulation(x, [rows[i] for i in engaged], -slack_free[engaged])
             target = free + np.repeat(circulation, 3, axis=0).reshape(-1)  # eq. 21, centroid + circulation
-            blocks: dict = {}
+            blocks: dict = self._batch_blocks(x, qd, qdd, circulation) if self.structured else {}
             solved: dict[tuple[int, ...], tuple] = {(): (target, damped, None)}
 
             def solve(W: tuple[int, ...]) -> np.ndarray:
@@ -584,6 +589,29 @@ class AvoidanceController:
             circulation_m_s=circulation,
             formations=outs,
         )
+
+    def _batch_blocks(self, x: np.ndarray, qd: np.ndarray, qdd: np.ndarray, circulation: np.ndarray) -> dict:
+        """The step's cache for `_solve`, filled for every formation whose frame is measured
+        (`batch.task_blocks`, all formations at once) with its tasks and its `_Part`; the others
+        are filled one by one when a row touches them (their held frame)."""
+        blocks: dict = {}
+        if not self._euler:
+            return blocks
+        J1, J2, v1, v2, ok = task_blocks(x.reshape(self.k, 9), qd, qdd, self._lambda1, self._lambda2)
+        v2 = v2 + circulation
+        D = J1 @ J1.transpose(0, 2, 1)
+        dw, dU = np.linalg.eigh(D)
+        D_inv = (dU / dw[:, None, :]) @ dU.transpose(0, 2, 1)
+        Sp = J1.transpose(0, 2, 1) @ D_inv
+        C3T = 3.0 * J2.transpose(0, 2, 1)
+        free = (Sp @ v1[:, :, None] + C3T @ v2[:, :, None])[:, :, 0]
+        eps2 = self.eps * self.eps
+        for f in np.flatnonzero(ok).tolist():
+            blocks[f] = (J1[f], J2[f], v1[f], v2[f])
+            blocks[(f, "part")] = (
+                _Part(J1[f], Sp[f], C3T[f], D_inv[f], float(dw[f, 0]), free[f]) if dw[f, 0] > eps2 else None
+            )
+        return blocks
 
     def _start(
         self,
@@ -667,7 +695,9 @@ class AvoidanceController:
                 return W, v
         return W, v
 
-    def _circulation(self, x: np.ndarray, engaged: Sequence[DistanceRow], free: np.ndarray) -> np.ndarray:
+    def _circulation(
+        self, x: np.ndarray, engaged: Sequence[DistanceRow], blocked_m_s: np.ndarray
+    ) -> np.ndarray:
         """(k, 3) sideways centroid terms, world ENU m/s, for the rows eq. 21 violates (module docstring).
 
         An encounter is a formation f and another formation g or an obstacle, with engaged rows
@@ -677,12 +707,12 @@ class AvoidanceController:
         cylinder's axis): t = l x e_z. The sum over f's encounters is capped at c_max. A rule of the
         road: every encounter is passed leaving the other on the left; for two formations the two
         terms are opposite. Intra-formation rows and vertical lines of sight ask nothing.
+        ``blocked_m_s``: b - sigma_dot_free of each engaged row (m/s).
         """
         p = self.params
         viol: dict[tuple[int, int, bool], float] = {}  # (f, other, is_obstacle) -> blocked speed
-        free = free.reshape(-1, 3)
-        for r in engaged:
-            blocked = r.bound_m_s - r.rate(free)
+        centroids = x.reshape(self.k, 3, 3).mean(axis=1)
+        for r, blocked in zip(engaged, blocked_m_s.tolist(), strict=True):
             if blocked <= 0.0:
                 continue
             if r.obstacle is not None:
@@ -694,11 +724,8 @@ class AvoidanceController:
                 viol[key] = max(viol.get(key, 0.0), blocked)
         out = np.zeros((self.k, 3))
         for (f, other, is_obstacle), v in viol.items():
-            c_f = x[3 * f : 3 * f + 3].mean(axis=0)
-            if is_obstacle:
-                target = self.obstacles[other].centre_near(c_f)
-            else:
-                target = x[3 * other : 3 * other + 3].mean(axis=0)
+            c_f = centroids[f]
+            target = self.obstacles[other].centre_near(c_f) if is_obstacle else centroids[other]
             lx, ly = target[0] - c_f[0], target[1] - c_f[1]
             h = math.hypot(lx, ly)
             if h > _TINY_M:
