@@ -67,6 +67,27 @@ def time_grid(end_s: float, dt_s: float) -> np.ndarray:
     return t
 
 
+def reference_table(mission: Mission, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``mission.reference`` at each of the times ``t`` (s, >= 0): q_d and qdot_d (N, 9) and the
+    phase index (N,), evaluated phase by phase on arrays. The centroid signals take the same
+    elementwise operations either way, so the numbers are `reference`'s bit for bit; one call
+    costs about what 20 steps of `reference` do."""
+    t = np.asarray(t, dtype=float)
+    phase = np.searchsorted(mission.phase_start_times, t, side="right") - 1  # bisect_right, as phase_index
+    q_d = np.zeros((len(t), 9))
+    qdot_d = np.zeros((len(t), 9))
+    for i, p in enumerate(mission.phases):
+        rows = np.flatnonzero(phase == i)
+        if rows.size == 0:
+            continue
+        pos, vel, _ = p.centroid.evaluate(t[rows])
+        q_d[rows, 0:3] = pos.T
+        q_d[rows, 3:9] = p.q1_d
+        if p.centroid_feedforward:
+            qdot_d[rows, 0:3] = vel.T
+    return q_d, qdot_d, phase
+
+
 def check_step(mission: Mission, dt_s: float) -> None:
     """Reject a step the loop cannot use: non-positive, longer than the mission, or lambda*dt >= 1.
 
@@ -122,20 +143,17 @@ def run_simulation(
     n = len(t)
     x = np.empty((n, 9))
     q = np.empty((n, 9))
-    q_d = np.empty((n, 9))
-    qdot_d = np.empty((n, 9))
+    q_d, qdot_d, phase = reference_table(mission, t)  # the reference does not depend on the state
     xdot_d = np.empty((n, 9))
-    phase = np.empty(n, dtype=int)
     degenerate = np.empty(n, dtype=bool)
     saturated = np.empty(n, dtype=bool)
 
     x_k = np.array(mission.initial_positions_enu, dtype=float).reshape(9)
     report_every = max(1, n // 100)
     for k in range(n):
-        ref = mission.reference(float(t[k]))
-        out = ctrl.step(x_k, ref.q_d, ref.qdot_d)
-        x[k], q[k], q_d[k], qdot_d[k], xdot_d[k] = x_k, out.q, ref.q_d, ref.qdot_d, out.xdot_d
-        phase[k], degenerate[k], saturated[k] = ref.phase_index, out.degenerate, out.saturated
+        out = ctrl.step(x_k, q_d[k], qdot_d[k])
+        x[k], q[k], xdot_d[k] = x_k, out.q, out.xdot_d
+        degenerate[k], saturated[k] = out.degenerate, out.saturated
         if k + 1 < n:
             x_k = x_k + out.xdot_d * (t[k + 1] - t[k])
         if progress is not None and (k % report_every == 0 or k + 1 == n):

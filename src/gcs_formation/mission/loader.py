@@ -213,14 +213,15 @@ MAX_END_S = 86_400.0
 sample the whole reference."""
 
 
-def load_mission(path: Path | str) -> Mission:
+def load_mission(path: Path | str, *, data: dict | None = None) -> Mission:
     """Load and validate a mission file (TOML). Raises MissionError naming file, key path and value.
 
     A one-formation file only: a file with ``[[formations]]`` or ``[[obstacles]]`` (or the
     ``[flight]`` keys that only a plan uses) is refused, since a `Mission` cannot carry them; read
-    those with `load_plan`."""
+    those with `load_plan`. ``data``: the file's parsed TOML (`read_toml`), already read or changed
+    (a sweep's run); ``path`` then only names it in messages."""
     path = Path(path)
-    root = Table(path, "", read_toml(path), (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
+    root = Table(path, "", read_toml(path) if data is None else data, (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
     _refuse_plan_keys(root)
     mission, shared = _one_formation(root, plan=False)
     _check_centroid_reference(mission, acceleration=shared.flight_given)
@@ -730,7 +731,7 @@ _CROSS_MIN_SAMPLES = 1_000  # the report samples at least this often over the mi
 _CROSS_CHUNK_BYTES = 16_000_000  # of pairwise-distance arrays per evaluation
 
 
-def load_plan(path: Path | str) -> MissionPlan:
+def load_plan(path: Path | str, *, data: dict | None = None) -> MissionPlan:
     """Load and validate a mission file of one formation or several (``[[formations]]``).
 
     A one-formation file gives a plan of one formation whose Mission is load_mission's; a
@@ -742,9 +743,10 @@ def load_plan(path: Path | str) -> MissionPlan:
     within the same work budget); start positions closer than the minimum separation to each
     other (all 3k vehicles) or nearer an obstacle than its margin. Crossings between formations
     are not refused: `MissionPlan.approaches` reports how close each pair's references come.
+    ``data``: the parsed TOML instead of reading ``path``, as `load_mission`'s.
     """
     path = Path(path)
-    root = Table(path, "", read_toml(path), (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
+    root = Table(path, "", read_toml(path) if data is None else data, (*_ROOT_KEYS, *_PLAN_ROOT_KEYS))
     multi = root.has("formations")
     if multi:
         shared, missions = _formations(root)
