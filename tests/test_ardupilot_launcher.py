@@ -362,3 +362,21 @@ def test_coordinate_values_are_attached_as_in_the_bundled_sitl():
     for argv, want in zip(cases, expected, strict=True):
         assert attach_coordinate_values(argv) == want
         assert sitl_attach(argv, ("--home",)) == want  # the two copies agree
+
+
+def test_a_plan_of_several_formations_gets_an_instance_per_vehicle_at_its_start_position(tree, tmp_path):
+    from gcs_formation.mission import load_flight_plan
+
+    showcase = load_flight_plan(PAPER.parent / "showcase.toml")
+    plan = mission_homes(showcase, None)  # the default count: every vehicle of every formation
+    assert len(plan.homes) == 9 and plan.notes == []
+    o = showcase.origin
+    assert plan.origin == (o.lat_deg, o.lon_deg, o.alt_m)
+    plane = LocalTangentPlane(*plan.origin)
+    for (lat, lon, alt), p in zip(plan.homes, showcase.initial_positions_enu, strict=True):
+        np.testing.assert_allclose(plane.to_enu(lat, lon, alt), p, atol=1e-6)
+    q = free_out_base()
+    sitl = ArduCopterSitl(_binary(tree), None, plan.homes, 1.0, tmp_path / "run", q, 0)
+    assert sitl.vehicles_arg.count("udpin:") == 9
+    with pytest.raises(UserError, match=r"--count: 10 not in 1\.\.9"):
+        mission_homes(showcase, 10)

@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("sitl_args", nargs=argparse.REMAINDER)
     s.set_defaults(func=_cmd_sitl)
 
-    s = sub.add_parser("fly", help="fly a mission with three vehicles over MAVLink")
+    s = sub.add_parser("fly", help="fly a mission over MAVLink, three vehicles per formation")
     s.add_argument(
         "--vehicles",
         required=True,

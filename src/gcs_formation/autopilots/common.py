@@ -105,22 +105,26 @@ class StartPlan:
 
 def mission_homes(
     mission,
-    count: int,
+    count: int | None,
     home: tuple[float, float, float] | None = None,
     *,
     default_home: tuple[float, float, float] = DEFAULT_HOME,
     default_name: str = DEFAULT_HOME_NAME,
 ) -> StartPlan:
-    """Homes that put ``count`` vehicles at ``mission``'s start positions in its world frame.
+    """Homes that put ``count`` vehicles (None: all of them, three per formation) at ``mission``'s
+    start positions (a `Mission` or a `MissionPlan`) in its world frame.
 
     The world origin is the mission's ``[origin]``, else ``home``, else ``default_home`` (named
     ``default_name``); a home given for a mission with an ``[origin]`` is an error (``fly`` would
     use the mission's). A mission without ``[initial_positions]`` starts from the demo's
     triangle, with a note.
     """
+    from gcs_formation.mission import MissionPlan, plan_of
     from gcs_formation.station.demo import homes_for  # the demo's own placement, one formula
 
-    n_start = 3
+    mission = mission if isinstance(mission, MissionPlan) else plan_of(mission)
+    n_start = mission.n_vehicles
+    count = n_start if count is None else count
     if not 1 <= count <= n_start:
         raise UserError(f"--count: {count} not in 1..{n_start} (the mission has {n_start} vehicles)")
     notes = []
@@ -407,7 +411,12 @@ def add_launcher_arguments(
     """The options every launcher command has: --mission, --count, --speedup, --workdir,
     --instance-base, --home."""
     p.add_argument("--mission", required=True, help="mission file (TOML): [initial_positions], [origin]")
-    p.add_argument("--count", type=int, default=3, help="number of instances (default 3)")
+    p.add_argument(
+        "--count",
+        type=int,
+        default=None,
+        help="number of instances (default: the mission's, 3 per formation)",
+    )
     p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time (default 1)")
     p.add_argument(
         "--workdir", default=None,
@@ -427,12 +436,13 @@ def format_short(home: Sequence[float]) -> str:
 
 
 def parse_launcher_args(parser, argv: Sequence[str], default_home, default_name: str):
-    """(args, mission, StartPlan) from a launcher command line (``add_launcher_arguments``' options)."""
-    from gcs_formation.mission import load_mission
+    """(args, plan, StartPlan) from a launcher command line (``add_launcher_arguments``' options):
+    the mission file read as `fly` reads it (a plan of one or several formations)."""
+    from gcs_formation.mission import load_flight_plan
 
     args = parser.parse_args(attach_coordinate_values(argv, ("--home",)))
     home = parse_home(args.home, "--home") if args.home is not None else None
-    mission = load_mission(Path(args.mission))
+    mission = load_flight_plan(Path(args.mission))
     plan = mission_homes(mission, args.count, home, default_home=default_home, default_name=default_name)
     return args, mission, plan
 

@@ -399,6 +399,11 @@ class MissionPlan:
         return 3 * len(self.formations)
 
     @property
+    def origin(self) -> Origin | None:
+        """The file's ``[origin]``, shared by every formation (None: the first vehicle's home)."""
+        return self.formations[0].origin
+
+    @property
     def vehicle_names(self) -> tuple[str, ...]:
         """Vehicle v = 3 f + r's name in logs and messages: R1..R3 for one formation,
         ``<formation>.R1`` ... for several."""
