@@ -20,6 +20,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return run_simulate_cli(Path(args.mission), dt_s=args.dt, out_dir=Path(args.out), plot=args.plot)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from gcs_formation.sweep.command import run_sweep_cli
+
+    return run_sweep_cli(
+        Path(args.spec), out=None if args.out is None else Path(args.out), workers=args.workers,
+        scheduler=args.scheduler, chunk=args.chunk, restart=args.restart, retry_failed=args.retry_failed,
+        plots=not args.no_plots, quiet=args.quiet,
+    )  # fmt: skip
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from gcs_formation.plots import plot_run_dir
 
@@ -74,6 +84,33 @@ def build_parser() -> argparse.ArgumentParser:
         "formation3d.png, topview.png, separation.png)",
     )  # fmt: skip
     s.set_defaults(func=_cmd_simulate)
+
+    s = sub.add_parser(
+        "sweep",
+        help="run many kinematic simulations of a mission over grids and random draws of its parameters "
+        "(docs/notes-sweep.md)",
+    )
+    s.add_argument("spec", help="sweep spec (TOML): the base mission, the parameters, the seed, dt, out")
+    s.add_argument("--out", default=None, help="output directory (default the spec's [sweep] out)")
+    s.add_argument(
+        "--workers", type=int, default=None,
+        help="local worker processes (default one per core; 1 runs in this process)",
+    )  # fmt: skip
+    s.add_argument(
+        "--scheduler", default=None, metavar="ADDRESS",
+        help="run on the Dask cluster of this scheduler, e.g. tcp://127.0.0.1:8786 (needs the dask extra)",
+    )  # fmt: skip
+    s.add_argument(
+        "--chunk", type=int, default=None, help="runs per task (default: about 8 tasks per worker)"
+    )
+    s.add_argument("--restart", action="store_true", help="discard the output directory's results first")
+    s.add_argument(
+        "--retry-failed", action="store_true", dest="retry_failed",
+        help="run again the runs whose rows hold an error",
+    )  # fmt: skip
+    s.add_argument("--no-plots", action="store_true", dest="no_plots", help="write results.csv only")
+    s.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    s.set_defaults(func=_cmd_sweep)
 
     s = sub.add_parser("plot", help="write the plots of a run directory (errors.png, formation3d.png, ...)")
     s.add_argument("dir", help="directory holding formation.csv, or formation-<name>.csv and separation.csv")
