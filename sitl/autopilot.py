@@ -432,15 +432,25 @@ class Autopilot:
         tracking controller extrapolates the reference with its velocity and acceleration,
         which is exact for the shaper's piecewise-constant acceleration.
         """
-        dt = self.dt_s
-        fresh = False
+        fresh = self.pre_step()
+        self.model.step(self.setpoint, self.dt_s, fresh)
+        self.post_step()
+
+    def pre_step(self) -> bool:
+        """The navigation layer, on its ticks: ``setpoint`` for this period; True if it is new.
+
+        ``step`` is ``pre_step``, the airframe's step, ``post_step``; sitl.simclock runs the three
+        phases for all vehicles in turn, so that their airframes step at once (sitl.fleet)."""
         if self._steps % NAV_DIVIDER == 0:
             self.failsafes.update(self)  # armed or not: ArduCopter latches its GCS failsafe anyway
-            self.setpoint = self._flight_logic(dt * NAV_DIVIDER) if self.armed else None
-            fresh = True
-        self.model.step(self.setpoint, dt, fresh)
+            self.setpoint = self._flight_logic(self.dt_s * NAV_DIVIDER) if self.armed else None
+            return True
+        return False
+
+    def post_step(self) -> None:
+        """After the airframe's step: the clock, the readiness stages, touchdowns."""
         self._steps += 1
-        self.t_s = self._steps * dt  # no accumulated round-off in the stream schedule
+        self.t_s = self._steps * self.dt_s  # no accumulated round-off in the stream schedule
         self._announce()  # readiness stages begin on time (their texts precede that period's telemetry)
         if not self.model.landed:
             self._airborne = True

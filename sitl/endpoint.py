@@ -43,8 +43,9 @@ import sys
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from sitl import wire
 from sitl.autopilot import Autopilot, LinkContext
-from sitl.telemetry import DATA_STREAMS, build_message, default_intervals_s, streamable
+from sitl.telemetry import DATA_STREAMS, build_message, build_payload, default_intervals_s, streamable
 
 Address = tuple[str, int]
 
@@ -144,6 +145,17 @@ class Link(LinkContext):
             mav.signing.sign_outgoing = False
             b = msg.pack(mav)  # pack() does not advance seq (mav.send would, with more overhead)
         mav.seq = (mav.seq + 1) & 0xFF
+        self._add(b)
+
+    def queue_payload(self, kind: wire.Kind, payload: bytes) -> None:
+        """Frame a payload (unsigned: the vehicle has no key) with this link's sequence number and
+        add it to the pending datagram; the same bytes as ``queue`` of the message."""
+        mav = self.mav
+        b = wire.frame(kind, payload, mav.seq, mav.srcSystem, mav.srcComponent)
+        mav.seq = (mav.seq + 1) & 0xFF
+        self._add(b)
+
+    def _add(self, b: bytes) -> None:
         if self._pending_len + len(b) > MAX_DATAGRAM_BYTES:
             self.flush()
         self._pending.append(b)
@@ -170,6 +182,15 @@ class Link(LinkContext):
             return
         c.tx_datagrams += 1
         c.tx_messages += n
+
+
+def _queue_message(link: Link, mid: int, msg) -> None:
+    link.queue(msg)
+
+
+def _queue_payload(link: Link, mid: int, payload: bytes) -> None:
+    k = wire.KINDS.get(mid)
+    link.queue_payload(k if k is not None else wire.kind(mid), payload)
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -218,7 +239,6 @@ class VehicleEndpoint:
         links = (self.listen_link,) if first_peer else (self.out_link, self.listen_link, self.out_reply_link)
         self._links = tuple(link for link in links if link is not None)
         self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
-        self._cache: dict[int, object] = {}
         self._next_due = 0.0  # earliest stream due on any active link, simulated s
         self._error_reported = False
         self._utc_set = False  # signing: the timestamp raised to UTC once the GPS has a fix
@@ -341,6 +361,11 @@ class VehicleEndpoint:
 
     def after_step(self) -> None:
         """Send what is due at the autopilot's current simulated time on every active link."""
+        if self.housekeeping():
+            self.send_due(self.due_jobs(), None)
+
+    def housekeeping(self) -> bool:
+        """Signing clock and STATUSTEXTs; True when streams are due now (``due_jobs``)."""
         ap = self.autopilot
         sg = ap.signing
         if not self._utc_set and ap.gps_fixed:  # AP_RTC set from GPS: update_signing_timestamp
@@ -350,11 +375,12 @@ class VehicleEndpoint:
             sg.tick(ap.t_s)
         if ap.outbox:
             self._drain_outbox()
-        t = ap.t_s
-        if t + 1e-7 < self._next_due:
-            return  # the common case: nothing due this period
-        cache = self._cache
-        cache.clear()
+        return ap.t_s + 1e-7 >= self._next_due
+
+    def due_jobs(self) -> list[tuple[Link, list[int]]]:
+        """(link, message ids due on it now) for every active link; each schedule moves on."""
+        t = self.autopilot.t_s
+        jobs = []
         next_due = math.inf
         for link in self.links:
             if not link.active:
@@ -362,13 +388,34 @@ class VehicleEndpoint:
             sched = link.schedule
             due = sched.due(t)
             if due:
-                for mid in due:
-                    m = cache.get(mid, cache)
-                    if m is cache:
-                        m = build_message(mid, ap)
-                        cache[mid] = m
-                    if m is not None:
-                        link.queue(m)
-                link.flush()
-            next_due = min(next_due, sched.earliest)
+                jobs.append((link, due))
+            if sched.earliest < next_due:
+                next_due = sched.earliest
         self._next_due = next_due
+        return jobs
+
+    @property
+    def signed(self) -> bool:
+        """Frames go out signed (the vehicle has a key): pymavlink packs them."""
+        return self.autopilot.signing.key is not None
+
+    def send_due(self, jobs: list[tuple[Link, list[int]]], payloads: dict[int, bytes | None] | None) -> None:
+        """Send each link's due messages in one datagram (or more, up to MAX_DATAGRAM_BYTES each).
+
+        A message is built once for all links (``payloads``: id -> payload already built for this
+        vehicle this period, e.g. by sitl.telemetry_batch; the rest are built here)."""
+        ap = self.autopilot
+        if self.signed:  # pymavlink signs: message objects, built once for all links
+            built: dict = {}
+            make, put = build_message, _queue_message
+        else:
+            built = {} if payloads is None else payloads
+            make, put = build_payload, _queue_payload
+        for link, due in jobs:
+            for mid in due:
+                m = built.get(mid, built)
+                if m is built:
+                    m = built[mid] = make(mid, ap)
+                if m is not None:
+                    put(link, mid, m)
+            link.flush()

@@ -100,7 +100,7 @@ class SitlThread:
             self.endpoints = make_vehicles(self.plan)
             for ep in self.endpoints:
                 await ep.start()
-            self.clock = SimClock(self.endpoints, self.plan.speedup)
+            self.clock = SimClock(self.endpoints, self.plan.speedup, vectorise=self.plan.vectorise)
         except BaseException as e:
             self._error = e
             self._ready.set()

@@ -45,6 +45,7 @@ from pathlib import Path
 from sitl.autopilot import Autopilot
 from sitl.endpoint import VehicleEndpoint
 from sitl.flavours import FLAVOURS, make_flavour
+from sitl.fleet import VECTOR_MIN_VEHICLES
 from sitl.frames import Geodetic, homes_along_east
 from sitl.px4_response import RESPONSES
 from sitl.readiness import ARDUCOPTER, PROFILES, PX4_SIH, ReadinessProfile, make_profile
@@ -202,6 +203,11 @@ def build_parser() -> argparse.ArgumentParser:
         "its timestamp here, and load it at start: a directory (existing, or PATH ending in /) for "
         "signing-key-<sysid>.bin per vehicle, or one file for --count 1 (default: keys in memory only)",
     )  # fmt: skip
+    p.add_argument(
+        "--vectorise", choices=("auto", "on", "off"), default="auto",
+        help="step the airframes and build the telemetry of all vehicles at once with numpy: auto "
+        f"(from {VECTOR_MIN_VEHICLES} vehicles, where it is faster), on, off (one vehicle at a time)",
+    )  # fmt: skip
     return p
 
 
@@ -280,6 +286,7 @@ class Plan:
         self.count = count
         self.flavour = args.flavour
         self.speedup = args.speedup
+        self.vectorise = {"auto": None, "on": True, "off": False}[args.vectorise]
         self.ready_delay_s = self.readiness.position_s
         self.homes = homes
         self.out_bind_host = "127.0.0.1" if gcs is None or gcs[0].startswith("127.") else "0.0.0.0"
@@ -315,6 +322,7 @@ class Plan:
         self.count = count
         self.flavour = args.flavour
         self.speedup = args.speedup
+        self.vectorise = {"auto": None, "on": True, "off": False}[args.vectorise]
         self.ready_delay_s = self.readiness.position_s
         self.out_bind_host = "127.0.0.1"
         self.listen = [("127.0.0.1", 0 if base == 0 else base + i) for i in range(count)]
@@ -406,7 +414,7 @@ async def run(plan: Plan, stop: asyncio.Event | None = None) -> int:
         f"readiness={plan.readiness.name} ready_delay={plan.ready_delay_s:g}",
         flush=True,
     )
-    clock = SimClock(eps, plan.speedup)
+    clock = SimClock(eps, plan.speedup, vectorise=plan.vectorise)
     try:
         await clock.run(stop)
     finally:

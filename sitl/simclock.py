@@ -9,6 +9,11 @@ served between batches. When it falls behind it catches up flat out, at most
 runs slower than asked) and reports the lag on stderr.
 
 ``speedup = inf`` runs flat out (the benchmark), yielding to the event loop between batches.
+
+With ``VECTOR_MIN_VEHICLES`` or more vehicles (or ``vectorise=True``) a period runs in phases
+across all vehicles instead of one vehicle after the other: every navigation layer, then every
+airframe at once (sitl.fleet.VectorFleet), then every clock, then every vehicle's telemetry
+(sitl.telemetry_batch). Vehicles do not interact, so each one's sequence of events is the same.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import time
 from collections.abc import Callable, Sequence
 
 from sitl.endpoint import VehicleEndpoint
+from sitl.fleet import VECTOR_MIN_VEHICLES, VectorFleet
+from sitl.telemetry_batch import TelemetryBatch
 
 MIN_SLEEP_S = 0.001
 MAX_CATCH_UP_S = 0.5
@@ -34,7 +41,10 @@ class SimClock:
         vehicles: Sequence[VehicleEndpoint],
         speedup: float = 1.0,
         report: Callable[[str], None] | None = None,
+        vectorise: bool | None = None,
     ) -> None:
+        """``vectorise``: step the airframes as one VectorFleet (default: from
+        VECTOR_MIN_VEHICLES vehicles on, where it is faster)."""
         if not (speedup > 0.0):
             raise ValueError(f"speed-up {speedup!r} must be > 0")
         self.vehicles = list(vehicles)
@@ -45,6 +55,17 @@ class SimClock:
         self.max_lag_s = 0.0  # worst wall-clock lag seen, s
         self._report = report if report is not None else (lambda s: print(s, file=sys.stderr, flush=True))
         self._last_report = -math.inf
+        if vectorise is None:
+            vectorise = len(self.vehicles) >= VECTOR_MIN_VEHICLES
+        self._aps = [v.autopilot for v in self.vehicles]
+        if vectorise and self.vehicles:
+            if len({ap._steps for ap in self._aps}) != 1:
+                raise ValueError("SimClock: vectorised vehicles must start on the same period")
+            self.fleet: VectorFleet | None = VectorFleet([ap.model for ap in self._aps])
+        else:
+            self.fleet = None
+        self.telemetry = TelemetryBatch(self.vehicles, self.fleet) if self.fleet is not None else None
+        self._setpoints: list = []
 
     @property
     def t_s(self) -> float:
@@ -53,11 +74,33 @@ class SimClock:
 
     def step_all(self, n: int) -> None:
         """Run ``n`` control periods of every vehicle, unpaced."""
+        if self.fleet is not None:
+            self._step_fleet(n)
+            return
         vehicles = self.vehicles
         for _ in range(n):
             for v in vehicles:
                 v.autopilot.step()
                 v.after_step()
+        self.steps += n
+
+    def _step_fleet(self, n: int) -> None:
+        aps = self._aps
+        fleet = self.fleet
+        send = self.telemetry.send
+        dt = self.dt_s
+        for _ in range(n):
+            fresh = [ap.pre_step() for ap in aps]
+            sps = [ap.setpoint for ap in aps]
+            # Setpoints change on navigation ticks, and to None when a command disarms.
+            if sps != self._setpoints or True in fresh:
+                fleet.step(sps, fresh, dt)
+                self._setpoints = sps
+            else:
+                fleet.step(None, None, dt)
+            for ap in aps:
+                ap.post_step()
+            send()
         self.steps += n
 
     async def run(self, stop: asyncio.Event | None = None, until_s: float | None = None) -> None:

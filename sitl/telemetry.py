@@ -20,11 +20,12 @@ the real autopilots do (docs/notes-sitl-readiness.md):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import frames
+from sitl import frames, wire
 from sitl.flavours import GUIDED, OFFBOARD, RTL, TAKEOFF
 
 if TYPE_CHECKING:  # the autopilot builds its replies here: no import back at run time
@@ -157,7 +158,7 @@ def _heading_cdeg(ap: Autopilot) -> int:
     return round(math.degrees(yaw_ned) * 100.0) % 36000
 
 
-def heartbeat(ap: Autopilot):
+def _heartbeat(ap: Autopilot) -> tuple | None:
     base = 1 | 16 | 64  # CUSTOM_MODE_ENABLED | STABILIZE_ENABLED | MANUAL_INPUT_ENABLED
     if ap.armed:
         base |= 128  # SAFETY_ARMED
@@ -169,7 +170,7 @@ def heartbeat(ap: Autopilot):
     status = MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY if ap.booted else MAV_STATE_BOOT
     if ap.failsafe_active:  # both autopilots: MAV_STATE_CRITICAL while a failsafe is in force
         status = MAV_STATE_CRITICAL
-    return ap._codec.heartbeat_encode(MAV_TYPE_QUADROTOR, ap.flavour.autopilot_type, base, ap.mode, status, 3)
+    return (MAV_TYPE_QUADROTOR, ap.flavour.autopilot_type, base, ap.mode, status, 3)
 
 
 def _sys_status_bits(ap: Autopilot) -> tuple[int, int, int]:
@@ -198,50 +199,48 @@ def _sys_status_bits(ap: Autopilot) -> tuple[int, int, int]:
     return present, enabled, health
 
 
-def sys_status(ap: Autopilot):
+def _sys_status(ap: Autopilot) -> tuple | None:
     present, enabled, health = _sys_status_bits(ap)
     c = ap.counters
-    return ap._codec.sys_status_encode(
+    return (
         present, enabled, health, 200, 12600, 500, 100, 0,
         _u16(c.rx_dropped), _u16(c.setpoints_rejected), _u16(c.rx_not_for_us),
         _u16(c.setpoints_ignored), _u16(c.params_rejected),
     )  # fmt: skip
 
 
-def system_time(ap: Autopilot):
-    return ap._codec.system_time_encode(int((ap.boot_unix_s + ap.t_s) * 1e6), ap.time_boot_ms)
+def _system_time(ap: Autopilot) -> tuple | None:
+    return (int((ap.boot_unix_s + ap.t_s) * 1e6), ap.time_boot_ms)
 
 
-def gps_raw_int(ap: Autopilot):
+def _gps_raw_int(ap: Autopilot) -> tuple | None:
     if not ap.gps_fixed:
         if not _ardupilot(ap):
-            return ap._codec.gps_raw_int_encode(ap.time_usec, 1, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
+            return (ap.time_usec, 1, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
         if not ap.gps_detected:  # GPS_FIX_TYPE_NO_GPS, every field 0
-            return ap._codec.gps_raw_int_encode(ap.time_usec, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+            return (ap.time_usec, 0, 0, 0, 0, 0, 0, 0, 0, 0)
         lat, lon, alt = ap.geodetic()
         lat, lon, alt = lat + _NO_FIX_OFFSET[0], lon + _NO_FIX_OFFSET[1], alt + _NO_FIX_OFFSET[2]
-        return ap._codec.gps_raw_int_encode(
-            ap.time_usec, 1, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), 121, 200, 0, 0, 3
-        )
+        return (ap.time_usec, 1, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), 121, 200, 0, 0, 3)
     fix, eph, epv, sats = (6, 121, 200, 10) if _ardupilot(ap) else (3, 80, 120, 12)
     lat, lon, alt = ap.geodetic()
     ve, vn, _ = ap.model.velocity_enu
     gs = math.hypot(ve, vn)
     cog = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000 if gs > 0.2 else 65535
     alt_mm = round(alt * 1000.0)
-    return ap._codec.gps_raw_int_encode(
+    return (
         ap.time_usec, fix, round(lat * 1e7), round(lon * 1e7), alt_mm, eph, epv,
         round(gs * 100.0), cog, sats, alt_mm, 300, 500, 100, 0, 0,
     )  # fmt: skip
 
 
-def attitude(ap: Autopilot):
+def _attitude(ap: Autopilot) -> tuple | None:
     r, p, y = ap.model.attitude_ned_frd()
     rs, ps, ys = ap.model.body_rates_frd()
-    return ap._codec.attitude_encode(ap.time_boot_ms, r, p, y, rs, ps, ys)
+    return (ap.time_boot_ms, r, p, y, rs, ps, ys)
 
 
-def attitude_quaternion(ap: Autopilot):
+def _attitude_quaternion(ap: Autopilot) -> tuple | None:
     r, p, y = ap.model.attitude_ned_frd()
     rs, ps, ys = ap.model.body_rates_frd()
     cr, sr = math.cos(r / 2), math.sin(r / 2)
@@ -253,19 +252,19 @@ def attitude_quaternion(ap: Autopilot):
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     )
-    return ap._codec.attitude_quaternion_encode(ap.time_boot_ms, *q, rs, ps, ys)
+    return (ap.time_boot_ms, *q, rs, ps, ys)
 
 
-def local_position_ned(ap: Autopilot):
+def _local_position_ned(ap: Autopilot) -> tuple | None:
     # ArduCopter: only once the EKF has a position (it uses GPS); PX4: once it is valid.
     if not (ap.ready if _ardupilot(ap) else ap.origin_set):
         return None
     x, y, z = frames.enu_to_ned(ap.model.position_enu)
     vx, vy, vz = frames.enu_to_ned(ap.model.velocity_enu)
-    return ap._codec.local_position_ned_encode(ap.time_boot_ms, x, y, z, vx, vy, vz)
+    return (ap.time_boot_ms, x, y, z, vx, vy, vz)
 
 
-def global_position_int(ap: Autopilot):
+def _global_position_int(ap: Autopilot) -> tuple | None:
     # ArduCopter sends it from boot, lat = lon = alt = 0 until the GPS fix and relative_alt 0
     # until the EKF origin (home) is set; PX4 only once the position is valid.
     if not _ardupilot(ap) and not ap.origin_set:
@@ -275,57 +274,55 @@ def global_position_int(ap: Autopilot):
     if not ap.gps_fixed:
         lat = lon = alt = 0.0
     vn, ve, vd = frames.enu_to_ned(ap.model.velocity_enu)
-    return ap._codec.global_position_int_encode(
+    return (
         ap.time_boot_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(rel * 1000.0),
         _clip_i16(vn * 100.0), _clip_i16(ve * 100.0), _clip_i16(vd * 100.0), _heading_cdeg(ap),
     )  # fmt: skip
 
 
-def vfr_hud(ap: Autopilot):
+def _vfr_hud(ap: Autopilot) -> tuple | None:
     ve, vn, vu = ap.model.velocity_enu
     gs = math.hypot(ve, vn)
     alt = ap.home.alt_m + ap.model.position_enu[2]
     throttle = 0 if not ap.armed or ap.setpoint is None else 50
-    return ap._codec.vfr_hud_encode(gs, gs, _heading_cdeg(ap) // 100, throttle, alt, vu)
+    return (gs, gs, _heading_cdeg(ap) // 100, throttle, alt, vu)
 
 
-def home_position(ap: Autopilot):
+def _home_position(ap: Autopilot) -> tuple | None:
     # PX4 sets home from the GPS fix, before its global position is valid (PX4 SITL: 2.5 s, 3-4 s).
     if not (ap.origin_set if _ardupilot(ap) else ap.gps_fixed):
         return None
     h = ap.home
-    return ap._codec.home_position_encode(
+    return (
         round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round(h.alt_m * 1000.0),
         0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, ap.time_usec,
     )  # fmt: skip
 
 
-def gps_global_origin(ap: Autopilot):
+def _gps_global_origin(ap: Autopilot) -> tuple | None:
     if not ap.origin_set:
         return None
     h = ap.home
-    return ap._codec.gps_global_origin_encode(
-        round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round(h.alt_m * 1000.0), ap.time_usec
-    )
+    return (round(h.lat_deg * 1e7), round(h.lon_deg * 1e7), round(h.alt_m * 1000.0), ap.time_usec)
 
 
-def extended_sys_state(ap: Autopilot):
-    return ap._codec.extended_sys_state_encode(0, ap.landed_state)
+def _extended_sys_state(ap: Autopilot) -> tuple | None:
+    return (0, ap.landed_state)
 
 
-def battery_status(ap: Autopilot):
+def _battery_status(ap: Autopilot) -> tuple | None:
     cells = [4200, 4200, 4200] + [65535] * 7
-    return ap._codec.battery_status_encode(0, 0, 1, 32767, cells, 500 if ap.armed else 0, -1, -1, 100)
+    return (0, 0, 1, 32767, cells, 500 if ap.armed else 0, -1, -1, 100)
 
 
-def ekf_status_report(ap: Autopilot):
+def _ekf_status_report(ap: Autopilot) -> tuple | None:
     if not ap.ekf_started:
         return None
     flags = _EKF_USING_GPS if ap.ready else _EKF_ALIGNED if ap.ekf_aligned else _EKF_UNINITIALIZED
-    return ap._codec.ekf_status_report_encode(flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
+    return (flags, 0.02, 0.02, 0.02, 0.02, 0.0, 0.0)
 
 
-def position_target_local_ned(ap: Autopilot):
+def _position_target_local_ned(ap: Autopilot) -> tuple | None:
     sp = ap.setpoint
     if sp is None:
         return None
@@ -341,49 +338,90 @@ def position_target_local_ned(ap: Autopilot):
     ax, ay, az = frames.enu_to_ned(acc)
     yaw = frames.yaw_enu_to_ned(sp.yaw_rad) if sp.yaw_rad is not None else 0.0
     yr = -(sp.yaw_rate_rad_s or 0.0)
-    return ap._codec.position_target_local_ned_encode(
-        ap.time_boot_ms, 1, mask, x, y, z, vx, vy, vz, ax, ay, az, yaw, yr
-    )
+    return (ap.time_boot_ms, 1, mask, x, y, z, vx, vy, vz, ax, ay, az, yaw, yr)
 
 
-def autopilot_version(ap: Autopilot):
+def _autopilot_version(ap: Autopilot) -> tuple | None:
     f = ap.flavour
     vendor, product = (0x1209, 0x5740) if f.name == "px4" else (0, 0)
     uid = 0x5117 << 16 | ap.sysid
-    return ap._codec.autopilot_version_encode(
-        f.capabilities, f.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, vendor, product, uid
-    )
+    return (f.capabilities, f.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, vendor, product, uid)
 
 
-BUILDERS = {
-    M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
-    M.MAVLINK_MSG_ID_SYS_STATUS: sys_status,
-    M.MAVLINK_MSG_ID_SYSTEM_TIME: system_time,
-    M.MAVLINK_MSG_ID_GPS_RAW_INT: gps_raw_int,
-    M.MAVLINK_MSG_ID_ATTITUDE: attitude,
-    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: attitude_quaternion,
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: local_position_ned,
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: global_position_int,
-    M.MAVLINK_MSG_ID_VFR_HUD: vfr_hud,
-    M.MAVLINK_MSG_ID_HOME_POSITION: home_position,
-    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: gps_global_origin,
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
-    M.MAVLINK_MSG_ID_BATTERY_STATUS: battery_status,
-    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: ekf_status_report,
-    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: position_target_local_ned,
-    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+# Message id -> builder of its constructor arguments (a tuple, or None: not sent now).
+ARGS: dict[int, Callable[[Autopilot], tuple | None]] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: _heartbeat,
+    M.MAVLINK_MSG_ID_SYS_STATUS: _sys_status,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: _system_time,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: _gps_raw_int,
+    M.MAVLINK_MSG_ID_ATTITUDE: _attitude,
+    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _attitude_quaternion,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _local_position_ned,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _global_position_int,
+    M.MAVLINK_MSG_ID_VFR_HUD: _vfr_hud,
+    M.MAVLINK_MSG_ID_HOME_POSITION: _home_position,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _gps_global_origin,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _extended_sys_state,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: _battery_status,
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: _ekf_status_report,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: _position_target_local_ned,
+    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
 }
 
 _REQUEST_ONLY = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
 
-def build_message(msg_id: int, ap: Autopilot, requested: bool = False):
-    """The message ``msg_id`` as the vehicle would send it now, or None (unknown or unavailable)."""
+def _message_builder(msg_id: int):
+    args_of = ARGS[msg_id]
+    k = wire.kind(msg_id)
+
+    def build(ap: Autopilot):
+        a = args_of(ap)
+        return None if a is None else k.cls(*a)
+
+    build.__name__ = args_of.__name__[1:]
+    build.__doc__ = f"{k.name} as the vehicle would send it now (a pymavlink message), or None."
+    return build
+
+
+heartbeat = _message_builder(M.MAVLINK_MSG_ID_HEARTBEAT)
+sys_status = _message_builder(M.MAVLINK_MSG_ID_SYS_STATUS)
+system_time = _message_builder(M.MAVLINK_MSG_ID_SYSTEM_TIME)
+gps_raw_int = _message_builder(M.MAVLINK_MSG_ID_GPS_RAW_INT)
+attitude = _message_builder(M.MAVLINK_MSG_ID_ATTITUDE)
+attitude_quaternion = _message_builder(M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+local_position_ned = _message_builder(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+global_position_int = _message_builder(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+vfr_hud = _message_builder(M.MAVLINK_MSG_ID_VFR_HUD)
+home_position = _message_builder(M.MAVLINK_MSG_ID_HOME_POSITION)
+gps_global_origin = _message_builder(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+extended_sys_state = _message_builder(M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
+battery_status = _message_builder(M.MAVLINK_MSG_ID_BATTERY_STATUS)
+ekf_status_report = _message_builder(M.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
+position_target_local_ned = _message_builder(M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)
+autopilot_version = _message_builder(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+
+
+def build_args(msg_id: int, ap: Autopilot, requested: bool = False) -> tuple | None:
+    """Constructor arguments of message ``msg_id`` as the vehicle would send it now, or None
+    (unknown or unavailable)."""
     if msg_id in _REQUEST_ONLY and not requested:
         return None
     if msg_id == M.MAVLINK_MSG_ID_EKF_STATUS_REPORT and ap.flavour.name != "ardupilot":
         return None
     if not ap.booted and (msg_id != M.MAVLINK_MSG_ID_HEARTBEAT or not _ardupilot(ap)):  # PX4: nothing
         return None  # ArduCopter's boot phase: HEARTBEAT only
-    b = BUILDERS.get(msg_id)
+    b = ARGS.get(msg_id)
     return None if b is None else b(ap)
+
+
+def build_message(msg_id: int, ap: Autopilot, requested: bool = False):
+    """The message ``msg_id`` as the vehicle would send it now, or None (unknown or unavailable)."""
+    a = build_args(msg_id, ap, requested)
+    return None if a is None else wire.kind(msg_id).cls(*a)
+
+
+def build_payload(msg_id: int, ap: Autopilot) -> bytes | None:
+    """The streamed message ``msg_id``'s payload (untruncated, wire order) now, or None."""
+    a = build_args(msg_id, ap)
+    return None if a is None else wire.kind(msg_id).payload(a)

@@ -47,13 +47,18 @@ class VehicleModel:
         self.controller = TrackingController(self.params, self.gains)
         self._engaged = False
         self.rejected_setpoints = 0
+        self._fleet = None  # sitl.fleet.VectorFleet stepping this vehicle with others, if any
+        self._slot = -1
 
     def step(self, setpoint: Setpoint | None, dt_s: float, fresh: bool = True) -> None:
         """Advance dt_s seconds (one control period); ``setpoint`` None = motors off.
 
         ``fresh``: the setpoint is new since the last step (else the controller keeps following
         the one it has, extrapolated along its velocity and acceleration).
+        A vehicle in a ``sitl.fleet.VectorFleet`` is stepped by its fleet, not here.
         """
+        if self._fleet is not None:
+            raise RuntimeError("this vehicle is stepped by its VectorFleet (detach it first)")
         q = self.quad
         if setpoint is None:
             self._engaged = False
@@ -81,6 +86,8 @@ class VehicleModel:
             self.quad.params = self.params
             self.controller.params = self.params
         self.controller.reset()
+        if self._fleet is not None:
+            self._fleet.params_changed(self._slot)
 
     @property
     def position_enu(self) -> tuple[float, float, float]:
