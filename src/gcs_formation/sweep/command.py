@@ -228,7 +228,8 @@ def run_sweep_cli(
 def _figure_lines(columns: list[str], rows: list[dict[str, str]]) -> list[str]:
     """Median and worst of the headline figures over the runs that ran."""
     keys = [c for c in columns if c.endswith("_rms_centroid_m") and c.count(".") == 0]
-    keys += [c for c in ("final_position_error_m", "saturated_s", "min_separation_m") if c in columns]
+    keys += [c for c in ("final_position_error_m", "saturated_s", "engaged_s") if c in columns]
+    keys += [c for c in ("min_separation_m", "min_clearance_m") if c in columns]
     lines = []
     for key in keys:
         vals = []
@@ -239,8 +240,9 @@ def _figure_lines(columns: list[str], rows: list[dict[str, str]]) -> list[str]:
                     vals.append((v, r["run"]))
         if not vals:
             continue
-        worst = min(vals) if key == "min_separation_m" else max(vals)
-        word = "min" if key == "min_separation_m" else "max"
+        smallest = key.startswith("min_")
+        worst = min(vals) if smallest else max(vals)
+        word = "min" if smallest else "max"
         med = statistics.median(v for v, _ in vals)
         lines.append(f"  {key}: median {med:.3g}, {word} {worst[0]:.3g} (run {worst[1]})")
     return lines

@@ -139,7 +139,7 @@ def run_dask(client, context: RunContext, chunks: Iterator[Chunk], on_result: On
 
     workers = max(1, sum(client.nthreads().values()))
     ctx = client.scatter(context, broadcast=True, hash=False)
-    pending = as_completed()
+    pending = as_completed(loop=client.loop, raise_errors=False)
     running: set = set()
 
     def submit(chunk: Chunk) -> None:

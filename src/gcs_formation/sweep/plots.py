@@ -132,7 +132,9 @@ def plot_sweep(out_dir: Path, spec: SweepSpec, rows: list[dict[str, str]], n_fai
 def _figure(rows_n: int, cols_n: int):
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(4.2 * cols_n, 3.2 * rows_n), dpi=100, layout="constrained")
+    fig = Figure(figsize=(4.2 * cols_n, 3.2 * rows_n), dpi=100)  # fixed margins: a layout engine costs 40 %
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.11, top=0.92, wspace=0.32, hspace=0.34)
+    return fig
 
 
 def _plot_parameter(path: Path, spec, rows, column, x, labels, grid: bool, title: str) -> Path:
@@ -151,7 +153,7 @@ def _plot_parameter(path: Path, spec, rows, column, x, labels, grid: bool, title
         if log and any(np.any(np.isfinite(y) & (y > 0)) for _, y in series):
             ax.set_yscale("log")
         else:
-            ax.ticklabel_format(axis="y", useOffset=False)
+            _linear_axis(ax.yaxis, series, ax.set_ylim)
         ax.set_ylabel(label, fontsize=9)
         ax.set_xlabel(column, fontsize=9)
         if labels is not None:
@@ -162,6 +164,18 @@ def _plot_parameter(path: Path, spec, rows, column, x, labels, grid: bool, title
     fig.suptitle(f"{title}; against {column}", fontsize=10)
     fig.savefig(path)
     return path
+
+
+def _linear_axis(axis, series, set_lim) -> None:
+    """Plain tick labels (no offset), and a range of +-1 % around values that hardly vary
+    (a minimum separation of 2.0000000000001 m is 2 m)."""
+    from matplotlib.ticker import FormatStrFormatter
+
+    axis.set_major_formatter(FormatStrFormatter("%.4g"))
+    y = np.concatenate([v[np.isfinite(v)] for _, v in series]) if series else np.empty(0)
+    if y.size and y.max() - y.min() < 1e-9 * max(abs(y.max()), 1.0):
+        pad = 0.01 * max(abs(float(y.mean())), 1.0)
+        set_lim(float(y.mean()) - pad, float(y.mean()) + pad)
 
 
 def _plot_histograms(path: Path, spec, rows, title: str) -> Path:
@@ -180,7 +194,9 @@ def _plot_histograms(path: Path, spec, rows, title: str) -> Path:
             ax.set_xscale("log")
         else:
             bins = 30
-            ax.ticklabel_format(axis="x", useOffset=False)
+            _linear_axis(ax.xaxis, series, ax.set_xlim)
+            if hi - lo < 1e-9 * max(abs(hi), 1.0):
+                bins = np.linspace(lo - 0.01 * max(abs(lo), 1.0), hi + 0.01 * max(abs(hi), 1.0), 31)
         for j, ((phase, _), y) in enumerate(zip(series, finite, strict=True)):
             if y.size:
                 colour = _PHASE_COLOURS[j % len(_PHASE_COLOURS)]

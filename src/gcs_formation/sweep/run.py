@@ -15,11 +15,11 @@ Figures, per formation (columns prefixed ``<formation>.`` in a plan of several) 
 * ``final_position_error_m``: the largest distance of a vehicle from its place in the reference
   formation (f^-1 of q_d) at the end.
 
-And per run: ``saturated_s`` (time the speed limit scaled the command; blank for a plan, whose
-avoidance controller scales per formation), ``max_command_m_s`` (the fastest vehicle command),
-``min_separation_m`` (the closest two vehicles over the run), for a plan ``min_clearance_m``
-(closest obstacle approach, blank without obstacles), ``engaged_s`` (avoidance acting) and
-``unsatisfied_steps``; ``wall_s`` the run's own time.
+And per run: ``saturated_s`` (time the speed limit scaled the command; not for a plan, whose
+avoidance controller scales per formation and does not record it), ``max_command_m_s`` (the
+fastest vehicle command), ``min_separation_m`` (the closest two vehicles over the run), for a plan
+``min_clearance_m`` (closest obstacle approach, blank without obstacles), ``engaged_s`` (avoidance
+acting) and ``unsatisfied_steps``; ``wall_s`` the run's own time.
 """
 
 from __future__ import annotations

@@ -454,7 +454,8 @@ def _parameter(i: int, t: Table, mission_path: Path, base: dict, plan: bool) -> 
             raise t.bad(
                 "bounds", "goes with normal only (uniform's [low, high] are its bounds)", t.data["bounds"]
             )
-        bounds = _pair(t, "bounds", shape, ("low", "high"))
+        lo, hi = _pair(t, "bounds", shape, ("low", "high"))
+        bounds = (np.broadcast_to(lo, shape).copy(), np.broadcast_to(hi, shape).copy())
         if not np.all(bounds[0] < bounds[1]):
             raise t.bad("bounds", "must be [low, high] with low < high", t.data["bounds"])
         mean, std = np.broadcast_to(a, shape), np.broadcast_to(b, shape)
