@@ -173,7 +173,7 @@ def _linear_axis(axis, series, set_lim) -> None:
 
     axis.set_major_formatter(FormatStrFormatter("%.4g"))
     y = np.concatenate([v[np.isfinite(v)] for _, v in series]) if series else np.empty(0)
-    if y.size and y.max() - y.min() < 1e-9 * max(abs(y.max()), 1.0):
+    if y.size and y.max() - y.min() < 1e-5 * max(abs(y.max()), 1.0):
         pad = 0.01 * max(abs(float(y.mean())), 1.0)
         set_lim(float(y.mean()) - pad, float(y.mean()) + pad)
 
@@ -195,7 +195,7 @@ def _plot_histograms(path: Path, spec, rows, title: str) -> Path:
         else:
             bins = 30
             _linear_axis(ax.xaxis, series, ax.set_xlim)
-            if hi - lo < 1e-9 * max(abs(hi), 1.0):
+            if hi - lo < 1e-5 * max(abs(hi), 1.0):
                 bins = np.linspace(lo - 0.01 * max(abs(lo), 1.0), hi + 0.01 * max(abs(hi), 1.0), 31)
         for j, ((phase, _), y) in enumerate(zip(series, finite, strict=True)):
             if y.size:
