@@ -566,7 +566,7 @@ class Autopilot:
                 self.nav = NAV_LAND
                 self._braking = False
         sh.step_yaw(dt, self._yaw_target, 0.0)
-        return Setpoint(
+        return Setpoint.of(
             (sh.p[0], sh.p[1], sh.p[2]),
             (sh.v[0], sh.v[1], sh.v[2]),
             (sh.a[0], sh.a[1], sh.a[2]),
@@ -619,8 +619,8 @@ class Autopilot:
                 )
                 ref_v, ref_a = (vx, vy, ref_v[2]), (ax, ay, ref_a[2])
             # Velocity-only: no position reference, so nothing to wind up (issue 3, part 2).
-            return Setpoint(None, ref_v, ref_a, sh.yaw, sh.yaw_rate)
-        return Setpoint((sh.p[0], sh.p[1], sh.p[2]), ref_v, ref_a, sh.yaw, sh.yaw_rate)
+            return Setpoint.of(None, ref_v, ref_a, sh.yaw, sh.yaw_rate)
+        return Setpoint.of((sh.p[0], sh.p[1], sh.p[2]), ref_v, ref_a, sh.yaw, sh.yaw_rate)
 
     def _offboard_wants_up(self) -> bool:
         tg = self.target

@@ -79,16 +79,22 @@ class TelemetrySchedule:
 
     def due(self, now_s: float) -> list[int]:
         """Streams due at ``now_s``; each then moves on by its interval (no catch-up bursts)."""
-        eps = 1e-7
-        if now_s + eps < self.earliest:
+        lim = now_s + 1e-7
+        if lim < self.earliest:
             return []
         out = []
-        for mid, t in self.next_due.items():
-            if t <= now_s + eps:
+        next_due, intervals = self.next_due, self.intervals
+        earliest = math.inf
+        for mid, t in next_due.items():  # values change, keys do not: iterating stays valid
+            if t <= lim:
                 out.append(mid)
-                nt = t + self.intervals[mid]
-                self.next_due[mid] = nt if nt > now_s + eps else now_s + self.intervals[mid]
-        self.earliest = min(self.next_due.values(), default=math.inf)
+                nt = t + intervals[mid]
+                if not nt > lim:
+                    nt = now_s + intervals[mid]
+                next_due[mid] = t = nt
+            if t < earliest:
+                earliest = t
+        self.earliest = earliest
         return out
 
 
@@ -153,7 +159,11 @@ class Link(LinkContext):
         mav = self.mav
         b = wire.frame(kind, payload, mav.seq, mav.srcSystem, mav.srcComponent)
         mav.seq = (mav.seq + 1) & 0xFF
-        self._add(b)
+        n = len(b)
+        if self._pending_len + n > MAX_DATAGRAM_BYTES:
+            self.flush()
+        self._pending.append(b)
+        self._pending_len += n
 
     def _add(self, b: bytes) -> None:
         if self._pending_len + len(b) > MAX_DATAGRAM_BYTES:

@@ -187,33 +187,28 @@ class VectorFleet:
         yaw = sp.yaw_rad if sp is not None else None
         rate = sp.yaw_rate_rad_s if sp is not None else None
         hv = vel is not None
+        p = pos if pos is not None else _ZERO3
+        v = vel if hv else _ZERO3
+        a = acc if (hv and acc is not None) else _ZERO3
         self._sp_rows[i] = (
-            pos if pos is not None else _ZERO3,
-            vel if hv else _ZERO3,
-            acc if (hv and acc is not None) else _ZERO3,
-            hp,
-            hv,
-            cc._horizon_s,
-            yaw is not None,
-            yaw if yaw is not None else 0.0,
-            rate is not None,
-            rate if rate is not None else 0.0,
-        )
+            p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2], cc._horizon_s,
+            yaw if yaw is not None else 0.0, rate if rate is not None else 0.0,
+            hp, hv, yaw is not None, rate is not None,
+        )  # fmt: skip
 
     def _pack_setpoints(self) -> None:
-        pos, vel, acc, hp, hv, ha, hy, yaw, hr, rate = zip(*self._sp_rows, strict=True)
-        self.P = np.array(pos, dtype=float).T.copy()
-        self.V = np.array(vel, dtype=float).T.copy()
-        self.A = np.array(acc, dtype=float).T.copy()
-        self.HP = np.array(hp, dtype=bool)
-        self.HV = np.array(hv, dtype=bool)
-        self.any_pos = bool(self.HP.any())
+        rows = np.array(self._sp_rows, dtype=float).T  # (16, N), one conversion for all fields
+        self.P = rows[0:3].copy()
+        self.V = rows[3:6].copy()
+        self.A = rows[6:9].copy()
+        self.ha = rows[9].copy()
+        self.yaw = rows[10].copy()
+        self.rate = rows[11].copy()
+        flags = rows[12:16] != 0.0
+        self.HP, self.HV, self.HY, self.HR = flags[0], flags[1], flags[2], flags[3]
+        self.all_pos = bool(self.HP.all())
+        self.any_pos = self.all_pos or bool(self.HP.any())
         self.HPV = self.HP & self.HV
-        self.ha = np.array(ha, dtype=float)
-        self.HY = np.array(hy, dtype=bool)
-        self.yaw = np.array(yaw, dtype=float)
-        self.HR = np.array(hr, dtype=bool)
-        self.rate = np.array(rate, dtype=float)
         self.rate_mode = self.HR & ~self.HY
         self.any_rate_mode = bool(self.rate_mode.any())
 
@@ -303,8 +298,7 @@ class VectorFleet:
                     hold = self.ctrls[i]._hold_point(rows[i])
                     self.P[:, i] = hold
                     self._need_hold.discard(i)
-                    r = self._sp_rows[i]
-                    self._sp_rows[i] = (hold, *r[1:])
+                    self._sp_rows[i] = (*hold, *self._sp_rows[i][3:])
         to = self.to
         X = S[0:6:2]
         age = self.age
@@ -345,7 +339,7 @@ class VectorFleet:
             if stop.any():
                 vr = np.where(stop, 0.0, vr)
             f = self._feedback(pr - vr * to - X)
-            vr = np.where(self.HP, vr + f, vr)
+            vr = vr + f if self.all_pos else np.where(self.HP, vr + f, vr)
         return self._clamp_speed(vr)
 
     def _feedback(self, e: np.ndarray) -> np.ndarray:

@@ -250,14 +250,23 @@ class Quadrotor:
             raise ValueError(f"Quadrotor.step: dt_s must be > 0, got {dt_s!r}")
         p = self.params
         if not p.is_unlimited:
-            u = min(max(u, p.min_thrust_n), p.max_thrust_n)
+            # min(max(v, lo), hi), as the builtins pick, inlined (every vehicle, every To).
+            lo, hi = p.min_thrust_n, p.max_thrust_n
+            u = lo if lo > u else u
+            u = hi if hi < u else u
             a = p.max_ang_acc_rad_s2
-            tp = min(max(tp, -a), a)
-            tt = min(max(tt, -a), a)
+            tp = -a if -a > tp else tp
+            tp = a if a < tp else tp
+            tt = -a if -a > tt else tt
+            tt = a if a < tt else tt
             a = p.max_yaw_acc_rad_s2
-            ts = min(max(ts, -a), a)
+            ts = -a if -a > ts else ts
+            ts = a if a < ts else ts
         self.last_w = (u, tp, tt, ts)
-        n = 1 if dt_s <= p.physics_dt_s else math.ceil(dt_s / p.physics_dt_s - 1e-9)
+        if dt_s <= p.physics_dt_s:
+            self._substep(u, tp, tt, ts, dt_s)
+            return
+        n = math.ceil(dt_s / p.physics_dt_s - 1e-9)
         h = dt_s / n
         for _ in range(n):
             self._substep(u, tp, tt, ts, h)
@@ -406,12 +415,20 @@ def body_rates_frd(state: Sequence[float]) -> tuple[float, float, float]:
     the paper's angle rates, step 1e-6 s, accuracy ~1e-9 rad/s) mapped to body
     rates with the ZYX kinematics (:func:`sitl.frames.euler_rates_to_body_frd`).
     """
+    return attitude_and_rates_ned_frd(state)[1]
+
+
+def attitude_and_rates_ned_frd(
+    state: Sequence[float],
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """(:func:`attitude_ned_frd`, :func:`body_rates_frd`) of ``state``, the attitude computed once."""
     h = 1e-6
     ph, phd, th, thd, ps, psd = state[6], state[7], state[8], state[9], state[10], state[11]
     r0, p0, y0 = _ned_frd(ph - h * phd, th - h * thd, ps - h * psd)
     r1, p1, y1 = _ned_frd(ph + h * phd, th + h * thd, ps + h * psd)
-    roll, pitch, _ = _ned_frd(ph, th, ps)
+    att = _ned_frd(ph, th, ps)
     k = 0.5 / h
-    return euler_rates_to_body_frd(
-        roll, pitch, wrap_pi(r1 - r0) * k, wrap_pi(p1 - p0) * k, wrap_pi(y1 - y0) * k
+    rates = euler_rates_to_body_frd(
+        att[0], att[1], wrap_pi(r1 - r0) * k, wrap_pi(p1 - p0) * k, wrap_pi(y1 - y0) * k
     )
+    return att, rates

@@ -124,42 +124,68 @@ class ReferenceShaper:
         ``speed_up_m_s`` lowers the climb-speed limit for this step (take-off climbs slower).
         """
         lim = self.limits
-        # The square-root braking curves use part of the acceleration limit: the rest is margin
-        # for the velocity lag (tau), so a position target is reached without overshoot.
-        brake_xy, brake_z = BRAKE_FRACTION * lim.accel_xy_m_s2, BRAKE_FRACTION * lim.accel_z_m_s2
+        p, v, a = self.p, self.v, self.a
+        # The square-root braking curves use part of the acceleration limit: the rest is margin for
+        # the velocity lag (tau), so a position target is reached without overshoot. (Helpers and
+        # min/max inlined: this runs for every vehicle at 25 Hz; the arithmetic is theirs.)
+        acc_xy_max, acc_z_max = lim.accel_xy_m_s2, lim.accel_z_m_s2
         up = lim.speed_up_m_s if speed_up_m_s is None else min(speed_up_m_s, lim.speed_up_m_s)
+        down = -lim.speed_down_m_s
+        smax = lim.speed_xy_m_s
         # Horizontal velocity target (position loop first if asked).
         vx, vy = vel_xy
         if pos_xy is not None:
-            ex, ey = pos_xy[0] - self.p[0], pos_xy[1] - self.p[1]
+            ex, ey = pos_xy[0] - p[0], pos_xy[1] - p[1]
             d = math.hypot(ex, ey)
             if d > 1e-9:
-                s = sqrt_controller(d, lim.kp_xy_1_s, brake_xy) / d
-                vx, vy = vx + s * ex, vy + s * ey
-        vx, vy = _clip_norm2(vx, vy, lim.speed_xy_m_s)
+                sc = sqrt_controller(d, lim.kp_xy_1_s, BRAKE_FRACTION * acc_xy_max) / d
+                vx, vy = vx + sc * ex, vy + sc * ey
+        n = math.hypot(vx, vy)
+        if n > smax > 0.0:  # _clip_norm2
+            sc = smax / n
+            vx, vy = vx * sc, vy * sc
         tau = lim.tau_xy_s
-        ax = acc_xy[0] + (vx - self.v[0]) / tau
-        ay = acc_xy[1] + (vy - self.v[1]) / tau
-        ax, ay = _clip_norm2(ax, ay, lim.accel_xy_m_s2)
-        dax, day = _clip_norm2(ax - self.a[0], ay - self.a[1], lim.jerk_xy_m_s3 * dt_s)
-        self.a[0] += dax
-        self.a[1] += day
+        ax = acc_xy[0] + (vx - v[0]) / tau
+        ay = acc_xy[1] + (vy - v[1]) / tau
+        n = math.hypot(ax, ay)
+        if n > acc_xy_max > 0.0:
+            sc = acc_xy_max / n
+            ax, ay = ax * sc, ay * sc
+        dax, day = ax - a[0], ay - a[1]
+        jmax = lim.jerk_xy_m_s3 * dt_s
+        n = math.hypot(dax, day)
+        if n > jmax > 0.0:
+            sc = jmax / n
+            dax, day = dax * sc, day * sc
+        a[0] += dax
+        a[1] += day
         # Vertical.
         vz = vel_z
         if pos_z is not None:
-            vz += sqrt_controller(pos_z - self.p[2], lim.kp_z_1_s, brake_z)
-        vz = min(max(vz, -lim.speed_down_m_s), up)
-        az = acc_z + (vz - self.v[2]) / lim.tau_z_s
-        az = min(max(az, -lim.accel_z_m_s2), lim.accel_z_m_s2)
+            vz += sqrt_controller(pos_z - p[2], lim.kp_z_1_s, BRAKE_FRACTION * acc_z_max)
+        vz = down if down > vz else vz  # min(max(vz, down), up), as the builtins pick
+        vz = up if up < vz else vz
+        az = acc_z + (vz - v[2]) / lim.tau_z_s
+        az = -acc_z_max if -acc_z_max > az else az
+        az = acc_z_max if acc_z_max < az else az
         jz = lim.jerk_z_m_s3 * dt_s
-        self.a[2] += min(max(az - self.a[2], -jz), jz)
+        daz = az - a[2]
+        daz = -jz if -jz > daz else daz
+        a[2] += jz if jz < daz else daz
         # Integrate; the speed clip keeps the reference within what the airframe may fly.
-        nvx, nvy = self.v[0] + self.a[0] * dt_s, self.v[1] + self.a[1] * dt_s
-        nvx, nvy = _clip_norm2(nvx, nvy, lim.speed_xy_m_s)
-        nvz = min(max(self.v[2] + self.a[2] * dt_s, -lim.speed_down_m_s), max(up, self.v[2]))
-        self.p[0] += 0.5 * (self.v[0] + nvx) * dt_s
-        self.p[1] += 0.5 * (self.v[1] + nvy) * dt_s
-        self.p[2] += 0.5 * (self.v[2] + nvz) * dt_s
+        v0, v1, v2 = v
+        nvx, nvy = v0 + a[0] * dt_s, v1 + a[1] * dt_s
+        n = math.hypot(nvx, nvy)
+        if n > smax > 0.0:
+            sc = smax / n
+            nvx, nvy = nvx * sc, nvy * sc
+        nvz = v2 + a[2] * dt_s
+        nvz = down if down > nvz else nvz
+        top = v2 if v2 > up else up  # max(up, v2)
+        nvz = top if top < nvz else nvz
+        p[0] += 0.5 * (v0 + nvx) * dt_s
+        p[1] += 0.5 * (v1 + nvy) * dt_s
+        p[2] += 0.5 * (v2 + nvz) * dt_s
         self.v = [nvx, nvy, nvz]
 
     def step_yaw(self, dt_s: float, yaw_target_enu_rad: float | None, yaw_rate_target_rad_s: float) -> None:
@@ -169,7 +195,11 @@ class ReferenceShaper:
         if yaw_target_enu_rad is not None:
             err = wrap_pi(yaw_target_enu_rad - self.yaw)
             rate = sqrt_controller(err, 2.0, lim.yaw_accel_rad_s2)
-        rate = min(max(rate, -lim.yaw_rate_rad_s), lim.yaw_rate_rad_s)
+        rmax = lim.yaw_rate_rad_s
+        rate = -rmax if -rmax > rate else rate  # min(max(rate, -rmax), rmax), as the builtins pick
+        rate = rmax if rmax < rate else rate
         step = lim.yaw_accel_rad_s2 * dt_s
-        self.yaw_rate += min(max(rate - self.yaw_rate, -step), step)
+        d = rate - self.yaw_rate
+        d = -step if -step > d else d
+        self.yaw_rate += step if step < d else d
         self.yaw = wrap_pi(self.yaw + self.yaw_rate * dt_s)

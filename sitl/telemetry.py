@@ -235,14 +235,12 @@ def _gps_raw_int(ap: Autopilot) -> tuple | None:
 
 
 def _attitude(ap: Autopilot) -> tuple | None:
-    r, p, y = ap.model.attitude_ned_frd()
-    rs, ps, ys = ap.model.body_rates_frd()
+    (r, p, y), (rs, ps, ys) = ap.model.attitude_and_rates_ned_frd()
     return (ap.time_boot_ms, r, p, y, rs, ps, ys)
 
 
 def _attitude_quaternion(ap: Autopilot) -> tuple | None:
-    r, p, y = ap.model.attitude_ned_frd()
-    rs, ps, ys = ap.model.body_rates_frd()
+    (r, p, y), (rs, ps, ys) = ap.model.attitude_and_rates_ned_frd()
     cr, sr = math.cos(r / 2), math.sin(r / 2)
     cp, sp = math.cos(p / 2), math.sin(p / 2)
     cy, sy = math.cos(y / 2), math.sin(y / 2)

@@ -56,9 +56,10 @@ from dataclasses import dataclass, fields
 
 from sitl.frames import wrap_pi
 from sitl.quadrotor import QuadrotorParams
-from sitl.shaper import sqrt_controller
 
 Vec3 = tuple[float, float, float]
+
+_PI = math.pi
 
 SETPOINT_BOUND = 1.0e7
 """Largest magnitude accepted in any setpoint field (m, m/s, m/s^2, rad, rad/s): beyond any
@@ -164,6 +165,23 @@ class Setpoint:
             v = getattr(self, name)
             if v is not None and type(v) is not float:
                 object.__setattr__(self, name, float(v))
+
+    @classmethod
+    def of(
+        cls,
+        pos_enu: Vec3 | None,
+        vel_enu: Vec3 | None,
+        acc_enu: Vec3 | None,
+        yaw_rad: float | None,
+        yaw_rate_rad_s: float | None,
+    ) -> Setpoint:
+        """The same Setpoint as the constructor, without its conversions: for callers that already
+        pass 3-tuples of floats (or None) and floats (or None), e.g. the autopilot's shaper output."""
+        sp = object.__new__(cls)
+        d = sp.__dict__
+        d["pos_enu"], d["vel_enu"], d["acc_enu"] = pos_enu, vel_enu, acc_enu
+        d["yaw_rad"], d["yaw_rate_rad_s"] = yaw_rad, yaw_rate_rad_s
+        return sp
 
     def is_sane(self) -> bool:
         """True when every given value is finite and at most ``SETPOINT_BOUND`` in magnitude."""
@@ -408,8 +426,16 @@ class TrackingController:
             vx += fx
             vy += fy
             vz += fz
-        if self.limits:
-            return self._clamp_speed(vx, vy, vz)
+        if self.limits:  # _clamp_speed, inlined (every vehicle, every To, twice on a new setpoint)
+            p = self.params
+            h = math.hypot(vx, vy)
+            xy_max = p.max_speed_xy_m_s
+            if h > xy_max:
+                sc = xy_max / h
+                vx *= sc
+                vy *= sc
+            lo, hi = -p.max_descent_m_s, p.max_climb_m_s
+            return (vx, vy, lo if vz < lo else hi if vz > hi else vz)
         return (vx, vy, vz)
 
     def _hold_point(self, s: Sequence[float]) -> Vec3:
@@ -432,10 +458,16 @@ class TrackingController:
         p = self.params
         f = g.brake_fraction
         exy = math.hypot(ex, ey)
-        vxy = sqrt_controller(exy, kp, f * p.max_accel_xy_m_s2)
+        # sqrt_controller(exy, kp, f a_xy) and (ez, kp, f a_z), inlined (every vehicle, every To).
+        accel = f * p.max_accel_xy_m_s2
+        kk = kp * kp
+        lin = accel / kk
+        vxy = kp * exy if exy <= lin else math.sqrt(2.0 * accel * (exy - lin / 2.0))  # exy >= 0
         sc = vxy / exy if exy > 0.0 else 0.0
-        a_brake = p.max_accel_down_m_s2 if ez > 0.0 else p.max_accel_up_m_s2
-        vz = sqrt_controller(ez, kp, f * a_brake)
+        accel = f * (p.max_accel_down_m_s2 if ez > 0.0 else p.max_accel_up_m_s2)
+        lin = accel / kk
+        aez = abs(ez)
+        vz = kp * ez if aez <= lin else math.copysign(math.sqrt(2.0 * accel * (aez - lin / 2.0)), ez)
         return (ex * sc, ey * sc, vz)
 
     def _clamp_speed(self, vx: float, vy: float, vz: float) -> Vec3:
@@ -462,7 +494,12 @@ class TrackingController:
             psi1 = self._psi_d
             ff = 0.0
         psi0 = psi1 - ff * to
-        return (wrap_pi(psi1 - psi) - g.k_yaw * wrap_pi(psi0 - psi)) / to
+        d1, d0 = psi1 - psi, psi0 - psi
+        if not -_PI < d1 <= _PI:  # wrap_pi's own test, inlined: most errors need no wrapping
+            d1 = wrap_pi(d1)
+        if not -_PI < d0 <= _PI:
+            d0 = wrap_pi(d0)
+        return (d1 - g.k_yaw * d0) / to
 
     # --- shared levels: velocity (50), attitude refs (45)/(46), attitude (48)-(50), (51)/(52) ----------
     def _constants(self) -> tuple[float, ...]:

@@ -11,7 +11,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from sitl.quadrotor import Quadrotor, QuadrotorParams, attitude_ned_frd, body_rates_frd
+from sitl.quadrotor import (
+    Quadrotor,
+    QuadrotorParams,
+    attitude_and_rates_ned_frd,
+    attitude_ned_frd,
+    body_rates_frd,
+)
 from sitl.tracking import Setpoint, TrackingController, TrackingGains
 
 __all__ = ["CONTROL_PERIOD_S", "Setpoint", "VehicleModel"]
@@ -64,7 +70,7 @@ class VehicleModel:
             self._engaged = False
             q.step((0.0, 0.0, 0.0, 0.0), dt_s)
             return
-        state = q.state
+        state = q._s  # read only, by the controller (not kept): no copy
         if not self._engaged:
             self.controller.reset(state)
             self._engaged = True
@@ -116,3 +122,7 @@ class VehicleModel:
     def body_rates_frd(self) -> tuple[float, float, float]:
         """(rollspeed, pitchspeed, yawspeed) rad/s, FRD body axes."""
         return body_rates_frd(self.quad.state)
+
+    def attitude_and_rates_ned_frd(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """(attitude_ned_frd(), body_rates_frd()) with the attitude computed once."""
+        return attitude_and_rates_ned_frd(self.quad.state)
