@@ -317,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start\n")
     hdr = (
         f"{'vehicles':>8} {'sim s':>6} | {'base RTF':>9} {'us/veh-step':>11} | {'new RTF':>9} "
-        f"{'us/veh-step':>11} {'(cpu)':>7} | {'speed-up':>8} | {'new msgs/s':>10} {'dgrams/s':>9}  hover alt (m)"
+        f"{'us/veh-step':>11} {'(cpu)':>7} | {'speed-up':>8} | {'new msgs/s':>10} {'dgrams/s':>9}"
+        "  hover alt (m)"
     )
     print(hdr)
     try:
