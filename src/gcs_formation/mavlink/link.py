@@ -153,8 +153,16 @@ class Link:
         addr = self._addr_by_system.get(system_id) if system_id is not None else None
         return self._send_to(msg, addr)
 
+    def send_raw(self, frame: bytes, system_id: int | None = None) -> bool:
+        """Send an already packed frame as it is (a forwarded station's, mavlink/forward.py: its
+        own system id, sequence and signature), to ``system_id``'s address as ``send`` does."""
+        addr = self._addr_by_system.get(system_id) if system_id is not None else None
+        return self._write(frame, addr)
+
     def _send_to(self, msg: MAVLinkMessage, addr: Address | None) -> bool:
-        buf = self.codec.encode(msg)
+        return self._write(self.codec.encode(msg), addr)
+
+    def _write(self, buf: bytes, addr: Address | None) -> bool:
         c = self.counters
         t = self._transport
         if not t.write(buf, addr):
