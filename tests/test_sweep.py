@@ -273,7 +273,7 @@ def test_retry_failed_runs_only_the_failed_rows(grid_sweep: Path, tmp_path: Path
 
 def test_ctrl_c_keeps_the_finished_rows_and_the_sweep_resumes(tmp_path: Path):
     body = '[[parameters]]\nkey = "max_speed"\nuniform = [5.0, 10.0]'
-    spec = _spec(tmp_path, body, sweep="draws = 40\nseed = 2\ndt_s = 0.02")
+    spec = _spec(tmp_path, body, sweep="draws = 80\nseed = 2")  # ~2 s on 2 cores: interrupted well before
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "gcs_formation.cli", "sweep", str(spec), "--workers", "2", "--chunk", "2"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -288,12 +288,12 @@ def test_ctrl_c_keeps_the_finished_rows_and_the_sweep_resumes(tmp_path: Path):
     assert "sweep stopped:" in stderr and "run the same command again to resume" in stderr
     assert "Traceback" not in stderr
     kept = _rows(out)
-    assert 3 < len(kept) < 40 and all(r["error"] == "" for r in kept)
+    assert 3 < len(kept) < 80 and all(r["error"] == "" for r in kept)
     proc2 = _cli(str(spec), "--workers", "2", "--no-plots")
     assert proc2.returncode == 0, proc2.stderr
-    assert f"{len(kept)} done before, {40 - len(kept)} to run" in proc2.stdout
+    assert f"{len(kept)} done before, {80 - len(kept)} to run" in proc2.stdout
     rows = _rows(out)
-    assert [int(r["run"]) for r in rows] == list(range(40))
+    assert [int(r["run"]) for r in rows] == list(range(80))
     by_run = {r["run"]: r for r in rows}
     assert all(by_run[r["run"]] == r for r in kept)  # the rows kept are not run again
 
