@@ -24,10 +24,16 @@ class FaultyStation(Station):
 
     bad_after = 40
 
-    def fly_tick(self, t, now):
-        if self.report.ticks >= self.bad_after:
-            raise RuntimeError("a bug in the tick")
-        return super().fly_tick(t, now)
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        tick = self.ticks.fly_tick  # the mission's room (station/ticks.py) calls its own
+
+        def fly_tick(t, now):
+            if self.report.ticks >= self.bad_after:
+                raise RuntimeError("a bug in the tick")
+            return tick(t, now)
+
+        self.ticks.fly_tick = fly_tick
 
 
 @pytest.mark.timeout(90)
