@@ -58,7 +58,7 @@ from gcs_formation.station.landing import Landing
 from gcs_formation.station.launch import Launch
 from gcs_formation.station.logbook import TLOG_NAME, Logbook
 from gcs_formation.station.params import FlightParams
-from gcs_formation.station.plan_tick import PlanTick, vehicle_names
+from gcs_formation.station.plan_tick import PlanTick
 from gcs_formation.station.preflight import Preflight
 from gcs_formation.station.report import FlightReport, PhaseEnd, default_log_dir, summary_lines
 from gcs_formation.station.separation import SeparationRule
@@ -94,7 +94,7 @@ __all__ = [  # what other modules and the tests import from here (several live i
     "write_plots",
 ]
 
-VEHICLE_NAMES = vehicle_names(("",))  # one formation's; a plan's: plan_tick.vehicle_names
+VEHICLE_NAMES = ("R1", "R2", "R3")  # one formation's; a plan's: MissionPlan.vehicle_names
 SUMMARY_NAME = "summary.json"
 
 EXIT_ABORTED = FlightAborted.exit_code  # 3

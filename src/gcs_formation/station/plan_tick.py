@@ -17,7 +17,6 @@ No I/O, no clock: the station calls ``command`` and sends the result.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,10 +205,3 @@ def _with_margin(obstacle, margin_m: float):
     return replace(
         obstacle, margin_m=margin_m, activation_m=max(obstacle.activation_m, margin_m + ACTIVATION_SPAN_M)
     )
-
-
-def vehicle_names(formation_names: Sequence[str]) -> tuple[str, ...]:
-    """`MissionPlan.vehicle_names` for formations named ``formation_names`` (no plan at hand)."""
-    if len(formation_names) == 1:
-        return ("R1", "R2", "R3")
-    return tuple(f"{name}.R{r + 1}" for name in formation_names for r in range(3))
