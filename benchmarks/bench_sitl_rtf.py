@@ -11,8 +11,9 @@ varies from minute to minute; best-of is the least disturbed run). Then:
 
 * a cProfile of both at 3 and at 100 vehicles, own time grouped by what it goes to;
 * the same scripted flight (4 vehicles per flavour: take-off, position and velocity targets,
-  the velocity timeout, RTL, land) on both trees, every datagram hashed: the MAVLink each sends
-  must be the same bytes (this tree both one vehicle at a time and vectorised).
+  the velocity timeout, RTL, land) on both trees, every vehicle's byte stream hashed: the
+  MAVLink each sends must be the same frames (this tree both one vehicle at a time and
+  vectorised; its datagrams are fewer: a run of periods shares them, sitl.simclock.step_all).
 
     .venv/bin/python benchmarks/bench_sitl_rtf.py [--sim-s 30] [--repeat 3] [--counts 1,3,30,100]
 
@@ -372,9 +373,9 @@ def main(argv: list[str] | None = None) -> int:
             ):
                 r = _run_worker(root, "--flight", vec)
                 hashes[label] = r["sha256"]
-                print(f"  {label:20s} {r['datagrams']} datagrams, sha256 {r['sha256'][:16]}")
+                print(f"  {label:20s} {r['datagrams']:5d} datagrams, byte stream sha256 {r['sha256'][:16]}")
             same = len(set(hashes.values())) == 1
-            print(f"  every datagram the same bytes: {'yes' if same else 'NO'}")
+            print(f"  every frame the same bytes, in the same order: {'yes' if same else 'NO'}")
     finally:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.sendto(b"STOP", ("127.0.0.1", port))

@@ -250,6 +250,9 @@ class VehicleEndpoint:
         self._links = tuple(link for link in links if link is not None)
         self._parsers = {"listen": _new_parser(autopilot.sysid), "out": _new_parser(autopilot.sysid)}
         self._next_due = 0.0  # earliest stream due on any active link, simulated s
+        # While the clock runs periods back to back (sockets not served in between), each link's
+        # telemetry collects in one datagram (up to MAX_DATAGRAM_BYTES), sent by ``flush``.
+        self.hold = False
         self._error_reported = False
         self._utc_set = False  # signing: the timestamp raised to UTC once the GPS has a fix
 
@@ -428,4 +431,11 @@ class VehicleEndpoint:
                     m = built[mid] = make(mid, ap)
                 if m is not None:
                     put(link, mid, m)
-            link.flush()
+            if not self.hold:
+                link.flush()
+
+    def flush(self) -> None:
+        """Send what every link holds (the clock calls it after a run of periods, ``hold``)."""
+        for link in self._links:
+            if link._pending:
+                link.flush()

@@ -98,6 +98,8 @@ class VectorFleet:
         self.RM = np.array([(cc._rdp, cc._rdt, cc._rdy) for cc in c], dtype=float).T.copy()
         self.psi_d = np.array([cc._psi_d for cc in c], dtype=float)
         self.has_prev = np.array([cc._prev_pos is not None for cc in c], dtype=bool)
+        self._uninit = not self.init.all()  # some controller still to initialise from its state
+        self._no_prev = not self.has_prev.all()  # some controller without a previous position
         self.prev = np.array([cc._prev_pos or _ZERO3 for cc in c], dtype=float).T.copy()
         self.age = np.array([cc._age_s for cc in c], dtype=float)
         self.fresh = np.array([cc._fresh for cc in c], dtype=bool)
@@ -211,6 +213,7 @@ class VectorFleet:
         self.HPV = self.HP & self.HV
         self.rate_mode = self.HR & ~self.HY
         self.any_rate_mode = bool(self.rate_mode.any())
+        self.all_yaw_rate = bool((self.HY & self.HR).all())
 
     def _reset_memories(self, i: int, row: Sequence[float] | None) -> None:
         """TrackingController.reset(row) for slot i (the controller object resets itself too)."""
@@ -221,6 +224,7 @@ class VectorFleet:
         self.RM[:, i] = 0.0
         self.psi_d[i] = 0.0
         self.init[i] = False
+        self._uninit = self._no_prev = True
         if row is not None:
             self._initialise(i, row)
 
@@ -233,37 +237,42 @@ class VectorFleet:
 
     def _accept(self, setpoints: Sequence[Setpoint | None], fresh: Sequence[bool]) -> None:
         """VehicleModel.step's engagement and setpoint handling, per vehicle (scalar)."""
-        any_changed = False
+        models, ctrls = self.models, self.ctrls
         ages = None
+        accepted: list[int] = []  # setpoints taken: age 0, fresh
+        changed = False
         for i, sp in enumerate(setpoints):
-            changed = False
-            m = self.models[i]
+            m = models[i]
             if sp is None:
                 if m._engaged:
                     m._engaged = False
                     self.engaged[i] = False
                 continue
             fr = fresh[i]
-            if not m._engaged:
+            reset = not m._engaged
+            if reset:
                 self._reset_memories(i, self.rows[i])  # clears the hold point: read again below
                 m._engaged = True
                 self.engaged[i] = True
-                fr = changed = True
+                fr = True
             if fr:
-                cc = self.ctrls[i]
+                cc = ctrls[i]
                 if ages is None:
                     ages = self.age.tolist()
                 cc._age_s = ages[i]  # the acceleration estimate needs the gap since the last one
                 if cc.set_setpoint(sp):
-                    self.age[i] = 0.0
-                    self.fresh[i] = True
+                    accepted.append(i)
+                    self._read_setpoint(i)
                     changed = True
-                else:
-                    m.rejected_setpoints += 1  # the previous setpoint stays, and so does its age
-            if changed:
+                    continue
+                m.rejected_setpoints += 1  # the previous setpoint stays, and so does its age
+            if reset:
                 self._read_setpoint(i)
-                any_changed = True
-        if any_changed:
+                changed = True
+        if accepted:
+            self.age[accepted] = 0.0
+            self.fresh[accepted] = True
+        if changed:
             self._pack_setpoints()
 
     # --- one step -------------------------------------------------------------------------------------
@@ -287,10 +296,11 @@ class VectorFleet:
         if not all_on:  # memories of vehicles with motors off must not move
             saved = (self.VM.copy(), self.AR.copy(), self.RM.copy(), self.psi_d.copy(), self.age.copy(),
                      self.prev.copy(), self.has_prev.copy(), self.fresh.copy())  # fmt: skip
-        if not self.init.all():
+        if self._uninit:
             rows = self.rows
             for i in np.flatnonzero(~self.init & eng):
                 self._initialise(int(i), rows[i])
+            self._uninit = not self.init.all()
         if self._need_hold:
             rows = self.rows
             for i in sorted(self._need_hold):
@@ -306,13 +316,15 @@ class VectorFleet:
         fresh = self.fresh
         if fresh.any():
             prev = self.prev
-            if not self.has_prev.all():
+            if self._no_prev:
                 prev = np.where(self.has_prev, prev, X - S[1:6:2] * to)
             back = self._vel_ref(age, prev)
             self.VM = np.where(fresh, back, self.VM)
             self.fresh = np.zeros(self.n, dtype=bool)
         self.prev = X.copy()
-        self.has_prev = np.ones(self.n, dtype=bool)
+        if self._no_prev:
+            self.has_prev = np.ones(self.n, dtype=bool)
+            self._no_prev = False
         ryd = self._yaw_rate_ref(S[10], age)
         self.age = np.minimum(age + to, self.age_cap)
         w = self._cascade(vd, ryd)
@@ -323,6 +335,7 @@ class VectorFleet:
             ):
                 cur = getattr(self, arr)
                 cur[..., off] = old[..., off]
+            self._no_prev = not self.has_prev.all()
         return w
 
     def _vel_ref(self, t: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -377,16 +390,21 @@ class VectorFleet:
         to = self.to
         t1a = age + to
         hv = self.hv
-        hy = self.HY
         rate = self.rate
-        ff = np.where(self.HR & (t1a <= hv), rate, 0.0)
         t1 = np.minimum(t1a, hv)
-        psi1 = np.where(hy, self.yaw + rate * t1, self.psi_d)
-        ff = np.where(hy, ff, 0.0)
-        new_psi_d = np.where(hy, wrap_pi_array(psi1), self.psi_d)
-        if self.any_rate_mode:
-            new_psi_d = np.where(self.rate_mode, psi, new_psi_d)
-        self.psi_d = new_psi_d
+        if self.all_yaw_rate:  # a heading and a rate for every vehicle (the autopilot's shaper)
+            ff = np.where(t1a <= hv, rate, 0.0)
+            psi1 = self.yaw + rate * t1
+            self.psi_d = wrap_pi_array(psi1)
+        else:
+            hy = self.HY
+            ff = np.where(self.HR & (t1a <= hv), rate, 0.0)
+            psi1 = np.where(hy, self.yaw + rate * t1, self.psi_d)
+            ff = np.where(hy, ff, 0.0)
+            new_psi_d = np.where(hy, wrap_pi_array(psi1), self.psi_d)
+            if self.any_rate_mode:
+                new_psi_d = np.where(self.rate_mode, psi, new_psi_d)
+            self.psi_d = new_psi_d
         psi0 = psi1 - ff * to
         ryd = (wrap_pi_array(psi1 - psi) - self.k_yaw * wrap_pi_array(psi0 - psi)) / to
         if self.any_rate_mode:

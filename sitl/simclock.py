@@ -73,16 +73,30 @@ class SimClock:
         return self.steps * self.dt_s
 
     def step_all(self, n: int) -> None:
-        """Run ``n`` control periods of every vehicle, unpaced."""
-        if self.fleet is not None:
-            self._step_fleet(n)
-            return
+        """Run ``n`` control periods of every vehicle, unpaced.
+
+        Nothing is received while they run, so each link's telemetry of these periods goes out
+        together (a datagram per link, up to MAX_DATAGRAM_BYTES, in order), after the last one:
+        n datagrams become about n x 200 / 1200 (a hovering vehicle's period is ~200 bytes)."""
         vehicles = self.vehicles
-        for _ in range(n):
+        hold = n > 1
+        if hold:
             for v in vehicles:
-                v.autopilot.step()
-                v.after_step()
-        self.steps += n
+                v.hold = True
+        try:
+            if self.fleet is not None:
+                self._step_fleet(n)
+            else:
+                for _ in range(n):
+                    for v in vehicles:
+                        v.autopilot.step()
+                        v.after_step()
+                self.steps += n
+        finally:
+            if hold:
+                for v in vehicles:
+                    v.hold = False
+                    v.flush()
 
     def _step_fleet(self, n: int) -> None:
         aps = self._aps
