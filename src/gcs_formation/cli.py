@@ -155,6 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 1; 0 = eq. 21's linear corrections)",
     )  # fmt: skip
     s.add_argument(
+        "--forward", action="append", default=None, metavar="URL",
+        help="also relay every vehicle's traffic to another ground station (QGroundControl, MAVProxy) "
+        "at URL (udpout:HOST:PORT, udpin:HOST:PORT, tcp:...), and its commands back; repeatable",
+    )  # fmt: skip
+    s.add_argument(
         "--signing-key-file", default=None, dest="signing_key_file", metavar="FILE",
         help="MAVLink 2 signing with the key in FILE: 64 hex digits, base64 of 32 bytes, or a "
         "passphrase (as MAVProxy's 'signing setup'); default: $GCS_FORMATION_SIGNING_KEY, else off",

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from gcs_formation.mavlink import Endpoint
 from gcs_formation.mission import Mission
 from gcs_formation.station.plan_tick import SEPARATION_BUFFER_M
 from gcs_formation.station.regroup import RegroupRule
@@ -85,6 +86,9 @@ class FlightConfig:
     vehicle_params: dict[str, dict[str, float]] = field(default_factory=lambda: dict(DEFAULT_VEHICLE_PARAMS))
     # MAVLink 2 signing (mavlink/signing.py): the 32-byte secret, or None for none. Never printed.
     signing_key: bytes | None = field(default=None, repr=False)
+    # Other ground stations (QGroundControl, MAVProxy) that get every vehicle's traffic and whose
+    # frames go back to the vehicle they are for (mavlink/forward.py; --forward, repeatable).
+    forward: tuple[Endpoint, ...] = ()
 
 
 def flight_speed_limit(mission: Mission, override_m_s: float | None = None) -> tuple[float, str]:

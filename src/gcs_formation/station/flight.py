@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from gcs_formation.errors import FlightAborted, UserError
-from gcs_formation.mavlink import Endpoint, TlogWriter, parse_connection_list
+from gcs_formation.mavlink import Endpoint, TlogWriter, parse_connection_list, parse_connection_string
 from gcs_formation.mavlink.signing import load_key
 from gcs_formation.mission import Mission, MissionPlan, check_flyable, load_flight_plan, plan_of
 from gcs_formation.simulate_plan import plan_summary
@@ -385,6 +385,9 @@ class Station:
     async def _close(self) -> None:
         """Release everything; each step on its own, so one failure cannot skip the others."""
         self.preflight.release()
+        for fwd in self.preflight.forwarders:
+            with contextlib.suppress(Exception):
+                await fwd.close()
         for v in self.vehicles:
             with contextlib.suppress(Exception):
                 v.close()
@@ -399,6 +402,8 @@ class Station:
             r.links[name] = asdict(link.counters)
         if self.signing is not None:
             r.signing = asdict(self.signing.counters)
+        for fwd in self.preflight.forwarders:
+            r.forwards[fwd.endpoint.text] = asdict(fwd.counters)
         several = self.plan_tick.k > 1
         phase_last = self.ticks.phase_last
         for f, idx in sorted(phase_last):
@@ -463,6 +468,7 @@ def config_from_args(args, **overrides) -> FlightConfig:
             raise UserError(f"--braking-accel must be a number of m/s^2 >= 0 (0 = off), got {braking!r}")
         overrides.setdefault("braking_accel_m_s2", braking or None)
     overrides.setdefault("signing_key", load_key(getattr(args, "signing_key_file", None)))
+    overrides.setdefault("forward", parse_forwards(getattr(args, "forward", None) or ()))
     return FlightConfig(
         rate_hz=float(args.rate),
         max_speed_m_s=max_speed,
@@ -472,12 +478,31 @@ def config_from_args(args, **overrides) -> FlightConfig:
     )
 
 
+def parse_forwards(texts: Sequence[str], vehicles: Sequence[Endpoint] = ()) -> tuple[Endpoint, ...]:
+    """--forward URLs -> endpoints; one that repeats another or a vehicle's is refused (the station
+    keeps the vehicles' ports, each forwarded station gets its own)."""
+    out: list[Endpoint] = []
+    for text in texts:
+        try:
+            ep = parse_connection_string(text)
+        except UserError as e:
+            raise UserError(f"--forward: {e}") from None
+        key = (ep.kind, ep.host, ep.port)
+        for other in (*vehicles, *out):
+            if (other.kind, other.host, other.port) == key:
+                raise UserError(
+                    f"--forward {text!r}: {other.text!r} is already used; each link needs its own port"
+                )
+        out.append(ep)
+    return tuple(out)
+
+
 def run_fly_cli(args) -> int:
     """`gcs-formation fly --vehicles A,B,C --mission FILE [--rate HZ] [--log DIR] ...` -> 0, or raises."""
     mission = load_flight_plan(Path(args.mission))  # first: a bad mission never opens a socket
     endpoints = parse_connection_list(args.vehicles, count=mission.n_vehicles)
     check_rate(mission.formations[0], args.rate)
-    config = config_from_args(args)
+    config = config_from_args(args, forward=parse_forwards(getattr(args, "forward", None) or (), endpoints))
     station = Station(mission, endpoints, Path(args.log) if args.log else default_log_dir(), config)
     try:
         asyncio.run(fly(station))

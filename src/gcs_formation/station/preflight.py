@@ -25,6 +25,7 @@ import numpy as np
 
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import Endpoint, Link, mavlink2
+from gcs_formation.mavlink.forward import Forwarder
 from gcs_formation.mavlink.signing import SigningState
 from gcs_formation.station.context import FlightContext, preflight_failed
 from gcs_formation.station.logbook import Logbook
@@ -58,6 +59,7 @@ class Preflight:
         self.drag = [0.0] * len(self._endpoints)
         self.unsubscribe: list = []  # the clock handlers on the links
         self.background: set[asyncio.Task] = set()  # fire-and-forget requests, kept referenced
+        self.forwarders: list[Forwarder] = []  # --forward: one per other ground station
 
     async def run(self) -> None:
         ctx, cfg, logbook = self._ctx, self._ctx.config, self._logbook
@@ -114,6 +116,13 @@ class Preflight:
             link = Link(ep, tlog=self._logbook.tlog, signing=self.signing, link_id=i)
             await link.open()  # LinkError (a UserError, exit 2): port in use, bad host, refused
             ctx.links.append(link)
+        for ep in cfg.forward:  # at once: the operator sees the vehicles through preflight too
+            fwd = Forwarder(ep, signing=self.signing)
+            for link in ctx.links:
+                fwd.attach(link)
+            await fwd.open()  # LinkError (exit 2): the forwarded station's port in use, bad host
+            self.forwarders.append(fwd)
+            ctx.status.message(f"fly: forwarding every vehicle's traffic to {ep.text}")
         ctx.vehicles = [
             Vehicle(link, name=n, autopilots=FLOWN_AUTOPILOTS)
             for link, n in zip(ctx.links, ctx.names, strict=True)

@@ -76,6 +76,8 @@ class FlightReport:
     # (two names), "t_s", "required_m", "min_clearance_m", "obstacle"} (None: no avoidance task).
     plan: dict | None = None
     separation: dict | None = None
+    # --forward: per forwarded station, its ForwardCounters (frames up, down, refused).
+    forwards: dict[str, dict] = field(default_factory=dict)
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
