@@ -109,7 +109,9 @@ def _command(ap, cmd: int, *params: float):
     assert ack.result == 0, (cmd, ack.result)
 
 
-async def _hover(n: int, sink_port: int, sim_s: float, profile: cProfile.Profile | None) -> dict:
+async def _hover(
+    n: int, sink_port: int, sim_s: float, profile: cProfile.Profile | None, vectorise: str = "auto"
+) -> dict:
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from sitl.launcher import Plan, build_parser, make_vehicles
@@ -124,7 +126,8 @@ async def _hover(n: int, sink_port: int, sim_s: float, profile: cProfile.Profile
         _command(ap, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
         _command(ap, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         _command(ap, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, 2.0)
-    clock = SimClock(eps, math.inf)
+    kw = {"vectorise": {"on": True, "off": False}[vectorise]} if vectorise != "auto" else {}
+    clock = SimClock(eps, math.inf, **kw)
     await clock.run(until_s=8.0)  # take off and settle, not timed
     c0 = sum(ep.autopilot.counters.tx_messages for ep in eps)
     d0 = sum(ep.autopilot.counters.tx_datagrams for ep in eps)
@@ -250,7 +253,7 @@ def _worker(args: argparse.Namespace) -> int:
         out = _flight_hash(args.flight == "on")
     else:
         prof = cProfile.Profile() if args.profile else None
-        out = asyncio.run(_hover(args.n, args.sink, args.sim_s, prof))
+        out = asyncio.run(_hover(args.n, args.sink, args.sim_s, prof, args.vectorise))
         if prof is not None:
             out["groups"] = _grouped(prof)
             st = pstats.Stats(prof)
@@ -304,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sink", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--flight", choices=("on", "off"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--vectorise", choices=("auto", "on", "off"), default="auto", help=argparse.SUPPRESS)
+    ap.add_argument("--no-crossover", action="store_true", help="skip vectorised vs one at a time")
     args = ap.parse_args(argv)
     if args.worker:
         return _worker(args)
@@ -341,6 +346,32 @@ def main(argv: list[str] | None = None) -> int:
                 f"{min(w['alts']):.3f}..{max(w['alts']):.3f}{'  (vectorised)' if w['vectorised'] else ''}",
                 flush=True,
             )
+        if not args.no_crossover:
+            print("\nthis tree, one vehicle at a time vs vectorised (sitl.fleet.VECTOR_MIN_VEHICLES):")
+            for n in (3, 6, 10, 15, 30):
+                sim_s = args.sim_s / 3 if n < 30 else args.sim_s / 6
+                best = {}
+                for _ in range(args.repeat):
+                    for mode in ("off", "on"):
+                        r = _run_worker(
+                            new,
+                            "--n",
+                            str(n),
+                            "--sink",
+                            str(port),
+                            "--sim-s",
+                            str(sim_s),
+                            "--vectorise",
+                            mode,
+                        )
+                        if mode not in best or r["wall"] < best[mode]["wall"]:
+                            best[mode] = r
+                vs = sim_s / 0.01 * n
+                off, on = best["off"]["wall"] / vs * 1e6, best["on"]["wall"] / vs * 1e6
+                print(
+                    f"  {n:3d} vehicles: {off:5.1f} us/vehicle-step one at a time, {on:5.1f} vectorised",
+                    flush=True,
+                )
         if not args.no_profile:
             for n in (3, 100):
                 sim_s = args.sim_s / 3 if n < 30 else args.sim_s / 15

@@ -242,6 +242,8 @@ class Autopilot:
         self.flavour = flavour
         self.home = home
         self.plane = TangentPlane(home)
+        self._geodetic_of: tuple[float, float, float] | None = None  # position of the kept geodetic
+        self._geodetic = (home.lat_deg, home.lon_deg, home.alt_m)
         if readiness is None:
             readiness = px4_profile(ready_delay_s) if flavour.name == "px4" else fast_profile(ready_delay_s)
         self.readiness = readiness
@@ -375,8 +377,13 @@ class Autopilot:
         return int(self.t_s * 1e6)
 
     def geodetic(self) -> tuple[float, float, float]:
-        """(lat deg, lon deg, alt m AMSL) of the vehicle now."""
-        return self.plane.to_geodetic(self.model.position_enu)
+        """(lat deg, lon deg, alt m AMSL) of the vehicle now (kept for the position it is of:
+        GLOBAL_POSITION_INT and GPS_RAW_INT of one period convert once)."""
+        pos = self.model.position_enu
+        if pos != self._geodetic_of:
+            self._geodetic_of = pos
+            self._geodetic = self.plane.to_geodetic(pos)
+        return self._geodetic
 
     # ------------------------------------------------------------------ parameters
     def _limits(self):

@@ -16,8 +16,8 @@ it against the per-vehicle classes to ~1e-12 on random multi-vehicle flights). W
   reads a vehicle (telemetry, the autopilot's logic) reads it as before.
   ``sync_back`` also writes the controller memories back (``detach`` does it).
 
-Why both: numpy costs ~1 us per array operation whatever the size, and one step is ~150 of
-them, so the fleet pays off from ~10 vehicles (``VECTOR_MIN_VEHICLES``); below that the scalar
+Why both: numpy costs ~1 us per array operation whatever the size, and one step is ~250 of
+them, so the fleet pays off from ~20 vehicles (``VECTOR_MIN_VEHICLES``); below that the scalar
 classes are faster (docs/notes-sitl.md, "Speed").
 
 Frames, units and state order are sitl.quadrotor's (ENU z up; the paper's angles).
@@ -33,7 +33,7 @@ import numpy as np
 from sitl.quadrotor import STATE_SIZE
 from sitl.tracking import Setpoint
 
-VECTOR_MIN_VEHICLES = 10  # from this many vehicles the fleet is faster than the scalar classes
+VECTOR_MIN_VEHICLES = 20  # from this many vehicles the fleet is faster (measured: equal at ~20, 1.5x at 30)
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
