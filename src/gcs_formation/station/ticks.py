@@ -21,7 +21,7 @@ import asyncio
 import gc
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -72,6 +72,11 @@ class Ticks:
         self._under_control = False  # land by descending under formation control (flavour), at start
         self._descent_t0: float | None = None
         self._descent_timeout_s = math.inf  # set when the descent starts: its ramp + 15 s, or more
+        # Called after each tick's logs with (t, x_now (3k, 3) world ENU m, the formations' outputs,
+        # the separation now or None): the live view (fly --live). Must be quick and must not await.
+        self.on_tick: list[
+            Callable[[float, np.ndarray, list[TickOutput], SeparationStatus | None], None]
+        ] = []
 
     async def run(self) -> None:
         # A full (generation 2) collection walks every object the process holds: 11-50 ms here,
@@ -404,6 +409,8 @@ class Ticks:
         self._x_now = x_now
         outs = pt.observe(t, x_now, cmd)
         self._log_tick(t, x_now, outs, cmd, sep)
+        for observer in self.on_tick:
+            observer(t, x_now, outs, sep)
         self._last = outs
         if not descending:  # the descent's ticks are logged, not a phase's end
             for f, out in enumerate(outs):
