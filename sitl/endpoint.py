@@ -153,9 +153,16 @@ class Link(LinkContext):
         mav.seq = (mav.seq + 1) & 0xFF
         self._add(b)
 
-    def queue_payload(self, kind: wire.Kind, payload: bytes) -> None:
-        """Frame a payload (unsigned: the vehicle has no key) with this link's sequence number and
-        add it to the pending datagram; the same bytes as ``queue`` of the message."""
+    def queue_message(self, msg_id: int, msg) -> None:
+        """``queue(msg)`` (``msg_id`` is its id: the signature of ``queue_payload``)."""
+        self.queue(msg)
+
+    def queue_payload(self, msg_id: int, payload: bytes) -> None:
+        """Frame message ``msg_id``'s payload (unsigned: the vehicle has no key) with this link's
+        sequence number and add it to the pending datagram; the same bytes as ``queue``."""
+        kind = wire.KINDS.get(msg_id)
+        if kind is None:
+            kind = wire.kind(msg_id)
         mav = self.mav
         b = wire.frame(kind, payload, mav.seq, mav.srcSystem, mav.srcComponent)
         mav.seq = (mav.seq + 1) & 0xFF
@@ -192,15 +199,6 @@ class Link(LinkContext):
             return
         c.tx_datagrams += 1
         c.tx_messages += n
-
-
-def _queue_message(link: Link, mid: int, msg) -> None:
-    link.queue(msg)
-
-
-def _queue_payload(link: Link, mid: int, payload: bytes) -> None:
-    k = wire.KINDS.get(mid)
-    link.queue_payload(k if k is not None else wire.kind(mid), payload)
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -420,10 +418,10 @@ class VehicleEndpoint:
         ap = self.autopilot
         if self.signed:  # pymavlink signs: message objects, built once for all links
             built: dict = {}
-            make, put = build_message, _queue_message
+            make, put = build_message, Link.queue_message
         else:
             built = {} if payloads is None else payloads
-            make, put = build_payload, _queue_payload
+            make, put = build_payload, Link.queue_payload
         for link, due in jobs:
             for mid in due:
                 m = built.get(mid, built)

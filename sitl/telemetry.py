@@ -154,7 +154,7 @@ def _u16(n: int) -> int:
 
 
 def _heading_cdeg(ap: Autopilot) -> int:
-    yaw_ned = frames.yaw_enu_to_ned(ap.model.yaw_enu_rad)
+    yaw_ned = frames.yaw_enu_to_ned(ap.model.state[10])  # psi
     return round(math.degrees(yaw_ned) * 100.0) % 36000
 
 
@@ -257,9 +257,8 @@ def _local_position_ned(ap: Autopilot) -> tuple | None:
     # ArduCopter: only once the EKF has a position (it uses GPS); PX4: once it is valid.
     if not (ap.ready if _ardupilot(ap) else ap.origin_set):
         return None
-    x, y, z = frames.enu_to_ned(ap.model.position_enu)
-    vx, vy, vz = frames.enu_to_ned(ap.model.velocity_enu)
-    return (ap.time_boot_ms, x, y, z, vx, vy, vz)
+    s = ap.model.state  # frames.enu_to_ned of the position and the velocity, from the state
+    return (ap.time_boot_ms, s[2], s[0], -s[4], s[3], s[1], -s[5])
 
 
 def _global_position_int(ap: Autopilot) -> tuple | None:
@@ -271,7 +270,8 @@ def _global_position_int(ap: Autopilot) -> tuple | None:
     rel = alt - ap.home.alt_m if ap.origin_set else 0.0
     if not ap.gps_fixed:
         lat = lon = alt = 0.0
-    vn, ve, vd = frames.enu_to_ned(ap.model.velocity_enu)
+    s = ap.model.state
+    vn, ve, vd = s[3], s[1], -s[5]  # frames.enu_to_ned of the velocity
     return (
         ap.time_boot_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(rel * 1000.0),
         _clip_i16(vn * 100.0), _clip_i16(ve * 100.0), _clip_i16(vd * 100.0), _heading_cdeg(ap),

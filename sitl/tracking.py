@@ -390,7 +390,10 @@ class TrackingController:
             self._fresh = False
         self._prev_pos = (x, y, z)
         ryd = self._yaw_rate_ref(state, sp)
-        self._age_s = min(age + to, max(g.ff_horizon_s, g.estimate_max_gap_s) + to)
+        cap = g.estimate_max_gap_s if g.estimate_max_gap_s > g.ff_horizon_s else g.ff_horizon_s
+        cap += to  # min(age + to, max(ff_horizon, estimate_max_gap) + to), as the builtins pick
+        age += to
+        self._age_s = cap if cap < age else age
         return self._cascade(state, vdx, vdy, vdz, self._vdx, self._vdy, self._vdz, ryd)
 
     def _vel_ref(
@@ -486,10 +489,12 @@ class TrackingController:
             self._psi_d = psi  # rate mode: no yaw angle reference to wind up
             return rate
         if yaw is not None:
-            ff = rate if rate is not None and self._age_s + to <= g.ff_horizon_s else 0.0
-            t1 = min(self._age_s + to, g.ff_horizon_s)
+            t1, hz = self._age_s + to, g.ff_horizon_s
+            ff = rate if rate is not None and t1 <= hz else 0.0
+            if hz < t1:  # min(t1, hz), as the builtin picks
+                t1 = hz
             psi1 = yaw + (rate * t1 if rate is not None else 0.0)
-            self._psi_d = wrap_pi(psi1)
+            self._psi_d = psi1 if -_PI < psi1 <= _PI else wrap_pi(psi1)
         else:
             psi1 = self._psi_d
             ff = 0.0

@@ -96,6 +96,11 @@ class VehicleModel:
             self._fleet.params_changed(self._slot)
 
     @property
+    def state(self) -> list[float]:
+        """The 12-value state itself (sitl.quadrotor's order; not a copy: read it, do not keep it)."""
+        return self.quad._s
+
+    @property
     def position_enu(self) -> tuple[float, float, float]:
         """m from home, ENU."""
         return self.quad.position_enu
