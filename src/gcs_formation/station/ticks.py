@@ -72,6 +72,7 @@ class Ticks:
         self._under_control = False  # land by descending under formation control (flavour), at start
         self._descent_t0: float | None = None
         self._descent_timeout_s = math.inf  # set when the descent starts: its ramp + 15 s, or more
+        self._logged_t = -math.inf  # mission time of the last row logged
         # Called after each tick's logs with (t, x_now (3k, 3) world ENU m, the formations' outputs,
         # the separation now or None): the live view (fly --live). Must be quick and must not await.
         self.on_tick: list[
@@ -427,6 +428,11 @@ class Ticks:
         cmd: PlanCommand,
         sep: SeparationStatus | None,
     ) -> None:
+        if t <= self._logged_t:
+            # Mission time did not advance since the last row (the vehicles' clocks stalled, e.g. a
+            # starved emulator): the tick is flown, but the logs keep one row per instant.
+            return
+        self._logged_t = t
         csvs, names, obstacle_name = self._logbook.csvs, self._ctx.names, self._separation.obstacle_name
         if len(csvs) == len(outs):
             for f, (w, out) in enumerate(zip(csvs, outs, strict=True)):
