@@ -312,12 +312,24 @@ async def test_page_in_chromium_shows_the_flight():
     from playwright.async_api import async_playwright
 
     errors: list[str] = []
-    async with serving() as (view, _):
+    async with serving() as (view, port):
         with Publisher(view, hz=200, speedup=10.0) as pub:
             async with async_playwright() as playwright:
                 browser, page = await _open_page(playwright, view.url, errors)
                 rate = await _rate(page, 3.0)
                 seen = await page.evaluate(_READ_PAGE)
+                # The view stops (1001) and starts again on the same port: the page reconnects.
+                await view.stop()
+                await page.wait_for_function("() => !window.liveState.connected", timeout=5_000)
+                count = await page.evaluate("window.liveState.frames")
+                again = LiveView(port=port, plan=synthetic_plan())
+                await again.start()
+                with Publisher(again, hz=200):
+                    await page.wait_for_function(
+                        f"() => window.liveState.connected && window.liveState.frames > {count + 5}",
+                        timeout=10_000,
+                    )
+                await again.stop()
                 await browser.close()
         assert errors == []
         assert 10 <= rate <= 20 * 1.05 + 0.5, rate  # at most max_rate_hz, whatever the speed-up

@@ -324,11 +324,18 @@ function niceStep(raw) {
 }
 
 // -- the connection --------------------------------------------------------------------------
-function connect(delay_ms) {
+let retryMs = 1000; // after a close: 1, 2, 4, 8, 10, 10 ... s; back to 1 s once connected
+
+function connect() {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
   const ws = new WebSocket(`${scheme}://${location.host}/ws`);
   const conn = $("conn");
-  ws.onopen = () => { liveState.connected = true; conn.textContent = "connected"; conn.className = "conn up"; };
+  ws.onopen = () => {
+    retryMs = 1000;
+    liveState.connected = true;
+    conn.textContent = "connected";
+    conn.className = "conn up";
+  };
   ws.onmessage = (event) => {
     const message = JSON.parse(event.data);
     if (message.type === "plan") {
@@ -342,10 +349,11 @@ function connect(delay_ms) {
   };
   ws.onclose = (event) => {
     liveState.connected = false;
-    conn.textContent = event.code === 1001 ? "flight over: disconnected" : "disconnected, retrying";
+    conn.textContent = event.code === 1001 ? "closed by the station, retrying" : "disconnected, retrying";
     conn.className = "conn down";
-    setTimeout(() => connect(Math.min(delay_ms * 2, 10000)), delay_ms);
+    setTimeout(connect, retryMs);
+    retryMs = Math.min(retryMs * 2, 10000);
   };
 }
 
-connect(1000);
+connect();
