@@ -155,6 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 1; 0 = eq. 21's linear corrections)",
     )  # fmt: skip
     s.add_argument(
+        "--live", default=None, metavar="[HOST:]PORT",
+        help="serve a read-only live view of the flight at http://HOST:PORT/ (default host 127.0.0.1; "
+        "PORT 0: any free port, printed)",
+    )  # fmt: skip
+    s.add_argument(
         "--forward", action="append", default=None, metavar="URL",
         help="also relay every vehicle's traffic to another ground station (QGroundControl, MAVProxy) "
         "at URL (udpout:HOST:PORT, udpin:HOST:PORT, tcp:...), and its commands back; repeatable",
@@ -177,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     s.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot")
     s.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    s.add_argument(
+        "--live", default=None, metavar="[HOST:]PORT",
+        help="serve a read-only live view of the flight at http://HOST:PORT/ (default host 127.0.0.1)",
+    )  # fmt: skip
     s.set_defaults(func=_cmd_demo)
 
     s = sub.add_parser(

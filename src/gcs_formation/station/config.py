@@ -89,6 +89,8 @@ class FlightConfig:
     # Other ground stations (QGroundControl, MAVProxy) that get every vehicle's traffic and whose
     # frames go back to the vehicle they are for (mavlink/forward.py; --forward, repeatable).
     forward: tuple[Endpoint, ...] = ()
+    # The live view (station/live.py, --live [HOST:]PORT): (host, port), None for none.
+    live: tuple[str, int] | None = None
 
 
 def flight_speed_limit(mission: Mission, override_m_s: float | None = None) -> tuple[float, str]:

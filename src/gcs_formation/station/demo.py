@@ -33,6 +33,7 @@ from gcs_formation.station.flight import (
     fly,
     summary_lines,
 )
+from gcs_formation.station.live import parse_live_address
 
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), deg, deg, m AMSL
 DEFAULT_START_ENU = ((0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0, 3.0, 0.0))  # when the mission has none
@@ -224,7 +225,11 @@ def run_demo_cli(args) -> int:
     holder: dict[str, Station] = {}
 
     async def main() -> None:
-        await run_demo(mission, speedup=speedup, flavour=args.flavour, out_dir=out_dir, holder=holder)
+        live = getattr(args, "live", None)
+        config = FlightConfig(live=parse_live_address(live)) if live is not None else None
+        await run_demo(
+            mission, speedup=speedup, flavour=args.flavour, out_dir=out_dir, config=config, holder=holder
+        )
 
     try:
         asyncio.run(main())

@@ -56,6 +56,7 @@ from gcs_formation.station.context import EXIT_PREFLIGHT, FlightContext, Preflig
 from gcs_formation.station.context import Abort as _Abort
 from gcs_formation.station.landing import Landing
 from gcs_formation.station.launch import Launch
+from gcs_formation.station.live import StationLive, parse_live_address
 from gcs_formation.station.logbook import TLOG_NAME, Logbook
 from gcs_formation.station.params import FlightParams
 from gcs_formation.station.plan_tick import PlanTick
@@ -194,6 +195,9 @@ class Station:
         self.landing = Landing(ctx, self.logbook, self.params, self._signal_event)
         self.launch = Launch(ctx, self.landing)
         self.ticks = Ticks(ctx, self.plan_tick, self.logbook, self.separation, self.speed_limit_m_s)
+        self.live = StationLive(ctx, self.plan_tick, *cfg.live) if cfg.live is not None else None
+        if self.live is not None:
+            self.ticks.on_tick.append(self.live.on_tick)
 
     # What callers and tests reach: the rooms' state under the station's names.
     links = property(lambda self: self.context.links)
@@ -364,6 +368,10 @@ class Station:
         raise Interrupted(f"{name} during {stage}; {self._landing_summary}", signum)
 
     async def _flight(self) -> None:
+        if self.live is not None:
+            url = await self.live.start()
+            self.report.live_url = url
+            self.status.message(f"fly: live view at {url} (read-only)")
         for name, step in (
             ("preflight", self._preflight),
             ("launch", self.launch.run),
@@ -371,8 +379,12 @@ class Station:
             ("landing", self._land),
         ):
             t = time.monotonic()
+            if self.live is not None:
+                self.live.stage(name)
             await step()
             self.report.wall_s[name] = round(time.monotonic() - t, 3)
+        if self.live is not None:
+            self.live.stage("landed")
 
     async def _preflight(self) -> None:
         await self.preflight.run()
@@ -385,6 +397,9 @@ class Station:
     async def _close(self) -> None:
         """Release everything; each step on its own, so one failure cannot skip the others."""
         self.preflight.release()
+        if self.live is not None:
+            with contextlib.suppress(Exception):
+                await self.live.stop()
         for fwd in self.preflight.forwarders:
             with contextlib.suppress(Exception):
                 await fwd.close()
@@ -469,6 +484,8 @@ def config_from_args(args, **overrides) -> FlightConfig:
         overrides.setdefault("braking_accel_m_s2", braking or None)
     overrides.setdefault("signing_key", load_key(getattr(args, "signing_key_file", None)))
     overrides.setdefault("forward", parse_forwards(getattr(args, "forward", None) or ()))
+    live = getattr(args, "live", None)
+    overrides.setdefault("live", parse_live_address(live) if live is not None else None)
     return FlightConfig(
         rate_hz=float(args.rate),
         max_speed_m_s=max_speed,

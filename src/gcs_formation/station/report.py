@@ -78,6 +78,7 @@ class FlightReport:
     separation: dict | None = None
     # --forward: per forwarded station, its ForwardCounters (frames up, down, refused).
     forwards: dict[str, dict] = field(default_factory=dict)
+    live_url: str | None = None  # --live: the page's address
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
