@@ -2,8 +2,10 @@
 
 ``sitl.quadrotor.Quadrotor`` and ``sitl.tracking.TrackingController`` are the reference, one
 vehicle each, in scalar ``math``. ``VectorFleet`` runs the same arithmetic, in the same order,
-on arrays of shape (k, N) with one column per vehicle (``tests/test_sitl_vectorised.py`` checks
-it against the per-vehicle classes to ~1e-12 on random multi-vehicle flights). What differs:
+on arrays of shape (k, N) with one column per vehicle: ``tests/test_sitl_vectorised.py`` flies
+random multi-vehicle scenarios both ways, bit for bit the same when both use numpy's ``hypot``
+(CPython's rounds correctly, libm's may be 1 ulp off), within 1e-10 of the state as they run.
+What differs:
 
 * branches become masks (``np.where``), and what is rare (a vehicle touching the ground, a
   controller (re)initialised, a hold point latched, a vehicle with its motors off) is done for
@@ -12,9 +14,10 @@ it against the per-vehicle classes to ~1e-12 on random multi-vehicle flights). W
   acceleration estimate, hold latch: scalar, a few times a second), and the fleet copies what
   it decided into its arrays;
 * the state lives in the fleet's arrays while the fleet runs; after every step each vehicle's
-  ``Quadrotor`` gets its state row (a list of floats) and contact flags back, so everything that
-  reads a vehicle (telemetry, the autopilot's logic) reads it as before.
-  ``sync_back`` also writes the controller memories back (``detach`` does it).
+  ``Quadrotor`` gets its state row (a list of floats) and its ``landed`` flag back, so
+  everything that reads a vehicle (telemetry, the autopilot's logic) reads it as before. The
+  rest (contact flags, last input, the controller memories) goes back with ``sync_back``
+  (``detach`` does it, and the vehicles can then step on their own again).
 
 Why both: numpy costs ~1 us per array operation whatever the size, and one step is ~250 of
 them, so the fleet pays off from ~20 vehicles (``VECTOR_MIN_VEHICLES``); below that the scalar
@@ -30,7 +33,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sitl.quadrotor import STATE_SIZE
 from sitl.tracking import Setpoint
 
 VECTOR_MIN_VEHICLES = 20  # from this many vehicles the fleet is faster (measured: equal at ~20, 1.5x at 30)
@@ -612,7 +614,3 @@ class VectorFleet:
         self.sync_back()
         for m in self.models:
             m._fleet, m._slot = None, -1
-
-    @staticmethod
-    def state_size() -> int:
-        return STATE_SIZE
