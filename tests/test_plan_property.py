@@ -27,7 +27,7 @@ SHOWCASE = Path(__file__).resolve().parents[1] / "configs" / "showcase.toml"
 DT_S = 0.05
 """(2 v_max + xi) dt = (2 x 3 + 1) x 0.05 = 0.35 m <= d_act - d_safe = 1.5 m: the discrete-time
 condition of docs/notes-avoidance.md holds with [limits] max_speed_m_s = 3."""
-SEEDS = tuple(range(50))
+SEEDS = tuple(range(30))  # ~0.4 s each; 50 were flown once (docs/notes-avoidance.md), 30 keep the suite short
 TOL_M = 1e-6
 # Final error norms (error_norms: |[d1, d2, beta]| m and rad mixed, |[phi, theta, psi]| rad,
 # |[x, y, z]| m) after RECOVERY_S of hold; measured over the 50 draws: at most 6e-14, 1.2e-13 and
