@@ -75,6 +75,8 @@ __all__ = [
 
 
 _ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+_FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED
+_ZERO3 = (0.0, 0.0, 0.0)
 _CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _FORCE_ARM_MAGIC = 21196
 _DONE = object()  # command_long: the vehicle's state showed the command done
@@ -159,7 +161,10 @@ class Vehicle:
         self._vehicle_time_last_s = -math.inf  # vehicle_time_s never returns less (but for reboots)
         self._rate_anchor: tuple[int, float] | None = None
 
-        self._snapshot: Snapshot | None = None
+        self._snap: Snapshot | None = None
+        # The latest GLOBAL_POSITION_INT not yet turned into ``_snap`` (done when first read: the
+        # tick reads 20 times a second, positions come 50 times).
+        self._snap_pending: GlobalPosition | None = None
         self.disarmed_snapshot: Snapshot | None = None  # the position when it last disarmed
         self._param_types: dict[str, int] = {}
         self._param_waiters: dict[str, list[asyncio.Future[float]]] = {}
@@ -269,16 +274,26 @@ class Vehicle:
             self.sim_rate = (g.time_boot_ms - a[0]) * 1e-3 / (now - a[1])
             self._rate_anchor = (g.time_boot_ms, now)
         if self.frame is not None:
-            self._update_snapshot(g)
+            self._snap_pending = g
 
     def _update_snapshot(self, g: GlobalPosition) -> None:
-        self._snapshot = Snapshot(
+        self._snap_pending = None
+        self._snap = Snapshot(
             system_id=self.system_id or 0,
             position_enu_m=self.frame.point_to_enu(g.lat_deg, g.lon_deg, g.alt_amsl_m),
             velocity_enu_mps=swap_enu_ned(*g.velocity_ned_mps),
             time_boot_s=g.time_boot_ms * 1e-3,
             received_s=g.received_s,
         )
+
+    @property
+    def _snapshot(self) -> Snapshot | None:
+        """The latest position in the common frame (``snapshot()``), made from the latest
+        GLOBAL_POSITION_INT when first read after it arrived."""
+        g = self._snap_pending
+        if g is not None:
+            self._update_snapshot(g)
+        return self._snap
 
     def _on_local_position(self, m: MAVLinkMessage) -> None:
         self.time_boot_ms = m.time_boot_ms
@@ -848,19 +863,18 @@ class Vehicle:
         x, y, z = position_ned_m
         vx, vy, vz = velocity_ned_mps
         ax, ay, az = accel_ned_mps2
-        return link.send(
-            link.mav.set_position_target_local_ned_encode(
-                int((now - self._t0) * 1000.0) & 0xFFFFFFFF,
-                sid,
-                self.component_id,
-                mavlink2.MAV_FRAME_LOCAL_NED,
-                type_mask,
-                x, y, z, vx, vy, vz, ax, ay, az,
-                yaw_rad,
-                yaw_rate_rad_s,
-            ),
+        # Packed by hand: the bytes of link.send(mav.set_position_target_local_ned_encode(...)).
+        frame = link.codec.encode_set_position_target_local_ned(
+            int((now - self._t0) * 1000.0) & 0xFFFFFFFF,
             sid,
+            self.component_id,
+            _FRAME_LOCAL_NED,
+            type_mask,
+            x, y, z, vx, vy, vz, ax, ay, az,
+            yaw_rad,
+            yaw_rate_rad_s,
         )  # fmt: skip
+        return link.send_raw(frame, sid)
 
     def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw: float | None = None) -> bool:
         """Velocity setpoint, m/s NED (type_mask 3527; 2503 with ``yaw``, rad from north)."""
@@ -883,11 +897,14 @@ class Vehicle:
         """Common-frame ENU velocity (and optional acceleration) -> the vehicle's NED setpoint.
 
         Velocities do not depend on the frame origin, so no per-vehicle offset is needed."""
-        v_ned = swap_enu_ned(*(float(x) for x in velocity_enu_mps))
+        ve, vn, vu = velocity_enu_mps
+        v_ned = (float(vn), float(ve), -float(vu))  # swap_enu_ned
+        self._keepalive_stream = None
         if accel_enu_mps2 is None:
-            return self.send_setpoint_ned(MASK_VELOCITY, velocity_ned_mps=v_ned)
-        a_ned = swap_enu_ned(*(float(x) for x in accel_enu_mps2))
-        return self.send_setpoint_ned(MASK_VELOCITY_ACCEL, velocity_ned_mps=v_ned, accel_ned_mps2=a_ned)
+            return self._send_setpoint(MASK_VELOCITY, _ZERO3, v_ned, _ZERO3, 0.0, 0.0)
+        ae, an, au = accel_enu_mps2
+        a_ned = (float(an), float(ae), -float(au))
+        return self._send_setpoint(MASK_VELOCITY_ACCEL, _ZERO3, v_ned, a_ned, 0.0, 0.0)
 
     def _keepalive_period_s(self) -> float:
         # The autopilot's timeouts run on its own clock: at speed-up S send S times as often.
