@@ -12,6 +12,7 @@ one-formation run writes ``formation.csv`` exactly as before.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import time
@@ -50,11 +51,18 @@ class FormationLog:
         return self.x.reshape(-1, 3, 3)
 
 
+def _floats(v: Sequence[float]) -> list[float]:
+    """v's values as Python floats, flattened (the tick hands arrays of 9)."""
+    if isinstance(v, np.ndarray):
+        return v.ravel().tolist() if v.ndim != 1 else v.tolist()
+    return np.ravel(v).tolist()
+
+
 def _format_row(t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequence[float]) -> str:
-    values = [float(t_s), *np.ravel(x).tolist(), *np.ravel(q).tolist(), *np.ravel(q_d).tolist()]
+    values = [float(t_s), *_floats(x), *_floats(q), *_floats(q_d)]
     if len(values) != _N_COLUMNS:
         raise ValueError(f"formation CSV row needs 1 + 9 + 9 + 9 values, got {len(values)}")
-    return ",".join(repr(v) for v in values) + "\n"  # repr: shortest text that round-trips exactly
+    return ",".join(map(repr, values)) + "\n"  # repr: shortest text that round-trips exactly
 
 
 class _CsvRowWriter:
@@ -248,6 +256,7 @@ class SeparationLog:
     obstacle: list[str | None]
 
 
+@functools.lru_cache(maxsize=1024)  # the same few names every tick
 def _text_field(name: str | None) -> str:
     """A name as one CSV field on one line: control characters escaped, quoted if it must be."""
     if name is None:

@@ -134,23 +134,29 @@ class PlanTick:
         x = np.asarray(x_enu, dtype=float).reshape(self.n_vehicles, 3)
         if self.avoidance is None:
             c = self.ticks[0].command(t_s, x.reshape(9), lookahead_s)
-            acc = None if c.accel_enu is None else np.tile(c.accel_enu, (3, 1))
+            a = c.accel_enu
+            acc = None if a is None else np.array((a, a, a))  # every vehicle's, (3, 3)
             return PlanCommand(c.velocity_enu, acc, (c,), None, c.clamped)
-        refs = self.references(t_s + lookahead_s)
-        out = self.avoidance.step(x, np.array([r.q_d for r in refs]), np.array([r.qdot_d for r in refs]))
+        refs = [tk._reference(t_s + lookahead_s) for tk in self.ticks]  # (Reference, floats...)
+        out = self.avoidance.step(x, np.array([r[1] for r in refs]), np.array([r[2] for r in refs]))
         v = out.xdot_d.reshape(self.n_vehicles, 3).copy()
         acc = np.zeros((self.n_vehicles, 3)) if self.accel_feedforward else None
         deflected = {vh // 3 for row in out.active for vh in row.vehicles}
-        for f, (tk, ref) in enumerate(zip(self.ticks, refs, strict=True)):
+        scales = out.speed_scale.tolist()
+        lead = self.lead_s
+        for f, (tk, (_, _, _, qddot)) in enumerate(zip(self.ticks, refs, strict=True)):
             if acc is None or f in deflected:
                 continue
-            a = np.array(ref.qddot_d[0:3], dtype=float) * float(out.speed_scale[f])
-            norm = math.sqrt(float(a @ a))
+            s = scales[f]
+            ax, ay, az = qddot[0] * s, qddot[1] * s, qddot[2] * s
+            norm = math.sqrt(ax * ax + ay * ay + az * az)
             if norm > tk.max_accel_m_s2:
-                a *= tk.max_accel_m_s2 / norm
-            acc[3 * f : 3 * f + 3] = a
-            if self.lead_s:
-                v[3 * f : 3 * f + 3] += self.lead_s * a
+                c = tk.max_accel_m_s2 / norm
+                ax, ay, az = ax * c, ay * c, az * c
+            acc[3 * f : 3 * f + 3] = (ax, ay, az)
+            if lead:
+                v[3 * f : 3 * f + 3] += (lead * ax, lead * ay, lead * az)
+        refs = [r[0] for r in refs]
         clamped = limit_speed(v, self.max_speed_m_s)
         formations = tuple(
             Command(

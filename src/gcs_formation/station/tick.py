@@ -13,10 +13,19 @@ rigidly with the centroid, so a_c is every robot's acceleration; in a positionin
 while the centroid altitude is floored) the mission gives 0.
 
 No I/O, no clock: the station calls ``compute`` and sends the result.
+
+Speed (docs/notes-station.md, "Speed"): a tick's numbers are a few dozen floats, where numpy's
+per-call overhead costs more than the arithmetic. So the mission reference is evaluated with plain
+floats (``_PhaseTable``, the same operations as ``Mission.reference``), the braking curve's
+feed-forward (eq. 21 at zero error) is the centroid rate itself whenever the shape and orientation
+references are constant (as in every mission) instead of a second eq. 21, and the log view's
+direct map is ``_direct_floats``; each gives the numbers of the numpy code it stands for
+(tests/test_station_tick_fast.py).
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -24,15 +33,86 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs_formation.formation import ControlOutput, NullSpaceController, direct, wrap_angle
-from gcs_formation.formation.braking import braking_scale
-from gcs_formation.formation.priority import saturate
+from gcs_formation.formation.braking import sqrt_curve
+from gcs_formation.formation.geometry import frame_is_defined, wrap_scalar
 from gcs_formation.mission import Mission, Reference
 from gcs_formation.station.safety import limit_speed
+
+_ZEROS9 = (0.0,) * 9
+_ZERO_RATES = np.zeros(9)
+_ZERO_RATES.flags.writeable = False  # shared by every reference whose rates are all zero
 
 
 def _ro(a: NDArray[np.float64]) -> NDArray[np.float64]:
     a.flags.writeable = False
     return a
+
+
+class _PhaseTable:
+    """``Mission.reference(t, min_altitude_m=floor)`` with plain floats: the same sums and products
+    in the same order (``SinusoidTerm``, ``AxisSignal``), the same floor; -> (phase index, q_d,
+    qdot_d, qddot_d) as lists of 9 floats."""
+
+    def __init__(self, mission: Mission, floor_m: float | None) -> None:
+        self._mission = mission
+        self._starts = [p.start_s for p in mission.phases]
+        self._phases = []
+        for p in mission.phases:
+            axes = tuple(
+                (float(a.constant_m), tuple((t.amplitude_m, t.omega_rad_s, t.phase_rad, t.kind == "sin")
+                                            for t in a.terms))
+                for a in (p.centroid.x, p.centroid.y, p.centroid.z)
+            )  # fmt: skip
+            floor = None if floor_m is None else floor_m + p.depth_below_centroid_m
+            self._phases.append((axes, p.q1_d.tolist(), p.centroid_feedforward, floor))
+
+    def evaluate(self, t_s: float) -> tuple[int, list[float], list[float], list[float]]:
+        if not math.isfinite(t_s) or t_s < 0.0:
+            self._mission.phase_index(t_s)  # its ValueError
+        i = bisect.bisect_right(self._starts, t_s) - 1
+        axes, q1, feedforward, floor = self._phases[i]
+        p, v, a = [], [], []
+        for const, terms in axes:
+            x, dx, ddx = const, 0.0, 0.0
+            for amp, w, ph, is_sin in terms:
+                arg = w * t_s + ph
+                s, c = math.sin(arg), math.cos(arg)
+                if is_sin:
+                    x, dx, ddx = x + amp * s, dx + amp * w * c, ddx + -amp * w * w * s
+                else:
+                    x, dx, ddx = x + amp * c, dx + -amp * w * s, ddx + -amp * w * w * c
+            p.append(x)
+            v.append(dx)
+            a.append(ddx)
+        if not feedforward:
+            v, a = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        if floor is not None and p[2] < floor:
+            p[2], v[2], a[2] = floor, 0.0, 0.0
+        return i, p + q1, v + [0.0] * 6, a + [0.0] * 6
+
+
+def _direct_floats(x: list[float]) -> list[float] | None:
+    """``formation.direct`` of x (9 floats) with plain floats, the same operations in the same order
+    (measure_frame, direct_with_frame: numpy's 3-vector dot products are sequential sums); None
+    where the frame is not defined (``direct`` then takes the identity frame)."""
+    x1, y1, z1, x2, y2, z2, x3, y3, z3 = x
+    pfx, pfy, pfz = (x1 + x2 + x3) / 3.0, (y1 + y2 + y3) / 3.0, (z1 + z2 + z3) / 3.0
+    ax, ay, az = x2 - x1, y2 - y1, z2 - z1
+    bx, by, bz = x3 - x1, y3 - y1, z3 - z1
+    d1 = math.sqrt(ax * ax + ay * ay + az * az)
+    d2 = math.sqrt(bx * bx + by * by + bz * bz)
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    nu = math.sqrt(nx * nx + ny * ny + nz * nz)
+    ux, uy, uz = x1 - pfx, y1 - pfy, z1 - pfz
+    s3 = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if not frame_is_defined(d1, d2, nu, s3):
+        return None
+    Xx, Xy, Xz = ux / s3, uy / s3, uz / s3
+    Zx, Zy, Zz = nx / nu, ny / nu, nz / nu
+    Yz = Zx * Xy - Zy * Xx
+    beta = math.atan2(nu, ax * bx + ay * by + az * bz)
+    phi, theta, psi = math.atan2(Yz, Zz), math.atan2(-Xz, math.hypot(Xx, Xy)), math.atan2(Xy, Xx)
+    return [pfx, pfy, pfz, d1, d2, beta, phi, theta, psi]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -100,6 +180,7 @@ class FormationTick:
         )
         self._gain = float(max(mission.lambda1.max(), mission.lambda2.max()))
         self._floor = mission.min_altitude_m
+        self._table = _PhaseTable(mission, self._floor)
         self._descent: tuple[float, float, float, float] | None = None  # t0, z0, rate, z_end
         self.max_accel_m_s2 = mission.flight_max_accel_m_s2
 
@@ -111,18 +192,25 @@ class FormationTick:
     def reference(self, t_s: float) -> Reference:
         """The flight's reference at mission time ``t_s``: the mission's, centroid z floored; during
         a controlled descent (``descend``) the centroid altitude ramps down instead."""
+        return self._reference(t_s)[0]
+
+    def _reference(self, t_s: float) -> tuple[Reference, list[float], list[float], list[float]]:
+        """``reference(t_s)`` and its q_d, qdot_d, qddot_d as lists of floats."""
         end = self.mission.end_s
-        ref = self.mission.reference(min(t_s, end), min_altitude_m=self._floor)
+        t = min(t_s, end)
+        i, q_d, qdot_d, qddot_d = self._table.evaluate(t)
         if t_s > end:  # past the end the formation holds where the mission ended, not its last path
-            z = np.zeros(9)
-            ref = Reference(ref.t_s, ref.phase_index, ref.phase_name, ref.q_d, _ro(z), _ro(z.copy()))
-        if self._descent is None:
-            return ref
-        t0, z0, rate, z_end = self._descent
-        z = max(z_end, z0 - rate * (t_s - t0))
-        q_d, qdot_d, qddot_d = ref.q_d.copy(), ref.qdot_d.copy(), ref.qddot_d.copy()
-        q_d[2], qdot_d[2], qddot_d[2] = z, (-rate if z > z_end else 0.0), 0.0
-        return Reference(ref.t_s, ref.phase_index, ref.phase_name, _ro(q_d), _ro(qdot_d), _ro(qddot_d))
+            qdot_d, qddot_d = list(_ZEROS9), list(_ZEROS9)
+        if self._descent is not None:
+            t0, z0, rate, z_end = self._descent
+            z = max(z_end, z0 - rate * (t_s - t0))
+            q_d[2], qdot_d[2], qddot_d[2] = z, (-rate if z > z_end else 0.0), 0.0
+        ref = Reference(
+            float(t), i, self.mission.phases[i].name, _ro(np.array(q_d)),
+            _ro(np.array(qdot_d)) if any(qdot_d) else _ZERO_RATES,
+            _ro(np.array(qddot_d)) if any(qddot_d) else _ZERO_RATES,
+        )  # fmt: skip
+        return ref, q_d, qdot_d, qddot_d
 
     def descend(self, t_s: float, rate_m_s: float, lowest_z_m: float) -> float:
         """From mission time ``t_s`` the centroid altitude reference falls at ``rate_m_s`` from where
@@ -138,46 +226,88 @@ class FormationTick:
     def command(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> Command:
         """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``
         (9,) world ENU m predicted to that instant: eq. 21 saturated, + lead * a, speed clamp."""
-        ref = self.reference(t_s + lookahead_s)
+        ref, q_d, qdot_d, qddot_d = self._reference(t_s + lookahead_s)
+        x = x_enu.tolist() if isinstance(x_enu, np.ndarray) else x_enu
         if self.braking_accel_m_s2 is None:
-            out, k = self.controller.step(x_enu, ref.q_d, ref.qdot_d), 1.0
+            out, k = self.controller.step(x, q_d, qdot_d), 1.0
+            v = out.xdot_d.tolist()
         else:
-            out, k = self._braked_step(x_enu, ref)
-        v = out.xdot_d.reshape(3, 3).copy()
+            out, k, v = self._braked_step(x, q_d, qdot_d)
         a = None
         if self.accel_feedforward:
             # Scaled with the velocity: a saturated command follows the reference's path slower
             # than the reference, so the reference's own acceleration would overdrive it. Capped
             # at the mission's limit (its reference was checked against it at load).
-            a = np.array(ref.qddot_d[0:3], dtype=float) * out.speed_scale
-            norm = math.sqrt(float(a @ a))
+            s = out.speed_scale
+            ax, ay, az = qddot_d[0] * s, qddot_d[1] * s, qddot_d[2] * s
+            norm = math.sqrt(ax * ax + ay * ay + az * az)
             if norm > self.max_accel_m_s2:
-                a *= self.max_accel_m_s2 / norm
-            if self.lead_s:
-                v += self.lead_s * a
-        clamped = limit_speed(v, self.max_speed_m_s)
-        return Command(ref, out, v, a, clamped, k)
+                c = self.max_accel_m_s2 / norm
+                ax, ay, az = ax * c, ay * c, az * c
+            a = np.array((ax, ay, az))
+            lead = self.lead_s
+            if lead:
+                la = (lead * ax, lead * ay, lead * az)
+                v = [c + la[j % 3] for j, c in enumerate(v)]
+        vel = np.array(v).reshape(3, 3)
+        # station.safety.limit_speed, which leaves rows within the limit alone: asked only when
+        # its own test says it will change something.
+        clamped = not _within(v, self.max_speed_m_s) and limit_speed(vel, self.max_speed_m_s)
+        return Command(ref, out, vel, a, clamped, k)
 
-    def _braked_step(self, x_enu: NDArray[np.float64], ref: Reference) -> tuple[ControlOutput, float]:
+    def _braked_step(
+        self, x: list[float], q_d: list[float], qdot_d: list[float]
+    ) -> tuple[ControlOutput, float, list[float]]:
         """Eq. 21 with its error corrections scaled onto the braking curve, then saturated:
-        xdot = ff + k * correction, ff = eq. 21 at zero error (the references' own rates)."""
-        full = self._free.step(x_enu, ref.q_d, ref.qdot_d)
-        ff = self._free.step(x_enu, full.q, ref.qdot_d).xdot_d  # q_d = q: the error terms vanish
-        corr = full.xdot_d - ff
-        k = braking_scale(corr.reshape(3, 3), self._gain, self.braking_accel_m_s2)
-        free = ff + k * corr
-        xdot, saturated = saturate(free, self.max_speed_m_s)
-        scale = float(np.linalg.norm(xdot) / np.linalg.norm(free)) if saturated else 1.0
-        return ControlOutput(xdot, full.q, full.error, full.degenerate, saturated, full.damped, scale), k
+        xdot = ff + k * correction, ff = eq. 21 at zero error (the references' own rates).
+        -> (output, k, xdot as 9 floats)."""
+        full = self._free.step(x, q_d, qdot_d)
+        if full.degenerate or any(qdot_d[3:9]):
+            ff = self._free.step(x, full.q, qdot_d).xdot_d.tolist()  # q_d = q: no error terms
+        else:
+            # Constant shape and orientation references: eq. 21 at zero error is J2^+ qdot_2d, the
+            # centroid's rate for every vehicle (J1 J2^T = 0, SPEC §4); the fast path's own numbers.
+            ff = qdot_d[0:3] * 3
+        corr = [c - f for c, f in zip(full.xdot_d.tolist(), ff, strict=True)]
+        k = self._braking_scale(corr)
+        free = [f + k * c for f, c in zip(ff, corr, strict=True)]
+        vmax = self.max_speed_m_s
+        if vmax is not None:  # formation.priority.saturate, on floats
+            fastest = math.sqrt(max(_norm2(free, 0), _norm2(free, 3), _norm2(free, 6)))
+            if not fastest <= vmax:
+                unscaled = np.array(free)
+                xdot = unscaled * (vmax / fastest)
+                scale = float(np.linalg.norm(xdot) / np.linalg.norm(unscaled))
+                out = ControlOutput(xdot, full.q, full.error, full.degenerate, True, full.damped, scale)
+                return out, k, xdot.tolist()
+        out = ControlOutput(np.array(free), full.q, full.error, full.degenerate, False, full.damped, 1.0)
+        return out, k, free
+
+    def _braking_scale(self, corr: list[float]) -> float:
+        """``formation.braking.braking_scale`` of the corrections (9 floats, 3 vehicles), on floats."""
+        n0, n1, n2 = _norm2(corr, 0), _norm2(corr, 3), _norm2(corr, 6)
+        if not math.isfinite(n0 + n1 + n2):
+            return 1.0  # numpy's max of a NaN is NaN, and not finite: 1.0
+        fastest = math.sqrt(max(n0, n1, n2))
+        if fastest == 0.0:
+            return 1.0
+        gain = self._gain
+        return min(1.0, sqrt_curve(fastest / gain, gain, self.braking_accel_m_s2) / fastest)
 
     def observe(self, t_s: float, x_enu: NDArray[np.float64], command: Command) -> TickOutput:
         """The formation at mission time ``t_s`` with positions ``x_enu`` (9,) world ENU m, for the
         log: q = f(x) (SPEC §1), the reference at ``t_s``, and q_d - q."""
-        ref = self.reference(t_s)
-        q = direct(x_enu)
-        err = ref.q_d - q
-        err[6:9] = wrap_angle(err[6:9])
-        return TickOutput(t_s, ref, q, err, command)
+        ref, q_d, _, _ = self._reference(t_s)
+        x = x_enu.tolist() if isinstance(x_enu, np.ndarray) else [float(c) for c in x_enu]
+        qf = _direct_floats(x)
+        if qf is None:  # no frame: the identity's orientation, as ``direct`` gives it
+            q = direct(x_enu)
+            err = ref.q_d - q
+            err[6:9] = wrap_angle(err[6:9])
+            return TickOutput(t_s, ref, q, err, command)
+        e = [d - c for d, c in zip(q_d, qf, strict=True)]
+        e[6], e[7], e[8] = wrap_scalar(e[6]), wrap_scalar(e[7]), wrap_scalar(e[8])
+        return TickOutput(t_s, ref, np.array(qf), np.array(e), command)
 
     def compute(
         self,
@@ -197,3 +327,19 @@ class FormationTick:
     def hold(self) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
         """Setpoints that hold position: zero velocity (and zero acceleration)."""
         return np.zeros((3, 3)), (np.zeros(3) if self.accel_feedforward else None)
+
+
+def _norm2(v: list[float], i: int) -> float:
+    """|v[i:i+3]|^2 summed in order (as ``sum(c * c for c in v[i:i+3])``)."""
+    a, b, c = v[i], v[i + 1], v[i + 2]
+    return a * a + b * b + c * c
+
+
+def _within(v: list[float], max_speed_m_s: float | None) -> bool:
+    """Every vehicle's velocity (rows of 3 of ``v``) finite and at most ``max_speed_m_s``: the test of
+    ``safety.limit_speed``, the same arithmetic."""
+    for i in (0, 3, 6):
+        s = math.sqrt(v[i] ** 2 + v[i + 1] ** 2 + v[i + 2] ** 2)
+        if not math.isfinite(s) or (max_speed_m_s is not None and s > max_speed_m_s):
+            return False
+    return True

@@ -115,7 +115,9 @@ class Ticks:
         self._start()
         policy = LinkLossPolicy(cfg.lost_after_s, cfg.land_after_s)
         period = 1.0 / cfg.rate_hz
-        mono, perf, cpu = time.monotonic, time.perf_counter, time.process_time
+        # The tick's CPU: this thread's (every tick runs on the event loop's thread), which the
+        # kernel reads several times cheaper than the whole process's.
+        mono, perf, cpu = time.monotonic, time.perf_counter, time.thread_time
         start = mono()
         clock.start(start)
         starts = [vc.now(start) for vc in clock.vehicles]
@@ -401,11 +403,15 @@ class Ticks:
                 acc = acc.copy()
                 acc[:, 2] = 0.0
         drag = self.drag
+        vel_rows = vel.tolist()  # plain floats: the setpoints are packed from them
+        acc_rows = None if acc is None else acc.tolist()
         for i, v in enumerate(vehicles):
             if v in down:
                 continue
-            k, a = drag[i], (None if acc is None else acc[i])
-            v.send_velocity_enu(vel[i], a + k * vel[i] if k and a is not None else a)
+            k, a = drag[i], (None if acc_rows is None else acc_rows[i])
+            if k and a is not None:
+                a = (acc[i] + k * vel[i]).tolist()
+            v.send_velocity_enu(vel_rows[i], a)
         # Off the latency path: the formations as of now, for the logs and the status line.
         self._x_now = x_now
         outs = pt.observe(t, x_now, cmd)
