@@ -376,9 +376,12 @@ def test_command_reports_an_instance_that_exits_by_itself_and_stops_the_others(b
     assert code == 1, err
     assert f"px4-sitl: error: PX4 instance {n + 2} (sysid 3) exited by itself (code 3) " in err
     assert f"ERROR [px4] fake failure of instance {n + 2}" in err
-    for i in (0, 1):  # the others: stopped by SIGTERM
-        assert (tmp_path / "run" / str(i) / "got-sigterm").exists()
-    assert err.count("stopped with SIGTERM (code 0)") == 2 and err.count("had exited by itself (code 3)") == 1
+    # The others: stopped by SIGTERM to their PIDs. An instance may get it before its interpreter
+    # has set up the fake's handler (after_s 0: instance 3 exits at once), then it dies of it.
+    assert err.count("stopped with SIGTERM") == 2 and err.count("had exited by itself (code 3)") == 1
+    if after_s > 0:
+        for i in (0, 1):
+            assert (tmp_path / "run" / str(i) / "got-sigterm").exists()
     assert "Traceback" not in err
 
 

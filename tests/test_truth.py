@@ -61,17 +61,26 @@ def test_a_truth_equal_to_the_flown_positions_gives_the_stations_figures(tmp_pat
             load_mission(PAPER), eps, run, FlightConfig(origin=ORIGIN), StatusLine(io.StringIO())
         )
         asyncio.run(fly(station, plots=False))
-    # The "truth": every GLOBAL_POSITION_INT of the tlog, stamped with the tlog's own receipt time.
+    # The "truth": every GLOBAL_POSITION_INT of the tlog, stamped with the receipt time the tlog's
+    # straight-line clock fit gives its time_boot_ms (as a recorder's receipt stamps would be
+    # without the jitter: under load the emulator sends catch-up batches, one receipt time each).
     log = mavutil.mavlink_connection(str(run / "flight.tlog"))
-    rows: dict[int, list[str]] = {1: [], 2: [], 3: []}
+    msgs: dict[int, list] = {1: [], 2: [], 3: []}
     while (m := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
-        if m.get_srcSystem() in rows and m.lat != 0:
-            rows[m.get_srcSystem()].append(f"{m._timestamp},{m.lat * 1e-7},{m.lon * 1e-7},{m.alt * 1e-3}")
+        if m.get_srcSystem() in msgs and m.lat != 0:
+            msgs[m.get_srcSystem()].append((m._timestamp, m.time_boot_ms * 1e-3, m.lat, m.lon, m.alt))
     csvs = []
     for i in (1, 2, 3):
+        a = np.array(msgs[i])
+        slope, offset = np.polyfit(a[:, 1] - a[0, 1], a[:, 0] - a[0, 0], 1)
+        stamps = a[0, 0] + offset + slope * (a[:, 1] - a[0, 1])
+        rows = [
+            f"{float(u)!r},{lat * 1e-7},{lon * 1e-7},{alt * 1e-3}"
+            for u, (_, _, lat, lon, alt) in zip(stamps, a, strict=True)
+        ]
         p = tmp_path / "truth" / f"{i - 1}.csv"
         p.parent.mkdir(exist_ok=True)
-        p.write_text(TRUTH_HEADER + "\n".join(rows[i]) + "\n")
+        p.write_text(TRUTH_HEADER + "\n".join(rows) + "\n")
         csvs.append(p)
     flown, truth = figures(run), truth_figures(run, csvs)
     for key in ("a_end_shape", "a_end_centroid_m", "b_end_shape", "b_end_centroid_m", "b_rms_centroid_m"):
