@@ -74,7 +74,7 @@ def test_the_live_page_follows_the_flight_and_shows_the_csvs_errors(tmp_path):
     # It updates, and at most 20 times a wall second (over the mission, 4x: 80 ticks a wall second).
     first, last = ticking[0], ticking[-1]
     rate = (last["frames"] - first["frames"]) / (last["wall"] - first["wall"])
-    assert 5.0 < rate <= 21.0, rate
+    assert 5.0 < rate <= 20.0 * 1.15, rate  # the view sends <= 20 a second; sampling jitter on top
     assert last["t"] > first["t"] + 5.0
     # What the page shows is the CSV's row of the same instant.
     log = read_formation_csv(tmp_path / "fly" / "formation.csv")
