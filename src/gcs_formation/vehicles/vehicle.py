@@ -841,11 +841,23 @@ class Vehicle:
         The caller's setpoint ends any ``stream_setpoints``: the keep-alive sends zero velocity.
         """
         self._keepalive_stream = None
-        return self.send_frame(
-            self._setpoint_frame(
-                type_mask, position_ned_m, velocity_ned_mps, accel_ned_mps2, yaw_rad, yaw_rate_rad_s
-            )
+        return self._send_setpoint(
+            type_mask, position_ned_m, velocity_ned_mps, accel_ned_mps2, yaw_rad, yaw_rate_rad_s
         )
+
+    def _send_setpoint(
+        self,
+        type_mask: int,
+        position_ned_m: Sequence[float],
+        velocity_ned_mps: Sequence[float],
+        accel_ned_mps2: Sequence[float],
+        yaw_rad: float,
+        yaw_rate_rad_s: float,
+    ) -> bool:
+        frame = self._setpoint_frame(
+            type_mask, position_ned_m, velocity_ned_mps, accel_ned_mps2, yaw_rad, yaw_rate_rad_s
+        )
+        return self.send_frame(frame)
 
     def _setpoint_frame(
         self,
@@ -964,10 +976,9 @@ class Vehicle:
     def _send_keepalive(self) -> bool:
         stream, t = self._keepalive_stream, self.vehicle_time_s()
         sp = stream(t) if stream is not None and t is not None else ZERO_VELOCITY
-        frame = self._setpoint_frame(
+        return self._send_setpoint(
             sp.type_mask, sp.position_ned_m, sp.velocity_ned_mps, sp.accel_ned_mps2, 0.0, 0.0
         )
-        return self.send_frame(frame)
 
     async def _keepalive(self) -> None:
         while True:
