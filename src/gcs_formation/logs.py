@@ -15,7 +15,6 @@ import csv
 import functools
 import json
 import math
-import struct
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,7 +33,6 @@ FORMATION_CSV_COLUMNS: tuple[str, ...] = ("t", *POSITION_NAMES, *Q_NAMES, *(f"{n
 FORMATION_CSV_NAME = "formation.csv"
 
 _N_COLUMNS = len(FORMATION_CSV_COLUMNS)
-_SIX_DOUBLES = struct.Struct("<6d")
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,22 +129,10 @@ class FormationCsvWriter(_CsvRowWriter):
     """
 
     COLUMNS = FORMATION_CSV_COLUMNS
-    _qd_tail: bytes | None = None  # the last row's q_d[3:9] (packed) and its text (write_row)
-    _qd_tail_text = ""
 
     def write_row(self, t_s: float, x: Sequence[float], q: Sequence[float], q_d: Sequence[float]) -> None:
         """One tick: mission time t_s (s), x (9,) world ENU m, measured q (9,) and reference q_d (9,)."""
-        qd = _floats(q_d)
-        values = [float(t_s), *_floats(x), *_floats(q), *qd[:3]]
-        if len(values) != _N_COLUMNS - 6 or len(qd) != 9:
-            self._write_line(_format_row(t_s, x, q, q_d))  # its ValueError
-            return
-        # The reference's shape and orientation stay the same for a whole phase: their text too
-        # (compared bit for bit: -0.0 is not 0.0 in the text).
-        tail = _SIX_DOUBLES.pack(*qd[3:])
-        if tail != self._qd_tail:
-            self._qd_tail, self._qd_tail_text = tail, ",".join(map(repr, qd[3:]))
-        self._write_line(",".join(map(repr, values)) + "," + self._qd_tail_text + "\n")
+        self._write_line(_format_row(t_s, x, q, q_d))
 
     def __enter__(self) -> FormationCsvWriter:
         return self

@@ -98,7 +98,6 @@ class PlanTick:
         # The minimum itself, for the log and the hold-and-land rule.
         self.obstacles = avoidance_obstacles(plan)
         self._pairs = np.triu_indices(self.n_vehicles, 1)
-        self._held_positions: NDArray[np.float64] | None = None  # reference_positions past the end
         self.avoidance: AvoidanceController | None = None
         if self.avoiding:
             m = plan.formations[0]
@@ -124,18 +123,10 @@ class PlanTick:
         return [tk.reference(t_s) for tk in self.ticks]
 
     def reference_positions(self, t_s: float) -> NDArray[np.float64]:
-        """(3k, 3) world ENU m: where each vehicle's reference puts it at ``t_s``. Past the end
-        (and outside a controlled descent) the same for every t: computed once, read-only."""
+        """(3k, 3) world ENU m: where each vehicle's reference puts it at ``t_s``."""
         from gcs_formation.formation import inverse
 
-        held = all(t_s > tk.mission.end_s and tk._descent is None for tk in self.ticks)
-        if held and self._held_positions is not None:
-            return self._held_positions
-        x = np.concatenate([inverse(r.q_d).reshape(3, 3) for r in self.references(t_s)])
-        if held:
-            x.flags.writeable = False
-            self._held_positions = x
-        return x
+        return np.concatenate([inverse(r.q_d).reshape(3, 3) for r in self.references(t_s)])
 
     def command(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> PlanCommand:
         """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``

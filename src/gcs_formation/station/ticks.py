@@ -405,16 +405,13 @@ class Ticks:
         drag = self.drag
         vel_rows = vel.tolist()  # plain floats: the setpoints are packed from them
         acc_rows = None if acc is None else acc.tolist()
-        frames = []
         for i, v in enumerate(vehicles):
             if v in down:
                 continue
             k, a = drag[i], (None if acc_rows is None else acc_rows[i])
             if k and a is not None:
                 a = (acc[i] + k * vel[i]).tolist()
-            frames.append((v, v.velocity_enu_frame(vel_rows[i], a)))
-        for v, frame in frames:  # back to back (Vehicle.velocity_enu_frame)
-            v.send_frame(frame)
+            v.send_velocity_enu(vel_rows[i], a)
         # Off the latency path: the formations as of now, for the logs and the status line.
         self._x_now = x_now
         outs = pt.observe(t, x_now, cmd)

@@ -854,20 +854,6 @@ class Vehicle:
         yaw_rad: float,
         yaw_rate_rad_s: float,
     ) -> bool:
-        frame = self._setpoint_frame(
-            type_mask, position_ned_m, velocity_ned_mps, accel_ned_mps2, yaw_rad, yaw_rate_rad_s
-        )
-        return self.send_frame(frame)
-
-    def _setpoint_frame(
-        self,
-        type_mask: int,
-        position_ned_m: Sequence[float],
-        velocity_ned_mps: Sequence[float],
-        accel_ned_mps2: Sequence[float],
-        yaw_rad: float,
-        yaw_rate_rad_s: float,
-    ) -> bytes:
         sid = self.system_id
         if sid is None:
             raise VehicleError(f"{self}: cannot send setpoints before the vehicle's first HEARTBEAT")
@@ -878,7 +864,7 @@ class Vehicle:
         vx, vy, vz = velocity_ned_mps
         ax, ay, az = accel_ned_mps2
         # Packed by hand: the bytes of link.send(mav.set_position_target_local_ned_encode(...)).
-        return link.codec.encode_set_position_target_local_ned(
+        frame = link.codec.encode_set_position_target_local_ned(
             int((now - self._t0) * 1000.0) & 0xFFFFFFFF,
             sid,
             self.component_id,
@@ -888,6 +874,7 @@ class Vehicle:
             yaw_rad,
             yaw_rate_rad_s,
         )  # fmt: skip
+        return link.send_raw(frame, sid)
 
     def send_velocity_ned(self, vn: float, ve: float, vd: float, yaw: float | None = None) -> bool:
         """Velocity setpoint, m/s NED (type_mask 3527; 2503 with ``yaw``, rad from north)."""
@@ -910,27 +897,14 @@ class Vehicle:
         """Common-frame ENU velocity (and optional acceleration) -> the vehicle's NED setpoint.
 
         Velocities do not depend on the frame origin, so no per-vehicle offset is needed."""
-        return self.send_frame(self.velocity_enu_frame(velocity_enu_mps, accel_enu_mps2))
-
-    def velocity_enu_frame(
-        self, velocity_enu_mps: ArrayLike, accel_enu_mps2: ArrayLike | None = None
-    ) -> bytes:
-        """``send_velocity_enu``'s setpoint packed (stamped now, the link's next sequence number,
-        the keep-alive told) but not sent: ``send_frame`` sends it. The tick packs every vehicle's,
-        then sends them back to back: a vehicle process that sleeps on its socket (the bundled
-        emulator, PX4) is woken once, not once per setpoint, each wake-up costing the sender."""
         ve, vn, vu = velocity_enu_mps
         v_ned = (float(vn), float(ve), -float(vu))  # swap_enu_ned
         self._keepalive_stream = None
         if accel_enu_mps2 is None:
-            return self._setpoint_frame(MASK_VELOCITY, _ZERO3, v_ned, _ZERO3, 0.0, 0.0)
+            return self._send_setpoint(MASK_VELOCITY, _ZERO3, v_ned, _ZERO3, 0.0, 0.0)
         ae, an, au = accel_enu_mps2
         a_ned = (float(an), float(ae), -float(au))
-        return self._setpoint_frame(MASK_VELOCITY_ACCEL, _ZERO3, v_ned, a_ned, 0.0, 0.0)
-
-    def send_frame(self, frame: bytes) -> bool:
-        """Send a frame packed for this vehicle (``velocity_enu_frame``); False if dropped (no peer)."""
-        return self.link.send_raw(frame, self.system_id)
+        return self._send_setpoint(MASK_VELOCITY_ACCEL, _ZERO3, v_ned, a_ned, 0.0, 0.0)
 
     def _keepalive_period_s(self) -> float:
         # The autopilot's timeouts run on its own clock: at speed-up S send S times as often.
