@@ -1,20 +1,42 @@
-"""Station tick latency: telemetry datagram in -> 3 setpoints out, on real UDP sockets. Prints figures.
+"""Station tick cost, side by side with a baseline revision in the same run. Prints figures and ratios.
 
-A separate process plays three armed ArduCopter-like vehicles (GUIDED) on three UDP sockets: each
-round it sends one GLOBAL_POSITION_INT per vehicle (the formation of the paper's start, moving a
-little) and waits for the three SET_POSITION_TARGET_LOCAL_NED back. The station side is the real
-``Station`` (links, vehicle proxies, tlog and formation CSV on): when the datagram that completes a
-round arrives, ``Station.fly_tick`` runs (mode and geofence checks, positions predicted to now and
-to the look-ahead, the mission reference, eq. 21, 3 setpoints packed and sent, one CSV row).
+Two cases, each measured on the code of this tree ("now") and on the code of a baseline revision
+("base", default BASELINE_REV: the station before issue 12's speed work) in the same run,
+alternating base, now, now, base, ... (the machine's speed varies by the minute: ratios count):
 
-Figures, printed:
-  latency   from the receipt of the datagram that completed the round (timestamp in the
-            transport's ``datagram_received``) to the return of the third ``sendto``: p50, p99, max
-  CPU       process CPU time of ``fly_tick`` per tick, and of the whole station process per round
-            (decoding 3 datagrams, heartbeats, tlog, the tick)
-  round trip the vehicle process's view: its third telemetry datagram sent -> third setpoint received
+  3   three scripted ArduCopter-like vehicles in a separate process on real UDP sockets, each
+      sending ArduCopter's default streams with GLOBAL_POSITION_INT at 50 Hz (one datagram per
+      vehicle per 20 ms), the station ticking at 20 Hz: when the datagram that completes a tick
+      round arrives (every 50 ms of vehicle time), the real ``Station.fly_tick`` runs (mode and
+      geofence checks, positions predicted to now and to the look-ahead, the mission reference,
+      eq. 21, 3 setpoints packed and sent, the formation CSV row; tlog on).
+        tick CPU     CPU time of ``fly_tick`` (its thread's), mean and p99
+        tick wall    receipt of the datagram that completed the round (timestamp in the
+                     transport's ``datagram_received``) -> return of the third ``sendto``: p50, p99
+        process CPU  the whole station process over the measured flight (decoding every
+                     datagram, heartbeats, tlog, the ticks), % of one core
+        round trip   the vehicles' view: third telemetry datagram sent -> third setpoint received
+                     (the vehicles read their sockets every 1 ms, as ArduCopter SITL's timer
+                     does: a setpoint wakes nobody; --peer-poll 0: they sleep in select())
+      and the floor under the process CPU: a bare asyncio process receiving the same datagrams.
+  30  ``python -m sitl --count 30`` (the bundled emulator) flying configs/fleet-30.toml (10
+      formations) with ``fly``'s code path (``demo``), 20 Hz ticks of mission time:
+        tick CPU     the fixed-rate loop's CPU per tick (summary.json's tick_cpu_us_mean: the base
+                     reads the process's clock, now the loop thread's), mean, p99; and of
+                     ``fly_tick`` alone (thread CPU, both sides)
+        lateness     the largest gap between two ticks' starts in vehicle time, in periods (a
+                     tick more than one period late leaves a gap over 2 periods), and how many
+        rate         the vehicles' clock rate the station measured (the emulator's real-time factor)
 
-    .venv/bin/python benchmarks/bench_tick.py [--rounds N] [--rate HZ]
+    .venv/bin/python benchmarks/bench_tick.py                      # both cases, against BASELINE_REV
+    .venv/bin/python benchmarks/bench_tick.py --case 3 --repeat 3 --baseline HEAD~2
+    .venv/bin/python benchmarks/bench_tick.py --no-baseline        # this tree only
+
+The baseline tree is a detached ``git worktree`` at /tmp/gcs-bench-base-<commit> (made on first use,
+kept); each measurement is a child process of this script with PYTHONPATH at that tree's (or this
+tree's) ``src``. The emulator is the baseline tree's sitl/ for both (``--sitl-tree``). ``--profile
+FILE`` writes a cProfile of one measuring child (``--no-baseline`` with it profiles this tree) and
+prints where its time went.
 """
 
 from __future__ import annotations
@@ -22,7 +44,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import itertools
 import json
+import math
+import os
 import select
 import socket
 import statistics
@@ -33,18 +58,46 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+BASELINE_REV = "2139b60"  # main when issue 12's station part started
+FLEET_PLAN = ROOT / "configs" / "fleet-30.toml"
 LAT, LON, ALT = -35.363261, 149.165230, 584.0
 START_ENU = ((0.0, 0.0, 2.0), (3.0, 0.0, 2.0), (0.0, 3.0, 2.0))
+ROUND_S = 0.02  # one telemetry round: 50 Hz
+TICK_S = 0.05  # 20 Hz ticks
+# ArduCopter's streams as the bundled emulator sends them (sitl/telemetry.py), GLOBAL_POSITION_INT
+# at the station's 50 Hz: message -> every how many 20 ms rounds.
+STREAMS = {
+    "HEARTBEAT": 50,
+    "SYS_STATUS": 20,
+    "SYSTEM_TIME": 50,
+    "GPS_RAW_INT": 10,
+    "ATTITUDE": 4,
+    "LOCAL_POSITION_NED": 2,
+    "GLOBAL_POSITION_INT": 1,
+    "VFR_HUD": 20,
+    "HOME_POSITION": 50,
+    "EXTENDED_SYS_STATE": 10,
+    "BATTERY_STATUS": 50,
+    "EKF_STATUS_REPORT": 20,
+}
+TARGETS = {  # figure -> (now / base at most, what)
+    "tick_cpu_us_mean": (1 / 5, "tick CPU <= 1/5"),
+    "tick_wall_us_p99": (1 / 2, "tick wall p99 <= 1/2"),
+    "process_cpu_pct": (1 / 3, "process CPU <= 1/3"),
+}
 
 
 def _pct(xs: list[float], p: float) -> float:
     xs = sorted(xs)
-    return xs[min(len(xs) - 1, round(p / 100 * (len(xs) - 1)))]
+    return xs[min(len(xs) - 1, round(p / 100 * (len(xs) - 1)))] if xs else math.nan
 
 
-# ---- the vehicles' process --------------------------------------------------------------------
-def peer(ports: list[int], rounds: int, rate_hz: float) -> None:
-    """Three scripted vehicles (system ids 1-3) sending to the station's ``ports``."""
+# ---- the three vehicles' process (case 3) -----------------------------------------------------
+def peer(ports: list[int], seconds: float, warmup_s: float, poll_s: float) -> None:
+    """Three scripted vehicles (system ids 1-3) streaming to the station's ``ports`` in real time.
+    ``poll_s`` > 0: the sockets are read every ``poll_s`` (ArduCopter SITL reads its UDP ports from
+    a 1 kHz timer), so a setpoint wakes nobody; 0: the process sleeps in select() on them (a
+    setpoint wakes it, in the station's sendto: 20-150 us of the station's CPU each here)."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from gcs_formation.frames import LocalTangentPlane
@@ -61,74 +114,98 @@ def peer(ports: list[int], rounds: int, rate_hz: float) -> None:
     for p in parsers:
         p.robust_parsing = True
 
-    def send(i: int, msg) -> None:
+    def pack(i: int, msg) -> bytes:
         buf = msg.pack(mavs[i])
         mavs[i].seq = (mavs[i].seq + 1) & 0xFF
-        socks[i].sendto(buf, ("127.0.0.1", ports[i]))
+        return buf
 
-    def heartbeats(armed: bool) -> None:
-        # Quadrotor, ArduPilot, GUIDED, ACTIVE; disarmed at first (the station refuses armed vehicles).
-        for i, m in enumerate(mavs):
-            send(i, m.heartbeat_encode(2, 3, 129 if armed else 1, 4, 4))
-
-    def position(i: int, t_ms: int, k: int) -> None:
+    def messages(i: int, k: int, armed: bool) -> list:
+        """What vehicle i sends in round k (ArduCopter's streams, GUIDED; disarmed at first: the
+        station refuses armed vehicles)."""
+        m = mavs[i]
+        t_ms = k * round(ROUND_S * 1000)
         e, n, u = START_ENU[i]
         e += 0.001 * (k % 100)  # moving a little, so every round is a new position
-        lat, lon, alt = plane.to_geodetic((e, n, u))
-        send(
-            i,
-            mavs[i].global_position_int_encode(
-                t_ms, round(float(lat) * 1e7), round(float(lon) * 1e7), int(float(alt) * 1000),
-                int(u * 1000), 10, 0, 0, 0,
-            ),
-        )  # fmt: skip
+        lat, lon, alt = (float(c) for c in plane.to_geodetic((e, n, u)))
+        lat7, lon7, alt_mm = round(lat * 1e7), round(lon * 1e7), int(alt * 1000)
+        out = []
+        for name, every in STREAMS.items():
+            if (k + i) % every:
+                continue
+            if name == "HEARTBEAT":
+                out.append(m.heartbeat_encode(2, 3, 129 if armed else 1, 4, 4))
+            elif name == "SYS_STATUS":
+                bits = (0x5371FC2F, 0x53419C2F, 0x47519C2F)
+                out.append(m.sys_status_encode(*bits, 150, 12600, 500, 90, 0, 0, 0, 0, 0, 0))
+            elif name == "SYSTEM_TIME":
+                out.append(m.system_time_encode(1_700_000_000_000_000 + t_ms * 1000, t_ms))
+            elif name == "GPS_RAW_INT":
+                out.append(m.gps_raw_int_encode(t_ms * 1000, 6, lat7, lon7, alt_mm, 121, 65535, 10, 0, 10))
+            elif name == "ATTITUDE":
+                out.append(m.attitude_encode(t_ms, 0.01, -0.02, 1.5, 0.001, 0.002, 0.003))
+            elif name == "LOCAL_POSITION_NED":
+                out.append(m.local_position_ned_encode(t_ms, n, e, -u, 0.0, 0.1, 0.0))
+            elif name == "GLOBAL_POSITION_INT":
+                out.append(m.global_position_int_encode(t_ms, lat7, lon7, alt_mm, int(u * 1000), 10, 0, 0, 0))
+            elif name == "VFR_HUD":
+                out.append(m.vfr_hud_encode(0.1, 0.1, 90, 50, 2.0, 0.0))
+            elif name == "HOME_POSITION":
+                home = (round(LAT * 1e7), round(LON * 1e7), int(ALT * 1000))
+                out.append(m.home_position_encode(*home, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+            elif name == "EXTENDED_SYS_STATE":
+                out.append(m.extended_sys_state_encode(0, 2 if armed else 1))
+            elif name == "BATTERY_STATUS":
+                cells = [4200, 4200, 4200] + [65535] * 7
+                out.append(m.battery_status_encode(0, 0, 0, 2500, cells, 500, -1, -1, 90))
+            elif name == "EKF_STATUS_REPORT":
+                out.append(m.ekf_status_report_encode(0x33F, 0.1, 0.1, 0.1, 0.1, 0.0))
+        return out  # fmt: skip
 
-    period = 1.0 / rate_hz
-    sim_ms_per_round = 20  # the vehicles' clock advances 20 ms per round (50 Hz telemetry)
     rtts: list[float] = []
     missing = 0
-    last_hb = -1.0
-    t_next = time.perf_counter()
-    warmup = int(2.0 * rate_hz)  # the station measures the clock rate first
-    for k in range(warmup + rounds):
-        now = time.perf_counter()
-        if now - last_hb > 0.25:
-            heartbeats(armed=k > warmup // 2)
-            last_hb = now
+    t0 = time.perf_counter()
+    rounds = round((warmup_s + seconds) / ROUND_S)
+    warm = round(warmup_s / ROUND_S)
+    waiting: dict | None = None  # the tick round awaiting its setpoints: {"sent": t, "got": [..]}
+    for k in range(rounds):
+        armed = k > warm // 2
+        tick_round = math.floor(k * ROUND_S / TICK_S + 1e-9) != math.floor((k - 1) * ROUND_S / TICK_S + 1e-9)
         for i in range(3):
-            position(i, k * sim_ms_per_round, k)
-        t_sent = time.perf_counter()
-        got = [False, False, False]
-        deadline = t_sent + 0.05
-        while not all(got):
+            socks[i].sendto(b"".join(pack(i, msg) for msg in messages(i, k, armed)), ("127.0.0.1", ports[i]))
+        if tick_round:
+            if waiting is not None and k >= warm:
+                missing += 1  # the previous tick round's setpoints did not all come before this one
+            waiting = {"sent": time.perf_counter(), "got": [False] * 3}
+        deadline = t0 + (k + 1) * ROUND_S
+        while True:
             left = deadline - time.perf_counter()
             if left <= 0:
                 break
-            ready, _, _ = select.select(socks, [], [], left)
+            if poll_s:  # ArduCopter SITL: its UDP "serial ports" read by a timer, never slept on
+                time.sleep(min(left, poll_s))
+                ready = socks
+            else:
+                ready, _, _ = select.select(socks, [], [], left)
             for s in ready:
                 i = socks.index(s)
                 while True:
                     try:
-                        data = s.recv(2048)
+                        data = s.recv(4096)
                     except BlockingIOError:
                         break
                     for m in parsers[i].parse_buffer(data) or []:
-                        if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                            got[i] = True
-        if all(got):
-            if k >= warmup:
-                rtts.append(time.perf_counter() - t_sent)
-        elif k >= warmup:
-            missing += 1
-        t_next += period
-        time.sleep(max(0.0, t_next - time.perf_counter()))
+                        if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and waiting is not None:
+                            waiting["got"][i] = True
+            if waiting is not None and all(waiting["got"]):
+                if k >= warm:
+                    rtts.append(time.perf_counter() - waiting["sent"])
+                waiting = None
     print(json.dumps({"rtt_s": rtts, "missing": missing}), flush=True)
 
 
-# ---- the station process ----------------------------------------------------------------------
-async def station_side(rounds: int, rate_hz: float) -> None:
+# ---- the station, case 3 ----------------------------------------------------------------------
+async def station_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
     from gcs_formation.frames import LocalTangentPlane
-    from gcs_formation.logs import FORMATION_CSV_NAME, FormationCsvWriter
     from gcs_formation.mavlink import TlogWriter, parse_connection_string
     from gcs_formation.mission import load_mission
     from gcs_formation.station.flight import FlightConfig, Station
@@ -140,23 +217,12 @@ async def station_side(rounds: int, rate_hz: float) -> None:
     st = Station(mission, eps, tmp, FlightConfig(), StatusLine(io.StringIO(), tty=False))
     st.tlog = TlogWriter(tmp / "flight.tlog")
     connecting = asyncio.ensure_future(st.connect())
-    while len(st.links) < 3:
+    while len(st.links) < 3 or any(link.local_address is None for link in st.links):
         await asyncio.sleep(0.01)
     ports = [link.local_address[1] for link in st.links]
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            __file__,
-            "--peer",
-            ",".join(map(str, ports)),
-            "--rounds",
-            str(rounds),
-            "--rate",
-            str(rate_hz),
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
+    cmd += ["--warmup", str(warmup_s), "--peer-poll", str(poll_s)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
         await asyncio.wait_for(connecting, 10)
         plane = LocalTangentPlane(LAT, LON, ALT)
@@ -184,36 +250,39 @@ async def station_side(rounds: int, rate_hz: float) -> None:
 
         latencies: list[float] = []
         tick_cpu: list[float] = []
-        state = {"ticked": -1.0, "started": False, "cpu0": 0.0, "rounds": 0}
+        state = {"tick": -1, "started": False}
 
-        def maybe_tick(_m) -> None:
-            if _m._type != "GLOBAL_POSITION_INT" or not state["started"]:
+        def maybe_tick(m) -> None:
+            if m._type != "GLOBAL_POSITION_INT" or not state["started"]:
                 return
-            snaps = [v.snapshot() for v in st.vehicles]
-            if any(s is None for s in snaps):
-                return
-            t_v = snaps[0].time_boot_s
-            if any(s.time_boot_s != t_v for s in snaps) or t_v == state["ticked"]:
-                return  # not every vehicle has reported this round yet
-            state["ticked"] = t_v
+            # The latest positions' times, not the snapshots (made on a tick's demand).
+            gs = [v.global_position.value for v in st.vehicles]
+            times = [None if g is None else g.time_boot_ms for g in gs]
+            t_ms = times[0]
+            k = None if t_ms is None else math.floor(t_ms * 1e-3 / TICK_S + 1e-9)
+            if t_ms is None or any(t != t_ms for t in times) or k == state["tick"]:
+                return  # not every vehicle has reported this round yet, or not a tick round
+            state["tick"] = k
             t_in = max(last_rx)
-            c0 = time.process_time()
+            c0 = time.thread_time()  # the tick's thread (the event loop's), read cheaper than the process's
             now = time.monotonic()
             t = st.clock.mission_time(now) % mission.end_s
             st.fly_tick(t, now)
-            tick_cpu.append(time.process_time() - c0)
+            tick_cpu.append(time.thread_time() - c0)
             latencies.append(tx_done[2] - t_in)
-            state["rounds"] += 1
 
         for v in st.vehicles:
             st._unsubscribe.append(v.link.add_handler(maybe_tick, v.system_id))
         while any(vc.speedup is None for vc in st.clock.vehicles) or not all(v.armed for v in st.vehicles):
             await asyncio.sleep(0.05)
-        st.csv = FormationCsvWriter(tmp / FORMATION_CSV_NAME)
+        st.ticks._start()  # the mission's start: the formation CSV opened, as in a flight
         st.clock.start(time.monotonic())
         state["started"] = True
+        loop = asyncio.get_running_loop()
+        await asyncio.sleep(max(0.0, warmup_s - 1.0) / 2)  # the rest of the warm-up (caches, files)
+        n0 = len(tick_cpu)
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        out, _ = await asyncio.get_running_loop().run_in_executor(None, proc.communicate)
+        out, _ = await loop.run_in_executor(None, proc.communicate)
         cpu_total, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     finally:
         if proc.poll() is None:
@@ -223,38 +292,293 @@ async def station_side(rounds: int, rate_hz: float) -> None:
     peer_res = json.loads(out.strip().splitlines()[-1])
     rtt = peer_res["rtt_s"]
     us = 1e6
-    lat_sorted = latencies[len(latencies) // 10 :]  # drop the first 10 % (warm-up of caches, the CSV file)
-    print(
-        f"rounds: {len(latencies)} ticks at {rate_hz:g} Hz ({wall:.1f} s), "
-        f"setpoints missing: {peer_res['missing']}"
+    cpu, lat = tick_cpu[n0:], latencies[n0:]
+    return {
+        "ticks": len(cpu),
+        "wall_s": wall,
+        "setpoints_missing": peer_res["missing"],
+        "tick_cpu_us_mean": statistics.fmean(cpu) * us,
+        "tick_cpu_us_p99": _pct(cpu, 99) * us,
+        "tick_wall_us_p50": _pct(lat, 50) * us,
+        "tick_wall_us_p99": _pct(lat, 99) * us,
+        "tick_wall_us_max": max(lat) * us,
+        "process_cpu_pct": 100 * cpu_total / wall,
+        "rtt_us_p50": _pct(rtt, 50) * us,
+        "rtt_us_p99": _pct(rtt, 99) * us,
+    }
+
+
+async def floor_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
+    """The floor under case 3's process CPU: an asyncio process that receives the same datagrams
+    on three UDP endpoints and does nothing with them (no station at all)."""
+
+    class Count(asyncio.DatagramProtocol):
+        n = 0
+
+        def datagram_received(self, data, addr) -> None:
+            Count.n += 1
+
+    loop = asyncio.get_running_loop()
+    transports = [
+        (await loop.create_datagram_endpoint(Count, local_addr=("127.0.0.1", 0)))[0] for _ in range(3)
+    ]
+    ports = [t.get_extra_info("sockname")[1] for t in transports]
+    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
+    proc = subprocess.Popen(
+        [*cmd, "--warmup", str(warmup_s), "--peer-poll", str(poll_s)], stdout=subprocess.PIPE
     )
-    print(
-        f"tick latency (datagram in -> 3rd sendto out): p50 {_pct(lat_sorted, 50) * us:.0f} us, "
-        f"p99 {_pct(lat_sorted, 99) * us:.0f} us, max {max(lat_sorted) * us:.0f} us"
-    )
-    print(
-        f"CPU per tick (fly_tick): mean {statistics.fmean(tick_cpu) * us:.0f} us, "
-        f"p99 {_pct(tick_cpu, 99) * us:.0f} us; "
-        f"whole station process per round: {cpu_total / max(1, state['rounds']) * us:.0f} us "
-        f"({100 * cpu_total / wall:.1f} % of one core)"
-    )
-    if rtt:
+    await asyncio.sleep(warmup_s)
+    cpu0, wall0, n0 = time.process_time(), time.perf_counter(), Count.n
+    await loop.run_in_executor(None, proc.communicate)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    for t in transports:
+        t.close()
+    return {"datagrams_per_s": (Count.n - n0) / wall, "process_cpu_pct": 100 * cpu / wall}
+
+
+# ---- the station, case 30 ---------------------------------------------------------------------
+async def station_case30(speedup: float, plan_path: Path) -> dict:
+    import resource
+
+    from gcs_formation.mission import load_flight_plan
+    from gcs_formation.station import ticks as ticks_module
+    from gcs_formation.station.demo import run_demo
+
+    plan = load_flight_plan(plan_path)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-tick30-"))
+    starts: list[float] = []  # each tick's start, monotonic s (x the vehicles' clock rate: theirs)
+    fly_cpu: list[float] = []  # each fly_tick's thread CPU, s
+    orig = ticks_module.Ticks.fly_tick
+
+    def fly_tick(self, t, now):
+        starts.append(now)
+        c0 = time.thread_time()
+        try:
+            return orig(self, t, now)
+        finally:
+            fly_cpu.append(time.thread_time() - c0)
+
+    ticks_module.Ticks.fly_tick = fly_tick
+    holder: dict = {}
+    wall0 = time.perf_counter()
+    try:
+        await run_demo(plan, speedup=speedup, flavour="ardupilot", out_dir=tmp, holder=holder)
+    finally:
+        ticks_module.Ticks.fly_tick = orig
+    wall = time.perf_counter() - wall0
+    st = holder["station"]
+    r = st.report
+    period = 1.0 / st.context.config.rate_hz
+    rate = r.speedup or 1.0
+    gaps = [(b - a) * rate for a, b in itertools.pairwise(starts)]
+    cpu = st.ticks.tick_cpu
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {
+        "ticks": r.ticks,
+        "late_ticks": r.late_ticks,
+        "outcome": r.outcome,
+        "tick_cpu_us_mean": statistics.fmean(cpu) * 1e6,
+        "tick_cpu_us_p99": _pct(cpu, 99) * 1e6,
+        "fly_tick_cpu_us_mean": statistics.fmean(fly_cpu) * 1e6,
+        "max_gap_periods": max(gaps) / period,
+        "gaps_over_2_periods": sum(g > 2 * period for g in gaps),
+        "rate": r.speedup,
+        "mission_wall_s": starts[-1] - starts[0],
+        "wall_s": wall,
+        "emulator_cpu_pct": 100 * (children.ru_utime + children.ru_stime) / wall,
+    }
+
+
+# ---- running both trees side by side ----------------------------------------------------------
+def baseline_tree(rev: str) -> Path:
+    """A detached worktree of ``rev`` at /tmp/gcs-bench-base-<commit> (made once, then reused)."""
+    sha = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+        capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    path = Path(tempfile.gettempdir()) / f"gcs-bench-base-{sha[:12]}"
+    if not (path / "src" / "gcs_formation").is_dir():
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha],
+            check=True, capture_output=True,
+        )  # fmt: skip
+    return path
+
+
+def measure(src: Path, case: str, a: argparse.Namespace, profile: str | None = None) -> dict:
+    """One measuring child process on the code in ``src``; its figures. The emulator (``-m sitl``,
+    case 30) is ``a.sitl_tree``'s, the same for both sides."""
+    sitl = Path(a.sitl_tree)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(src), str(sitl)]))
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--side", case]
+    cmd += ["--seconds", str(a.seconds), "--warmup", str(a.warmup), "--speedup", str(a.speedup)]
+    cmd += ["--peer-poll", str(a.peer_poll)]
+    if profile:
+        cmd += ["--profile", profile]
+    p = subprocess.run(cmd, env=env, cwd=sitl, capture_output=True, text=True)  # cwd: `-m sitl` finds it
+    lines = p.stdout.strip().splitlines()
+    if p.returncode != 0 or not lines:
+        raise SystemExit(
+            f"bench_tick: the {case}-vehicle run on {src} failed:\n{p.stdout}\n{p.stderr[-3000:]}"
+        )
+    return json.loads(lines[-1])
+
+
+PROFILE_ROWS = (  # (label, file suffix, function): cumulative time per call in a cProfile of a child
+    ("datagram: Link._on_bytes (with its ticks)", "link.py", "_on_bytes"),
+    ("  Codec.decode", "codec.py", "decode"),
+    ("  Vehicle._on_message", "vehicle.py", "_on_message"),
+    ("  TlogWriter.write", "tlog.py", "write"),
+    ("tick: Ticks.fly_tick", "ticks.py", "fly_tick"),
+    ("  PlanTick.command", "plan_tick.py", "command"),
+    ("    FormationTick.reference (+ _reference)", "tick.py", "reference"),
+    ("    NullSpaceController.step", "controller.py", "step"),
+    ("    AvoidanceController.step", "avoidance.py", "step"),
+    ("  Vehicle.send_velocity_enu", "vehicle.py", "send_velocity_enu"),
+    ("    socket sendto", "~", "<method 'sendto' of '_socket.socket' objects>"),
+    ("  PlanTick.observe", "plan_tick.py", "observe"),
+    ("    formation.direct", "geometry.py", "direct"),
+    ("  Ticks._predicted", "ticks.py", "_predicted"),
+    ("  Ticks._log_tick", "ticks.py", "_log_tick"),
+    ("    logs._format_row", "logs.py", "_format_row"),
+    ("  PlanTick.separation", "plan_tick.py", "separation"),
+)
+
+
+def profile_summary(path: str) -> list[str]:
+    """The rows of PROFILE_ROWS found in the cProfile ``path``: calls, cumulative s, us per call."""
+    import pstats
+
+    stats = pstats.Stats(path).stats  # (file, line, function) -> (cc, nc, tt, ct, callers)
+    out = [f"  {'where':46s} {'calls':>7s} {'cum s':>8s} {'us/call':>9s}"]
+    for label, suffix, fn in PROFILE_ROWS:
+        hits = [v for (f, _, n), v in stats.items() if n == fn and f.endswith(suffix)]
+        if fn == "reference":
+            hits += [v for (f, _, n), v in stats.items() if n == "_reference" and f.endswith(suffix)]
+        if hits:
+            calls, cum = sum(h[1] for h in hits), sum(h[3] for h in hits)
+            out.append(f"  {label:46s} {calls:7d} {cum:8.3f} {cum / max(1, calls) * 1e6:9.1f}")
+    return out
+
+
+def _fmt(x) -> str:
+    if isinstance(x, str):
+        return x
+    if isinstance(x, float):
+        return f"{x:.3g}" if abs(x) < 10 else f"{x:.0f}"
+    return str(x)
+
+
+def report(case: str, runs: dict[str, list[dict]]) -> None:
+    """A table: each figure's mean over the runs of each side (and the runs), and now / base."""
+    sides = [s for s in ("base", "now") if runs.get(s)]
+    keys = [k for k in runs[sides[-1]][0] if not isinstance(runs[sides[-1]][0][k], str)]
+    print(f"\ncase {case}: " + ", ".join(f"{s} x{len(runs[s])}" for s in sides))
+    head = f"  {'figure':22s}" + "".join(f"{s:>26s}" for s in sides)
+    print(head + ("    now/base" if len(sides) == 2 else ""))
+    for k in keys:
+        cells, means = [], {}
+        for s in sides:
+            vals = [r[k] for r in runs[s] if r.get(k) is not None]
+            means[s] = statistics.fmean(vals) if vals else math.nan
+            each = "/".join(_fmt(v) for v in vals)
+            cells.append(f"{_fmt(means[s])} ({each})"[:25].rjust(26))
+        line = f"  {k:22s}" + "".join(cells)
+        if len(sides) == 2 and means["base"]:
+            ratio = means["now"] / means["base"]
+            line += f"    {ratio:8.3f}"
+            if case == "3" and k in TARGETS:
+                bound, what = TARGETS[k]
+                line += f"  {what}: {'met' if ratio <= bound else 'NOT met'}"
+        print(line)
+    last = runs[sides[-1]]
+    for s in sides:
+        outcomes = {r.get("outcome") for r in runs[s]} - {None}
+        if outcomes:
+            print(f"  {s} outcome: {', '.join(sorted(outcomes))}")
+    if case == "30":
+        cpu = statistics.fmean(r["tick_cpu_us_mean"] for r in last)
+        worst = max(r["max_gap_periods"] for r in last)
         print(
-            f"round trip seen by the vehicles (3rd telemetry sent -> 3rd setpoint received): "
-            f"p50 {_pct(rtt, 50) * us:.0f} us, p99 {_pct(rtt, 99) * us:.0f} us"
+            f"  targets (now): tick CPU mean {cpu:.0f} us <= 2000 us: {'met' if cpu <= 2000 else 'NOT met'}; "
+            f"largest gap {worst:.2f} periods <= 2 (no tick more than one period late): "
+            f"{'met' if worst <= 2.0 else 'NOT met'}"
         )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=2000, help="measured ticks (default 2000)")
-    ap.add_argument("--rate", type=float, default=100.0, help="rounds per wall second (default 100)")
+    ap.add_argument("--case", choices=("3", "30", "all"), default="all")
+    ap.add_argument("--baseline", default=BASELINE_REV, help=f"revision to compare with ({BASELINE_REV})")
+    ap.add_argument("--no-baseline", action="store_true", help="measure this tree only")
+    ap.add_argument("--repeat", type=int, default=2, help="runs per side and case (default 2)")
+    ap.add_argument("--seconds", type=float, default=30.0, help="case 3: measured wall seconds (default 30)")
+    ap.add_argument("--warmup", type=float, default=3.0, help="case 3: wall seconds before measuring")
+    ap.add_argument(
+        "--speedup", type=float, default=1.0, help="case 30: the emulator's speed-up (1: real time)"
+    )
+    ap.add_argument("--profile", default=None, help="cProfile one measuring child to FILE (pstats)")
+    ap.add_argument(
+        "--sitl-tree", default=None,
+        help="case 30: the tree whose sitl/ is the emulator (the baseline's; this tree's with --no-baseline)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--peer-poll", type=float, default=0.001,
+        help="case 3: the vehicles read their sockets every this many s (default 0.001, as ArduCopter "
+        "SITL); 0: they sleep in select() on them, and every setpoint wakes them",
+    )  # fmt: skip
+    ap.add_argument("--side", choices=("3", "30", "floor"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--peer", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.peer:
-        peer([int(p) for p in a.peer.split(",")], a.rounds, a.rate)
+        peer([int(p) for p in a.peer.split(",")], a.seconds, a.warmup, a.peer_poll)
         return
-    asyncio.run(station_side(a.rounds, a.rate))
+    if a.side:
+        if a.side == "3":
+            coro = station_case3(a.seconds, a.warmup, a.peer_poll)
+        elif a.side == "floor":
+            coro = floor_case3(a.seconds, a.warmup, a.peer_poll)
+        else:
+            coro = station_case30(a.speedup, FLEET_PLAN)
+        if a.profile:
+            import cProfile
+
+            prof = cProfile.Profile()
+            res = prof.runcall(asyncio.run, coro)
+            prof.dump_stats(a.profile)
+        else:
+            res = asyncio.run(coro)
+        print(json.dumps(res), flush=True)
+        return
+    trees = {"now": ROOT / "src"}
+    if not a.no_baseline:
+        trees["base"] = baseline_tree(a.baseline) / "src"
+        print(f"baseline {a.baseline}: {trees['base'].parent}")
+    if a.sitl_tree is None:  # the baseline's emulator: one that does not change under the run
+        a.sitl_tree = str(trees["base"].parent if "base" in trees else ROOT)
+    print(f"emulator (case 30): {a.sitl_tree}/sitl")
+    if a.profile:  # one side: this tree with --no-baseline, else the baseline's
+        side = "now" if a.no_baseline else "base"
+        print(json.dumps(measure(trees[side], "3" if a.case == "all" else a.case, a, a.profile)))
+        print(f"cProfile of {side} ({trees[side]}), {a.profile}:")
+        print("\n".join(profile_summary(a.profile)))
+        return
+    cases = ("3", "30") if a.case == "all" else (a.case,)
+    for case in cases:
+        runs: dict[str, list[dict]] = {s: [] for s in trees}
+        order = [s for s in ("base", "now") if s in trees]
+        for k in range(a.repeat):
+            for s in order if k % 2 == 0 else order[::-1]:
+                runs[s].append(measure(trees[s], case, a))
+                figures = json.dumps({x: _fmt(y) for x, y in runs[s][-1].items()})
+                print(f"  case {case} run {k + 1} {s}: {figures}", flush=True)
+        report(case, runs)
+        if case == "3":
+            fl = measure(trees["now"], "floor", a)
+            print(
+                f"  floor: a bare asyncio process receiving the same {fl['datagrams_per_s']:.0f} datagrams/s "
+                f"(no station): {fl['process_cpu_pct']:.2f} % of one core"
+            )
 
 
 if __name__ == "__main__":
