@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from test_fly_helpers import ORIGIN, PAPER, SitlProcess, free_out_base, paper_homes, until
 
 from gcs_formation.autopilots.truth import TRUTH_HEADER, TruthRecorder
-from gcs_formation.figures import figures, truth_figures
+from gcs_formation.figures import _tlog_clocks, figures, truth_figures
 from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
 from gcs_formation.station.flight import FlightConfig, Station, fly
@@ -61,19 +61,21 @@ def test_a_truth_equal_to_the_flown_positions_gives_the_stations_figures(tmp_pat
             load_mission(PAPER), eps, run, FlightConfig(origin=ORIGIN), StatusLine(io.StringIO())
         )
         asyncio.run(fly(station, plots=False))
-    # The "truth": every GLOBAL_POSITION_INT of the tlog, stamped with the receipt time the tlog's
-    # straight-line clock fit gives its time_boot_ms (as a recorder's receipt stamps would be
-    # without the jitter: under load the emulator sends catch-up batches, one receipt time each).
+    # The "truth": every GLOBAL_POSITION_INT of the tlog, stamped with the UNIX time that
+    # truth_figures' own clock fit (time_boot = a0 + b * unix) maps back to its time_boot_ms, as
+    # a recorder without receipt jitter would stamp it. (Under load the emulator sends catch-up
+    # batches, one receipt time each; a second, independent fit would not invert the first.)
     log = mavutil.mavlink_connection(str(run / "flight.tlog"))
     msgs: dict[int, list] = {1: [], 2: [], 3: []}
     while (m := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
         if m.get_srcSystem() in msgs and m.lat != 0:
             msgs[m.get_srcSystem()].append((m._timestamp, m.time_boot_ms * 1e-3, m.lat, m.lon, m.alt))
+    clocks = _tlog_clocks(run / "flight.tlog", [1, 2, 3])
     csvs = []
     for i in (1, 2, 3):
         a = np.array(msgs[i])
-        slope, offset = np.polyfit(a[:, 1] - a[0, 1], a[:, 0] - a[0, 0], 1)
-        stamps = a[0, 0] + offset + slope * (a[:, 1] - a[0, 1])
+        b, a0 = clocks[i - 1]
+        stamps = (a[:, 1] - a0) / b
         rows = [
             f"{float(u)!r},{lat * 1e-7},{lon * 1e-7},{alt * 1e-3}"
             for u, (_, _, lat, lon, alt) in zip(stamps, a, strict=True)

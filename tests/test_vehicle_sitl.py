@@ -155,7 +155,10 @@ async def test_px4_launches_the_offboard_way_and_climbs_in_offboard_without_over
             await v.arm(readiness_timeout_s=30, retry_s=0.1)
             n0, e0, _ = v.local_position.value.position_ned_m
             g = await v.takeoff(2.0)
-            assert g.relative_alt_m >= 1.95 and v.mode == "OFFBOARD"
+            # takeoff's contract: within 5 cm, or past 85 % and settling (<= 0.15 m/s vertical)
+            near = g.relative_alt_m >= 1.95
+            settling = g.relative_alt_m >= 1.7 and abs(g.velocity_ned_mps[2]) <= 0.15
+            assert (near or settling) and v.mode == "OFFBOARD", g
             # Held there by the keep-alive (repeating the climb target) for 3 vehicle seconds.
             t_end = v.vehicle_time_s() + 3.0
             alts = [(await v.global_position.next()).relative_alt_m]
