@@ -60,6 +60,8 @@ from sitl.quadrotor import QuadrotorParams
 Vec3 = tuple[float, float, float]
 
 _PI = math.pi
+_sin, _cos, _atan2, _sqrt = math.sin, math.cos, math.atan2, math.sqrt
+_copysign = math.copysign
 
 SETPOINT_BOUND = 1.0e7
 """Largest magnitude accepted in any setpoint field (m, m/s, m/s^2, rad, rad/s): beyond any
@@ -245,6 +247,7 @@ class TrackingController:
         self._horizon_s = self.gains.ff_horizon_s
         self._const_for: tuple[object, object] = (None, None)
         self._const: tuple[float, ...] = ()
+        self._fast: tuple = (None, None)  # _fast_constants() of (params, gains)
         self.reset()
 
     # --- setpoints -----------------------------------------------------------------------------
@@ -363,7 +366,168 @@ class TrackingController:
 
         ``state`` is the measured 12-value state (ENU, paper's angles). The
         output is always finite for a finite state.
+
+        With limits on (what the emulator flies, every vehicle every To) this is
+        ``_update_reference`` with its levels inlined: the same operations in the same order
+        on the same values, bit for bit (tests/test_sitl_scalar_fast.py).
         """
+        if not (self._init and self.limits):
+            return self._update_reference(state)
+        k = self._fast
+        if k[0] is not self.params or k[1] is not self.gains:
+            k = self._fast_constants()
+        (_, _, to, kp, lin_xy, two_a_xy, half_lin_xy, lin_dn, two_a_dn, half_lin_dn, lin_up, two_a_up,
+         half_lin_up, vmax_xy, vlo, vhi, hv, cap, kyaw) = k  # fmt: skip
+        sp = self._setpoint
+        if sp is not None:
+            vel = sp.vel_enu
+            pos = sp.pos_enu
+        else:
+            vel = pos = None
+        acc = self._acc
+        if pos is None and vel is None:
+            pos, acc = self._hold_point(state), None
+        age = self._age_s
+        x, y, z = state[0], state[2], state[4]
+        # _vel_ref(pos, vel, acc, age + to, x, y, z), inlined.
+        t = age + to
+        ha = self._horizon_s
+        ta = t if t < ha else ha
+        if acc is not None:
+            ax, ay, az = acc
+        else:
+            ax = ay = az = 0.0
+        if vel is not None:
+            vx, vy, vz = vel[0] + ax * ta, vel[1] + ay * ta, vel[2] + az * ta
+        else:
+            vx = vy = vz = 0.0
+        if pos is not None:
+            if vel is not None:
+                tv = t if t < hv else hv
+                c = 0.5 * ta * ta + ta * (tv - ta)
+                px = pos[0] + vel[0] * tv + ax * c
+                py = pos[1] + vel[1] * tv + ay * c
+                pz = pos[2] + vel[2] * tv + az * c
+                if t > hv:
+                    vx = vy = vz = 0.0
+            else:
+                px, py, pz = pos
+            ex, ey, ez = px - vx * to - x, py - vy * to - y, pz - vz * to - z
+            # _position_feedback(ex, ey, ez), inlined.
+            exy = math.hypot(ex, ey)
+            vxy = kp * exy if exy <= lin_xy else _sqrt(two_a_xy * (exy - half_lin_xy))
+            sc = vxy / exy if exy > 0.0 else 0.0
+            aez = abs(ez)
+            if ez > 0.0:
+                fz = kp * ez if aez <= lin_dn else _copysign(_sqrt(two_a_dn * (aez - half_lin_dn)), ez)
+            else:
+                fz = kp * ez if aez <= lin_up else _copysign(_sqrt(two_a_up * (aez - half_lin_up)), ez)
+            vx += ex * sc
+            vy += ey * sc
+            vz += fz
+        h = math.hypot(vx, vy)
+        if h > vmax_xy:
+            sc = vmax_xy / h
+            vx *= sc
+            vy *= sc
+        vdz = vlo if vz < vlo else vhi if vz > vhi else vz
+        if self._fresh:
+            prev = self._prev_pos
+            if prev is None:
+                prev = (x - state[1] * to, y - state[3] * to, z - state[5] * to)
+            self._vdx, self._vdy, self._vdz = self._vel_ref(pos, vel, acc, age, *prev)
+            self._fresh = False
+        self._prev_pos = (x, y, z)
+        # _yaw_rate_ref(state, sp), inlined.
+        psi = state[10]
+        if sp is not None:
+            yaw = sp.yaw_rad
+            rate = sp.yaw_rate_rad_s
+        else:
+            yaw = rate = None
+        if yaw is None and rate is not None:
+            self._psi_d = psi  # rate mode: no yaw angle reference to wind up
+            ryd = rate
+        else:
+            if yaw is not None:
+                t1 = t
+                ff = rate if rate is not None and t1 <= hv else 0.0
+                if hv < t1:
+                    t1 = hv
+                psi1 = yaw + (rate * t1 if rate is not None else 0.0)
+                self._psi_d = psi1 if -_PI < psi1 <= _PI else wrap_pi(psi1)
+            else:
+                psi1 = self._psi_d
+                ff = 0.0
+            psi0 = psi1 - ff * to
+            d1, d0 = psi1 - psi, psi0 - psi
+            if not -_PI < d1 <= _PI:
+                d1 = wrap_pi(d1)
+            if not -_PI < d0 <= _PI:
+                d0 = wrap_pi(d0)
+            ryd = (d1 - kyaw * d0) / to
+        self._age_s = cap if cap < t else t
+        # _cascade(state, vx, vy, vdz, self._vdx, self._vdy, self._vdz, ryd), inlined.
+        _, xd, _, yd, _, zd, ph, phd, th, thd, _, psd = state
+        (to, kv, ka, kr, kyr, gto, m_to, umin, umax, rmax, yrmax, tmax, ytmax, b3lo, b3hi, bmax, tant,
+         bxy) = self._constants()  # fmt: skip
+        b1 = vx - xd - kv * (self._vdx - xd)
+        b2 = vy - yd - kv * (self._vdy - yd)
+        b3 = vdz - zd - kv * (self._vdz - zd) + gto
+        b3 = b3lo if b3 < b3lo else b3hi if b3 > b3hi else b3
+        bh_max = b3 * tant
+        if bxy < bh_max:
+            bh_max = bxy
+        rem = bmax * bmax - b3 * b3
+        if rem < bh_max * bh_max:
+            bh_max = _sqrt(rem) if rem > 0.0 else 0.0
+        bh = _sqrt(b1 * b1 + b2 * b2)
+        if bh > bh_max:
+            sc = bh_max / bh
+            b1 *= sc
+            b2 *= sc
+        phr = _atan2(b2, b3)
+        thr = _atan2(-b1, _sqrt(b2 * b2 + b3 * b3))
+        ct_ = _cos(th)
+        u = m_to * (-_sin(th) * b1 + ct_ * (_sin(ph) * b2 + _cos(ph) * b3))
+        rdp = (phr - ph - ka * (self._phr - ph)) / to
+        rdt = (thr - th - ka * (self._thr - th)) / to
+        u = umin if u < umin else umax if u > umax else u
+        rdp = -rmax if rdp < -rmax else rmax if rdp > rmax else rdp
+        rdt = -rmax if rdt < -rmax else rmax if rdt > rmax else rdt
+        ryd = -yrmax if ryd < -yrmax else yrmax if ryd > yrmax else ryd
+        tp = (rdp - phd - kr * (self._rdp - phd)) / to
+        tt = (rdt - thd - kr * (self._rdt - thd)) / to
+        ts = (ryd - psd - kyr * (self._rdy - psd)) / to
+        tp = -tmax if tp < -tmax else tmax if tp > tmax else tp
+        tt = -tmax if tt < -tmax else tmax if tt > tmax else tt
+        ts = -ytmax if ts < -ytmax else ytmax if ts > ytmax else ts
+        self._vdx, self._vdy, self._vdz = vx, vy, vdz
+        self._phr, self._thr = phr, thr
+        self._rdp, self._rdt, self._rdy = rdp, rdt, ryd
+        self.phi_ref_rad, self.theta_ref_rad = phr, thr
+        return (u, tp, tt, ts)
+
+    def _fast_constants(self) -> tuple:
+        """What ``update`` needs besides ``_constants``, each value computed by the expression
+        its level (``_position_feedback``, ``_vel_ref``, ``_yaw_rate_ref``) uses."""
+        p, g = self.params, self.gains
+        to = g.period_s
+        kp = (1.0 - g.k_pos) / g.period_s
+        f = g.brake_fraction
+        kk = kp * kp
+        out = [p, g, to, kp]
+        for accel in (f * p.max_accel_xy_m_s2, f * p.max_accel_down_m_s2, f * p.max_accel_up_m_s2):
+            lin = accel / kk
+            out += [lin, 2.0 * accel, lin / 2.0]
+        cap = g.estimate_max_gap_s if g.estimate_max_gap_s > g.ff_horizon_s else g.ff_horizon_s
+        cap += to
+        out += [p.max_speed_xy_m_s, -p.max_descent_m_s, p.max_climb_m_s, g.ff_horizon_s, cap, g.k_yaw]
+        self._fast = k = tuple(out)
+        return k
+
+    def _update_reference(self, state: Sequence[float]) -> tuple[float, float, float, float]:
+        """``update`` level by level (the helpers below); ``update`` inlines it with limits on."""
         if not self._init:
             self._initialise(state)
         g = self.gains
