@@ -545,6 +545,19 @@ def test_the_structured_solve_is_the_general_solvers_and_is_the_one_taken(monkey
     assert taken["structured"] > 300 and taken["general"] > 0, taken
 
 
+def _structured_inputs(blocks: dict, k: int, eps: float = 0.1) -> tuple:
+    """`_solve_structured`'s (d_min, free, eps, J1) from each formation's (S, C, v_s, v_c)."""
+    J1 = np.array([blocks[f][0] for f in range(k)])
+    D = J1 @ J1.transpose(0, 2, 1)
+    free = np.concatenate(
+        [
+            J1[f].T @ np.linalg.solve(D[f], blocks[f][2]) + 3.0 * blocks[f][1].T @ blocks[f][3]
+            for f in range(k)
+        ]
+    )
+    return np.linalg.eigvalsh(D)[:, 0], free, eps, J1
+
+
 def test_the_multipliers_say_which_rows_a_resolve_would_keep():
     # Level 1's multipliers of the structured solve against the active-set's own test: a row is
     # dropped when the lexicographic solution without it meets it anyway.
@@ -565,7 +578,7 @@ def test_the_multipliers_say_which_rows_a_resolve_would_keep():
             ctrl.task2.set_target(qd[0:3], np.zeros(3))
             blocks[f] = (ctrl.task1.jacobian(st_), ctrl.task2.jacobian(st_), ctrl.task1.command(st_),
                          ctrl.task2.command(st_))  # fmt: skip
-        parts = [av._structured_part(blocks, f, 0.1) for f in range(k)]
+        parts = _structured_inputs(blocks, k)
         m = int(rng.integers(2, 6))
         A = np.zeros((m, 9 * k))
         for i in range(m):
@@ -575,13 +588,13 @@ def test_the_multipliers_say_which_rows_a_resolve_would_keep():
             if u != v and rng.random() < 0.7:
                 A[i, 3 * u : 3 * u + 3] = -g / np.linalg.norm(g)
         b = rng.normal(size=m)
-        full = av._solve_structured(A, b, av._stack(parts), 0.1)
+        full = av._solve_structured(A, b, *parts)
         if full is None:
             continue
         _, (lam, mu) = full
         for i in range(m):
             keep = np.arange(m) != i
-            without = av._solve_structured(A[keep], b[keep], av._stack(parts), 0.1)
+            without = av._solve_structured(A[keep], b[keep], *parts)
             if without is None:
                 continue
             slack_i = float(A[i] @ without[0] - b[i])

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .batch import task_blocks
+from .batch import body_shape_jacobians, shape_jacobians, task_blocks
 from .controller import ControlOutput, NullSpaceController
 from .priority import DLS_EPS, DLS_LAMBDA_MAX, solve_priority_augmented
 from .state import formation_state
@@ -297,6 +297,49 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n, 1)
 
 
+class _Candidates:
+    """The candidate distance tasks of one instant as arrays, m rows: pairs (i < j, in `_pairs`
+    order), then each obstacle's vehicles in order. vi, vj (m,) the vehicles (vj = -1 for an
+    obstacle row), obstacle (m,) its index (-1 for a pair), sigma, safe, activation, bound (m,) as in
+    `DistanceRow`, gradients (m, 2, 3) (the second zero for an obstacle), J (m, 3N) the rows,
+    code (m,) an integer per distance task (the same task from one step to the next). A row's
+    `DistanceRow` is made on first use."""
+
+    __slots__ = ("J", "_rows", "activation", "bound", "code", "gradients", "obstacle", "safe", "sigma", "vi",
+                 "vj")  # fmt: skip
+
+    def __init__(self, n, vi, vj, obstacle, sigma, safe, activation, gradients, bound) -> None:
+        self.vi, self.vj, self.obstacle = vi, vj, obstacle
+        self.sigma, self.safe, self.activation = sigma, safe, activation
+        self.gradients, self.bound = gradients, bound
+        m = len(vi)
+        J = np.zeros((m, n, 3))
+        r = np.arange(m)
+        J[r, vi] = gradients[:, 0]
+        is_pair = vj >= 0
+        J[r[is_pair], vj[is_pair]] = gradients[is_pair, 1]
+        self.J = J.reshape(m, 3 * n)
+        self.code = np.where(is_pair, vi * n + vj, n * n + obstacle * n + vi)
+        self._rows: dict[int, DistanceRow] = {}
+
+    def __len__(self) -> int:
+        return len(self.vi)
+
+    def row(self, i: int) -> DistanceRow:
+        r = self._rows.get(i)
+        if r is None:
+            vj, o = int(self.vj[i]), int(self.obstacle[i])
+            vehicles = (int(self.vi[i]), vj) if vj >= 0 else (int(self.vi[i]),)
+            r = DistanceRow(vehicles, None if o < 0 else o, float(self.sigma[i]), float(self.safe[i]),
+                            float(self.activation[i]), self.gradients[i, : len(vehicles)],
+                            float(self.bound[i]))  # fmt: skip
+            self._rows[i] = r
+        return r
+
+    def rows(self, idx) -> tuple[DistanceRow, ...]:
+        return tuple(self.row(int(i)) for i in idx)
+
+
 class SeparationTask:
     """Level 1 in the style of `tasks`: the candidate distance tasks of N vehicles, their Jacobian
     rows, errors e = s - sigma and commands b(sigma) of (A1). Stateless; x is (N, 3) world ENU m."""
@@ -311,37 +354,60 @@ class SeparationTask:
         return self._measure(_as_vehicles(x_enu))
 
     def _measure(self, x: np.ndarray) -> tuple[list[DistanceRow], Closest]:
+        cand, closest = self._candidates(x)
+        return list(cand.rows(range(len(cand)))), closest
+
+    def _candidates(self, x: np.ndarray) -> tuple[_Candidates, Closest]:
+        """(the candidate rows as arrays, closest distances) at x (N, 3) world ENU m: every pair
+        closer than d_act, then every vehicle-obstacle clearance below the obstacle's activation_m
+        (obstacle by obstacle, vehicles in order), in one numpy pass per kind."""
         p = self.params
         n = len(x)
-        rows: list[DistanceRow] = []
+        parts = []  # (vi, vj, obstacle, sigma, safe, activation, gradients (m, 2, 3), bound)
         sep, pair = math.inf, None
         breached = False
         if n >= 2:
             iu, ju = _pairs(n)
             diff = x[ju] - x[iu]  # x_j - x_i for every pair i < j
-            du = np.sqrt((diff * diff).sum(axis=1))
-            k = int(np.argmin(du))
+            du = np.sqrt(np.add.reduce(diff * diff, axis=1))
+            k = int(du.argmin())
             sep, pair = float(du[k]), (int(iu[k]), int(ju[k]))
             breached = sep < p.safe_distance_m
-            for m in np.flatnonzero(du < p.activation_distance_m).tolist():
-                i, j, s = int(iu[m]), int(ju[m]), float(du[m])
-                g = np.empty((2, 3))
-                g[1] = diff[m] / s if s > _TINY_M else (1.0, 0.0, 0.0)
-                g[0] = -g[1]
-                b = damper_bound(s, p.safe_distance_m, p.activation_distance_m, p.approach_speed_m_s)
-                rows.append(DistanceRow((i, j), None, s, p.safe_distance_m, p.activation_distance_m, g, b))
+            sel = np.flatnonzero(du < p.activation_distance_m)
+            if sel.size:
+                s = du[sel]
+                tiny = s <= _TINY_M
+                g = np.empty((sel.size, 2, 3))
+                g[:, 1] = diff[sel] / np.where(tiny, 1.0, s)[:, None]
+                if tiny.any():
+                    g[tiny, 1] = (1.0, 0.0, 0.0)
+                g[:, 0] = -g[:, 1]
+                sf, a, xi = p.safe_distance_m, p.activation_distance_m, p.approach_speed_m_s
+                parts.append((iu[sel], ju[sel], np.full(sel.size, -1), s, np.full(sel.size, sf),
+                              np.full(sel.size, a), g, xi * (sf - s) / (a - s)))  # fmt: skip
         clr, vo = math.inf, None
         for k_obs, obs in enumerate(self.obstacles):
-            d, g = obs.clearance(x)
+            d, g1 = obs.clearance(x)
             v = int(np.argmin(d))
             if d[v] < clr:
                 clr, vo = float(d[v]), (v, k_obs)
             breached |= bool(np.any(d < obs.margin_m))
-            for v in np.flatnonzero(d < obs.activation_m):
-                s = float(d[v])
-                b = damper_bound(s, obs.margin_m, obs.activation_m, p.approach_speed_m_s)
-                rows.append(DistanceRow((int(v),), k_obs, s, obs.margin_m, obs.activation_m, g[v : v + 1], b))
-        return rows, Closest(sep, pair, clr, vo, breached)
+            sel = np.flatnonzero(d < obs.activation_m)
+            if sel.size:
+                s = d[sel]
+                g = np.zeros((sel.size, 2, 3))
+                g[:, 0] = g1[sel]
+                sf, a, xi = obs.margin_m, obs.activation_m, p.approach_speed_m_s
+                parts.append((sel, np.full(sel.size, -1), np.full(sel.size, k_obs), s, np.full(sel.size, sf),
+                              np.full(sel.size, a), g, xi * (sf - s) / (a - s)))  # fmt: skip
+        if len(parts) == 1:
+            cols = parts[0]
+        elif parts:
+            cols = tuple(np.concatenate(c) for c in zip(*parts, strict=True))
+        else:
+            e = np.zeros(0)
+            cols = (e.astype(int), e.astype(int), e.astype(int), e, e, e, np.zeros((0, 2, 3)), e)
+        return _Candidates(n, *cols), Closest(sep, pair, clr, vo, breached)
 
     def rows(self, x_enu) -> list[DistanceRow]:
         """The candidate rows at x (N, 3) world ENU m."""
@@ -406,8 +472,8 @@ def separation_status(
     xdot (N, 3) world ENU m/s meet every distance inequality (A1) within tol_m_s (m/s)."""
     x = _as_vehicles(x_enu)
     xdot = np.asarray(xdot_enu, dtype=float).reshape(x.shape)
-    rows, closest = SeparationTask(obstacles, params).measure(x)
-    worst = min((r.rate(xdot) - r.bound_m_s for r in rows), default=math.inf)
+    cand, closest = SeparationTask(obstacles, params)._candidates(x)
+    worst = float((cand.J @ xdot.reshape(-1) - cand.bound).min()) if len(cand) else math.inf
     return _status(closest, worst, tol_m_s)
 
 
@@ -417,10 +483,6 @@ class AvoidanceOutput:
 
     xdot_d: (3N,) commanded velocities [v_0, ..., v_{N-1}], world ENU m/s, after saturation.
     error: (k, 9) each formation's q_d - q (q order, angles wrapped), as `ControlOutput.error`.
-    active: the level-1 rows (the working set the active-set iteration ended with).
-    engaged: the candidates eq. 21's command violates; empty: the avoidance level is off and xdot_d
-        is eq. 21 per formation, bit for bit (then `active` is empty too).
-    candidates: every distance task inside its activation distance.
     status: `SeparationStatus` of the command before saturation (what level 1 achieved).
     damped: (level 1, level 2, level 3) some damped least-squares inverse was active; with no active
         row, levels 2 and 3 report eq. 21's flag (`ControlOutput.damped`).
@@ -428,18 +490,38 @@ class AvoidanceOutput:
     circulation_m_s: (k, 3) the sideways term added to each centroid command, world ENU m/s (zero
         unless engaged).
     formations: each formation's eq. 21 output without avoidance and saturation.
+    active: the level-1 rows (the working set the active-set iteration ended with).
+    engaged: the candidates eq. 21's command violates; empty: the avoidance level is off and xdot_d
+        is eq. 21 per formation, bit for bit (then `active` is empty too).
+    candidates: every distance task inside its activation distance.
+    (The three row tuples are made on first use from the step's arrays; a row is the same object in
+    each.)
     """
 
     xdot_d: np.ndarray
     error: np.ndarray
-    active: tuple[DistanceRow, ...]
-    engaged: tuple[DistanceRow, ...]
-    candidates: tuple[DistanceRow, ...]
     status: SeparationStatus
     damped: tuple[bool, bool, bool]
     speed_scale: np.ndarray
     circulation_m_s: np.ndarray
     formations: tuple[ControlOutput, ...] = field(repr=False)
+    rows_: _Candidates = field(repr=False, default=None)  # type: ignore[assignment]
+    active_index: tuple[int, ...] = ()
+    """Indices of `active` in `candidates`."""
+    engaged_index: tuple[int, ...] = ()
+    """Indices of `engaged` in `candidates`."""
+
+    @functools.cached_property
+    def active(self) -> tuple[DistanceRow, ...]:
+        return self.rows_.rows(self.active_index)
+
+    @functools.cached_property
+    def engaged(self) -> tuple[DistanceRow, ...]:
+        return self.rows_.rows(self.engaged_index)
+
+    @functools.cached_property
+    def candidates(self) -> tuple[DistanceRow, ...]:
+        return self.rows_.rows(range(len(self.rows_)))
 
     @property
     def saturated(self) -> bool:
@@ -501,7 +583,7 @@ class AvoidanceController:
             NullSpaceController(lambda1, lambda2, None, eps, lambda_max, orientation_error)
             for _ in range(n_formations)
         ]
-        self._last_active: frozenset[tuple[tuple[int, ...], int | None]] = frozenset()
+        self._last_codes: frozenset[int] = frozenset()  # `_Candidates.code` of the last level-1 rows
         self.structured = True  # `_solve_structured` where it is exact; False: the general solver only
         self._euler = orientation_error == "euler"
         self._lambda1 = np.broadcast_to(np.asarray(lambda1, dtype=float), (6,)).copy()
@@ -515,7 +597,19 @@ class AvoidanceController:
         """Forget every formation's held frame and the last step's level-1 rows."""
         for c in self.controllers:
             c.reset()
-        self._last_active = frozenset()
+        self._last_codes = frozenset()
+
+    def _eq21(self, x: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> tuple[ControlOutput, ...]:
+        """Each formation's `NullSpaceController.step` (the same calls it makes, on one list of x)."""
+        if not (np.isfinite(qd).all() and np.isfinite(qdd).all()):
+            raise ValueError(f"non-finite input: q_d={qd.tolist()}, qdot_d={qdd.tolist()}")
+        xl, ql, qdl = x.ravel().tolist(), qd.tolist(), qdd.tolist()
+        outs = []
+        for f, c in enumerate(self.controllers):
+            xf = xl[9 * f : 9 * f + 9]
+            o = c._fast_step(xf, ql[f], qdl[f]) if self._euler else None
+            outs.append(o if o is not None else c._general_step(xf, ql[f], qdl[f]))
+        return tuple(outs)
 
     def step(self, x_enu, q_d, qdot_d) -> AvoidanceOutput:
         """One step: positions x (N, 3) or (3N,) world ENU m; references q_d, qdot_d (k, 9) in q order
@@ -525,35 +619,30 @@ class AvoidanceController:
             raise ValueError(f"expected {self.n_vehicles} vehicles for {self.k} formations, got {len(x)}")
         qd = np.asarray(q_d, dtype=float).reshape(self.k, 9)
         qdd = np.asarray(qdot_d, dtype=float).reshape(self.k, 9)
-        outs = tuple(
-            c.step(x[3 * f : 3 * f + 3].reshape(9), qd[f], qdd[f]) for f, c in enumerate(self.controllers)
-        )
+        outs = self._eq21(x, qd, qdd)
         free = np.concatenate([o.xdot_d for o in outs])  # eq. 21 per formation, unsaturated, (3N,)
-        rows, closest = self.separation._measure(x)
-        Jc = np.zeros((len(rows), 3 * self.n_vehicles))  # the candidates' rows, (m, 3N)
-        for m, r in enumerate(rows):
-            for v, g in zip(r.vehicles, r.gradients, strict=True):
-                Jc[m, 3 * v : 3 * v + 3] = g
-        bc = np.array([r.bound_m_s for r in rows])
+        cand, closest = self.separation._candidates(x)
+        Jc, bc = cand.J, cand.bound  # the candidates' rows (m, 3N) and bounds (m,)
 
         def slack(xdot: np.ndarray) -> np.ndarray:
             return Jc @ xdot - bc  # sigma_dot - b per candidate, m/s
 
-        slack_free = slack(free) if rows else np.zeros(0)
-        engaged = np.flatnonzero(slack_free < -_VIOLATION_TOL_M_S).tolist()
+        m = len(cand)
+        slack_free = slack(free) if m else np.zeros(0)
+        engaged = np.flatnonzero(slack_free < -_VIOLATION_TOL_M_S)
         circulation = np.zeros((self.k, 3))
         damped = (False, any(o.damped for o in outs), False)
         W: tuple[int, ...] = ()
         xdot = free
-        if engaged:
-            circulation = self._circulation(x, [rows[i] for i in engaged], -slack_free[engaged])
+        if engaged.size:
+            circulation = self._circulation(x, cand, engaged, -slack_free[engaged])
             target = free + np.repeat(circulation, 3, axis=0).reshape(-1)  # eq. 21, centroid + circulation
-            blocks: dict = self._batch_blocks(x, qd, qdd, circulation) if self.structured else {}
+            blocks = _StepBlocks(self, x, qd, qdd, circulation, target, outs)
             solved: dict[tuple[int, ...], tuple] = {(): (target, damped, None)}
 
             def solve(W: tuple[int, ...]) -> np.ndarray:
                 if W not in solved:
-                    solved[W] = self._solve(x, target, qd, qdd, [rows[i] for i in W], circulation, blocks)
+                    solved[W] = self._solve(cand, W, blocks)
                 return solved[W][0]
 
             def needed(W: tuple[int, ...]) -> set[int]:
@@ -567,56 +656,33 @@ class AvoidanceController:
                 tol_m = 1e-9 * (1.0 + float(np.abs(mu).max()))
                 return {
                     i
-                    for i, li, mi in zip(W, lam, mu, strict=True)
+                    for i, li, mi in zip(W, lam.tolist(), mu.tolist(), strict=True)
                     if li > tol_l or (abs(li) <= tol_l and mi > tol_m)
                 }
 
-            W, xdot = self._active_set(self._start(rows, bc, solve, slack), solve, slack, Jc, needed)
+            W, xdot = self._active_set(self._start(cand, solve, slack), solve, slack, Jc, needed)
             solve(W)
             damped = solved[W][1]
-        self._last_active = frozenset(rows[i].key for i in W)
-        status = _status(closest, float(slack(xdot).min()) if rows else math.inf, STATUS_TOL_M_S)
-        xdot_sat, scale = self._saturate(xdot.reshape(-1, 3), rows)
+        codes = cand.code.tolist()
+        self._last_codes = frozenset(codes[i] for i in W)
+        status = _status(closest, float(slack(xdot).min()) if m else math.inf, STATUS_TOL_M_S)
+        xdot_sat, scale = self._saturate(xdot.reshape(-1, 3), cand)
         return AvoidanceOutput(
             xdot_d=xdot_sat.reshape(-1),
             error=np.array([o.error for o in outs]),
-            active=tuple(rows[i] for i in W),
-            engaged=tuple(rows[i] for i in engaged),
-            candidates=tuple(rows),
             status=status,
             damped=damped,
             speed_scale=scale,
             circulation_m_s=circulation,
             formations=outs,
+            rows_=cand,
+            active_index=W,
+            engaged_index=tuple(engaged.tolist()),
         )
-
-    def _batch_blocks(self, x: np.ndarray, qd: np.ndarray, qdd: np.ndarray, circulation: np.ndarray) -> dict:
-        """The step's cache for `_solve`, filled for every formation whose frame is measured
-        (`batch.task_blocks`, all formations at once) with its tasks and its `_Part`; the others
-        are filled one by one when a row touches them (their held frame)."""
-        blocks: dict = {}
-        if not self._euler:
-            return blocks
-        J1, J2, v1, v2, ok = task_blocks(x.reshape(self.k, 9), qd, qdd, self._lambda1, self._lambda2)
-        v2 = v2 + circulation
-        D = J1 @ J1.transpose(0, 2, 1)
-        dw, dU = np.linalg.eigh(D)
-        D_inv = (dU / dw[:, None, :]) @ dU.transpose(0, 2, 1)
-        Sp = J1.transpose(0, 2, 1) @ D_inv
-        C3T = 3.0 * J2.transpose(0, 2, 1)
-        free = (Sp @ v1[:, :, None] + C3T @ v2[:, :, None])[:, :, 0]
-        eps2 = self.eps * self.eps
-        for f in np.flatnonzero(ok).tolist():
-            blocks[f] = (J1[f], J2[f], v1[f], v2[f])
-            blocks[(f, "part")] = (
-                _Part(J1[f], Sp[f], C3T[f], D_inv[f], float(dw[f, 0]), free[f]) if dw[f, 0] > eps2 else None
-            )
-        return blocks
 
     def _start(
         self,
-        rows: Sequence[DistanceRow],
-        bc: np.ndarray,
+        cand: _Candidates,
         solve: Callable[[tuple[int, ...]], np.ndarray],
         slack: Callable[[np.ndarray], np.ndarray],
     ) -> tuple[tuple[int, ...], np.ndarray]:
@@ -624,9 +690,10 @@ class AvoidanceController:
         else standing still (feasible unless some distance is below its safe one), else the breached
         rows, else every candidate. If none is feasible, the breached rows (a conflict: level 1 cannot
         be met, `SeparationStatus.satisfied` will say so)."""
-        n = len(bc)
-        warm = tuple(i for i in range(n) if rows[i].key in self._last_active)
-        breached = tuple(i for i in range(n) if bc[i] > 0.0)
+        n = len(cand)
+        last = self._last_codes
+        warm = tuple(i for i, c in enumerate(cand.code.tolist()) if c in last) if last else ()
+        breached = tuple(np.flatnonzero(cand.bound > 0.0).tolist())
         if warm:
             v = solve(warm)
             if slack(v).min() >= -_VIOLATION_TOL_M_S:
@@ -696,7 +763,7 @@ class AvoidanceController:
         return W, v
 
     def _circulation(
-        self, x: np.ndarray, engaged: Sequence[DistanceRow], blocked_m_s: np.ndarray
+        self, x: np.ndarray, cand: _Candidates, engaged: np.ndarray, blocked_m_s: np.ndarray
     ) -> np.ndarray:
         """(k, 3) sideways centroid terms, world ENU m/s, for the rows eq. 21 violates (module docstring).
 
@@ -707,111 +774,119 @@ class AvoidanceController:
         cylinder's axis): t = l x e_z. The sum over f's encounters is capped at c_max. A rule of the
         road: every encounter is passed leaving the other on the left; for two formations the two
         terms are opposite. Intra-formation rows and vertical lines of sight ask nothing.
-        ``blocked_m_s``: b - sigma_dot_free of each engaged row (m/s).
+        ``engaged``: indices of the engaged rows in ``cand``; ``blocked_m_s``: b - sigma_dot_free of
+        each (m/s).
         """
-        p = self.params
-        viol: dict[tuple[int, int, bool], float] = {}  # (f, other, is_obstacle) -> blocked speed
-        centroids = x.reshape(self.k, 3, 3).mean(axis=1)
-        for r, blocked in zip(engaged, blocked_m_s.tolist(), strict=True):
-            if blocked <= 0.0:
-                continue
-            if r.obstacle is not None:
-                keys = [(r.vehicles[0] // 3, r.obstacle, True)]
+        p, k = self.params, self.k
+        out = np.zeros((k, 3))
+        on = blocked_m_s > 0.0
+        e = engaged[on]
+        if not e.size:
+            return out
+        viol: dict[tuple[int, int], float] = {}  # (f, other) -> blocked speed; other >= k: obstacle other - k
+        rows = zip(cand.vi[e].tolist(), cand.vj[e].tolist(), cand.obstacle[e].tolist(),
+                   blocked_m_s[on].tolist(), strict=True)  # fmt: skip
+        for vi, vj, o, blocked in rows:
+            f = vi // 3
+            if o >= 0:
+                keys: tuple[tuple[int, int], ...] = ((f, k + o),)
             else:
-                f, g = r.vehicles[0] // 3, r.vehicles[1] // 3
-                keys = [] if f == g else [(f, g, False), (g, f, False)]
+                g = vj // 3
+                if f == g:
+                    continue
+                keys = ((f, g), (g, f))
             for key in keys:
-                viol[key] = max(viol.get(key, 0.0), blocked)
-        out = np.zeros((self.k, 3))
-        for (f, other, is_obstacle), v in viol.items():
-            c_f = centroids[f]
-            target = self.obstacles[other].centre_near(c_f) if is_obstacle else centroids[other]
-            lx, ly = target[0] - c_f[0], target[1] - c_f[1]
+                if blocked > viol.get(key, 0.0):
+                    viol[key] = blocked
+        if not viol:
+            return out
+        centroids = np.add.reduce(x.reshape(k, 3, 3), axis=1) / 3.0  # = mean(axis=1), bit for bit
+        cen = centroids.tolist()
+        cmax, gain = p.max_circulation_m_s, p.circulation_gain
+        acc: dict[int, list[float]] = {}
+        for (f, other), v in viol.items():
+            cx, cy, _ = cen[f]
+            if other < k:
+                tx, ty, _ = cen[other]
+            else:
+                t = self.obstacles[other - k].centre_near(centroids[f])
+                tx, ty = float(t[0]), float(t[1])
+            lx, ly = tx - cx, ty - cy
             h = math.hypot(lx, ly)
             if h > _TINY_M:
-                s = min(p.max_circulation_m_s, p.circulation_gain * v)
-                out[f] += (s / h) * np.array([ly, -lx, 0.0])  # s l x e_z
-        norms = np.linalg.norm(out, axis=1)
-        big = norms > p.max_circulation_m_s
-        out[big] *= (p.max_circulation_m_s / norms[big])[:, None]
+                s = min(cmax, gain * v)
+                a = acc.setdefault(f, [0.0, 0.0])
+                a[0] += (s / h) * ly  # s l x e_z
+                a[1] += (s / h) * -lx
+        for f, (ax, ay) in acc.items():
+            norm = math.sqrt(ax * ax + ay * ay)
+            if norm > cmax:
+                ax, ay = ax * (cmax / norm), ay * (cmax / norm)
+            out[f, 0], out[f, 1] = ax, ay
         return out
 
     def _solve(
-        self,
-        x: np.ndarray,
-        target: np.ndarray,
-        qd: np.ndarray,
-        qdd: np.ndarray,
-        active: Sequence[DistanceRow],
-        circulation: np.ndarray,
-        blocks: dict,
+        self, cand: _Candidates, W: tuple[int, ...], blocks: _StepBlocks
     ) -> tuple[np.ndarray, tuple[bool, bool, bool], tuple[np.ndarray, np.ndarray] | None]:
         """(xdot (3N,), damped per level, level 1's multipliers at levels 2 and 3 or None): the three
-        levels with `active` as level 1 on the formations
-        the rows touch (centroid commands plus `circulation`); the others keep `target`. blocks caches
-        for the step each formation's (J1, J2, v1, v2 + circulation) under f, and what
-        `_solve_structured` needs of them. The structured solution where it is exact (no damping),
-        else `solve_priority_augmented` on the stacked levels."""
-        involved = sorted({v // 3 for r in active for v in r.vehicles})
-        col = {f: 9 * m for m, f in enumerate(involved)}
-        n = 9 * len(involved)
-        A = np.zeros((len(active), n))
-        for m, r in enumerate(active):
-            for v, g in zip(r.vehicles, r.gradients, strict=True):
-                c0 = col[v // 3] + 3 * (v % 3)
-                A[m, c0 : c0 + 3] = g
-        b = np.array([r.bound_m_s for r in active])
-        for f in involved:
-            if f not in blocks:
-                ctrl = self.controllers[f]
-                st = formation_state(x[3 * f : 3 * f + 3].reshape(9), ctrl.held_frame)
-                ctrl.task1.set_target(qd[f, 3:9], qdd[f, 3:9])
-                ctrl.task2.set_target(qd[f, 0:3], qdd[f, 0:3])
-                blocks[f] = (
-                    ctrl.task1.jacobian(st),
-                    ctrl.task2.jacobian(st),
-                    ctrl.task1.command(st),
-                    ctrl.task2.command(st) + circulation[f],
-                )
+        levels with the rows W of ``cand`` as level 1, on the formations the rows touch (centroid
+        commands plus the circulation); the others keep the step's target. The structured solution
+        where it is exact (no damping), else `solve_priority_augmented` on the stacked levels."""
+        fi, fj = blocks.row_formations(cand)
+        involved = sorted({fi[i] for i in W} | {fj[i] for i in W if fj[i] >= 0})
+        target = blocks.target
+        if len(involved) == self.k:  # every formation: no columns to pick
+            cols: slice | np.ndarray = slice(None)
+            A, free = cand.J[list(W)], target
+        else:
+            cols = (9 * np.array(involved)[:, None] + np.arange(9)).reshape(-1)
+            A, free = cand.J[np.array(W)[:, None], cols], target[cols]
+        b = cand.bound[list(W)]
         sol, mult = None, None
         damped: tuple[bool, ...] = (False, False, False)
         if self.structured:
-            key = ("stack", tuple(involved))
-            if key not in blocks:
-                parts = [_structured_part(blocks, f, self.eps) for f in involved]
-                blocks[key] = _stack(parts) if all(p is not None for p in parts) else None
-            if blocks[key] is not None:
-                found = _solve_structured(A, b, blocks[key], self.eps)
+            parts = blocks.structured(involved)
+            if parts is not None:
+                found = _solve_structured(A, b, parts[1], free, self.eps, parts[0])
                 if found is not None:
                     sol, mult = found
         if sol is None:
-            S, C = np.zeros((6 * len(involved), n)), np.zeros((3 * len(involved), n))
-            vs, vc = np.zeros(6 * len(involved)), np.zeros(3 * len(involved))
+            ki = len(involved)
+            n = 9 * ki
+            S, C = np.zeros((6 * ki, n)), np.zeros((3 * ki, n))
+            vs, vc = np.zeros(6 * ki), np.zeros(3 * ki)
             for m, f in enumerate(involved):
-                S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = blocks[f][0]
-                C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = blocks[f][1]
-                vs[6 * m : 6 * m + 6] = blocks[f][2]
-                vc[3 * m : 3 * m + 3] = blocks[f][3]
+                Sf, Cf, vsf, vcf = blocks.general(f)
+                S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = Sf
+                C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = Cf
+                vs[6 * m : 6 * m + 6] = vsf
+                vc[3 * m : 3 * m + 3] = vcf
             sol, damped, _ = solve_priority_augmented([A, S, C], [b, vs, vc], self.eps, self.lambda_max)
+        if isinstance(cols, slice):
+            return sol, (damped[0], damped[1], damped[2]), mult
         xdot = target.copy()
-        for m, f in enumerate(involved):
-            xdot[9 * f : 9 * f + 9] = sol[9 * m : 9 * m + 9]
+        xdot[cols] = sol
         return xdot, (damped[0], damped[1], damped[2]), mult
 
-    def _saturate(self, xdot: np.ndarray, rows: Sequence[DistanceRow]) -> tuple[np.ndarray, np.ndarray]:
+    def _saturate(self, xdot: np.ndarray, cand: _Candidates) -> tuple[np.ndarray, np.ndarray]:
         """One factor per group of formations linked by candidate pairs (as `priority.saturate`)."""
         scale = np.ones(self.k)
         vmax = self.max_speed_m_s
-        if vmax is None or float((xdot * xdot).sum(axis=1).max()) < vmax * vmax * (1.0 - 1e-9):
+        if vmax is None:
+            return xdot, scale
+        sp2 = np.add.reduce(xdot * xdot, axis=1)  # each vehicle's speed squared, (N,)
+        if float(sp2.max()) < vmax * vmax * (1.0 - 1e-9):
             return xdot, scale  # nobody near the limit (the exact test below decides near it)
         groups = _Union(self.k)
-        for r in rows:
-            if len(r.vehicles) == 2:
-                groups.join(r.vehicles[0] // 3, r.vehicles[1] // 3)
+        pair = cand.vj >= 0
+        for f, g in zip((cand.vi[pair] // 3).tolist(), (cand.vj[pair] // 3).tolist(), strict=True):
+            if f != g:
+                groups.join(f, g)
+        fastest = sp2.reshape(self.k, 3).max(axis=1).tolist()
         fastest2: dict[int, float] = {}
-        for v, (a, b_, c) in enumerate(xdot.tolist()):
-            g = groups.find(v // 3)
-            fastest2[g] = max(fastest2.get(g, 0.0), a * a + b_ * b_ + c * c)
+        for f in range(self.k):
+            g = groups.find(f)
+            fastest2[g] = max(fastest2.get(g, 0.0), fastest[f])
         out = xdot.copy()
         for f in range(self.k):
             f2 = fastest2[groups.find(f)]
@@ -821,9 +896,87 @@ class AvoidanceController:
         return out, scale
 
 
+class _StepBlocks:
+    """One engaged step's per-formation blocks, each made on first use: for the structured solve
+    min eig(S_f S_f^T) of every formation (from its eq. 21 output's q, `batch.body_shape_jacobians`,
+    all formations at once) and, where that does not decide, J1 = S_f (6, 9) itself
+    (`batch.shape_jacobians`); a formation whose frame is held, or with the rotation error, from its
+    own task. For the general solver (S_f, C_f, v_s, v_c + circulation) (`batch.task_blocks`, or the
+    formation's own tasks)."""
+
+    def __init__(self, ctl: AvoidanceController, x, qd, qdd, circulation, target, outs) -> None:
+        self.ctl, self.x, self.qd, self.qdd, self.circulation = ctl, x, qd, qdd, circulation
+        self.target, self.outs = target, outs
+        self._J1: np.ndarray | None = None
+        self._d_min: np.ndarray | None = None
+        self._general: dict[int, tuple] | None = None
+        self._rf: tuple[list[int], list[int]] | None = None
+
+    def row_formations(self, cand: _Candidates) -> tuple[list[int], list[int]]:
+        """Each candidate row's formation(s): (formation of vi, formation of vj or -1)."""
+        if self._rf is None:
+            self._rf = ((cand.vi // 3).tolist(), np.where(cand.vj >= 0, cand.vj // 3, -1).tolist())
+        return self._rf
+
+    def _own(self, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Formation f's tasks at its state (held frame where degenerate), one at a time."""
+        ctrl = self.ctl.controllers[f]
+        st = formation_state(self.x[3 * f : 3 * f + 3].reshape(9), ctrl.held_frame)
+        ctrl.task1.set_target(self.qd[f, 3:9], self.qdd[f, 3:9])
+        ctrl.task2.set_target(self.qd[f, 0:3], self.qdd[f, 0:3])
+        return (ctrl.task1.jacobian(st), ctrl.task2.jacobian(st), ctrl.task1.command(st),
+                ctrl.task2.command(st) + self.circulation[f])  # fmt: skip
+
+    def J1(self, involved: list[int]) -> np.ndarray:
+        """(ki, 6, 9): the involved formations' S_f, world ENU."""
+        ctl = self.ctl
+        if self._J1 is None:
+            k = ctl.k
+            if ctl._euler:
+                J1, ok = shape_jacobians(self.x.reshape(k, 9))
+            else:
+                J1, ok = np.empty((k, 6, 9)), np.zeros(k, dtype=bool)
+            for f in np.flatnonzero(~ok).tolist():
+                J1[f] = self._own(f)[0]
+            self._J1 = J1
+        return self._J1 if len(involved) == ctl.k else self._J1[involved]
+
+    def structured(self, involved: list[int]) -> tuple[Callable[[], np.ndarray], np.ndarray] | None:
+        """(a function giving the involved formations' J1 (ki, 6, 9), their d_min (ki,)), None if
+        eq. 21 would damp one's shape and orientation task (eig(S S^T) <= eps^2, a near-collinear
+        triangle)."""
+        ctl = self.ctl
+        if self._d_min is None:
+            Jb = body_shape_jacobians(np.array([o.q for o in self.outs]))
+            for f, o in enumerate(self.outs):
+                if o.degenerate or not ctl._euler:  # q is not the measured frame's, or another task
+                    Jb[f] = self._own(f)[0]
+            self._d_min = np.linalg.eigvalsh(Jb @ Jb.transpose(0, 2, 1))[:, 0]
+        d_min = self._d_min if len(involved) == ctl.k else self._d_min[involved]
+        if not float(d_min.min()) > ctl.eps * ctl.eps:
+            return None
+        return functools.partial(self.J1, involved), d_min
+
+    def general(self, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(S_f, C_f, v_s, v_c + circulation) for the general solver."""
+        if self._general is None:
+            self._general = {}
+            ctl = self.ctl
+            if ctl._euler:
+                J1, J2, v1, v2, ok = task_blocks(
+                    self.x.reshape(ctl.k, 9), self.qd, self.qdd, ctl._lambda1, ctl._lambda2
+                )
+                v2 = v2 + self.circulation
+                for g in np.flatnonzero(ok).tolist():
+                    self._general[g] = (J1[g], J2[g], v1[g], v2[g])
+        if f not in self._general:
+            self._general[f] = self._own(f)
+        return self._general[f]
+
+
 _NU_ZERO = 1e-12
-"""`_solve_structured`: 1 - eig(W^T D^-1 W) below this is a direction level 1 has taken whole (an
-exact zero of J2 N1's spectrum, up to rounding)."""
+"""`_solve_structured`: an eigenvalue of V_1^T P_C V_1 below this is a direction level 1 has taken
+whole from the shape (an exact zero of J2 N1's spectrum, up to rounding)."""
 
 
 def _psd_pinv(G: np.ndarray, scale: float, rtol: float = 1e-10) -> np.ndarray:
@@ -835,104 +988,107 @@ def _psd_pinv(G: np.ndarray, scale: float, rtol: float = 1e-10) -> np.ndarray:
     return (U[:, keep] / w[keep]) @ U[:, keep].T
 
 
-@dataclass(frozen=True)
-class _Part:
-    """One formation's share of `_solve_structured`, fixed for a step: S (6, 9), S^+ (9, 6),
-    3 C^T (9, 3), D^-1 = (S S^T)^-1 (6, 6), min eig(D), and K^-1 v (9,), the formation's undamped
-    eq. 21 velocity (with the step's circulation)."""
+try:  # numpy's own gufuncs behind np.linalg.cholesky and solve, without their checks (a third of the cost)
+    from numpy.linalg import _umath_linalg
 
-    S: np.ndarray
-    S_pinv: np.ndarray
-    C3T: np.ndarray
-    D_inv: np.ndarray
-    d_min: float
-    free: np.ndarray
+    _cholesky_lo, _solve1 = _umath_linalg.cholesky_lo, _umath_linalg.solve1
+except (ImportError, AttributeError):  # pragma: no cover - another numpy
+    _cholesky_lo = _solve1 = None
 
 
-def _structured_part(blocks: dict, f: int, eps: float) -> _Part | None:
-    """Formation f's `_Part` (cached in ``blocks`` under (f, "part")), None if eq. 21 would damp its
-    shape and orientation task (eig(S S^T) <= eps^2, a near-collinear triangle)."""
-    key = (f, "part")
-    if key not in blocks:
-        S, C, vs, vc = blocks[f]
-        dw, dU = np.linalg.eigh(S @ S.T)
-        if not dw[0] > eps * eps:
-            blocks[key] = None
-        else:
-            D_inv = (dU / dw) @ dU.T
-            Sp = S.T @ D_inv
-            C3T = 3.0 * C.T
-            blocks[key] = _Part(S, Sp, C3T, D_inv, float(dw[0]), Sp @ vs + C3T @ vc)
-    return blocks[key]
+def _solve_pd(G: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """G^-1 r for a positive definite G (m, m)."""
+    return np.linalg.solve(G, r) if _solve1 is None else _solve1(G, r)
 
 
-def _stack(parts: Sequence[_Part]) -> tuple[np.ndarray, ...]:
-    """The involved formations' parts as arrays (k, ...), in `_solve`'s column order."""
-    return (
-        np.array([p.S for p in parts]),
-        np.array([p.S_pinv for p in parts]),
-        np.array([p.C3T for p in parts]),
-        np.array([p.D_inv for p in parts]),
-        np.array([p.d_min for p in parts]),
-        np.concatenate([p.free for p in parts]),
-    )
+def _positive_definite(G: np.ndarray) -> bool:
+    """Every matrix of G (..., m, m) (symmetric) is positive definite: its Cholesky factor exists."""
+    if _cholesky_lo is not None:
+        with np.errstate(invalid="ignore"):
+            L = _cholesky_lo(G)
+        return bool(np.isfinite(L).all())
+    try:
+        np.linalg.cholesky(G)
+    except np.linalg.LinAlgError:
+        return False
+    return True
 
 
 def _solve_structured(
     A: np.ndarray,
     b: np.ndarray,
-    parts: tuple[np.ndarray, ...],
+    d_min: np.ndarray,
+    free: np.ndarray,
     eps: float,
+    J1: np.ndarray | Callable[[], np.ndarray],
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None:
     """(xdot, (lambda, mu)): the three levels' lexicographic solution by the formations' structure, and
     level 1's Lagrange multipliers at level 2 (lambda) and level 3 (mu), for L = f - lambda^T (A xdot
     - b): a row with lambda > 0, or lambda = 0 and mu > 0, is pressed against; None where the
     solution would differ from `solve_priority_augmented` (then the caller solves the general way).
 
-    A (m, 9k), b (m,): level 1; blocks[f] = (S_f (6, 9), C_f (3, 9), v_s (6,), v_c (3,)): formation
-    f's shape + orientation and centroid tasks. C_f = [I I I] / 3 (the centroid) and the shape and
-    orientation are translation invariant, so S_f C_f^T = 0 and K_f = [S_f; C_f] has the inverse
-    [S_f^+, 3 C_f^T]. In y = K xdot the levels read: A K^-1 y = [B_s B_c] y = b, then y_s as near
-    v_s as it allows, then y_c as near v_c: with r = b - A K^-1 v and P_c the projector off range(B_c),
+    A (m, 9k), b (m,): level 1 over k formations' columns; d_min (k,): min eig(S_f S_f^T); free
+    (9k,): K^-1 v, each formation's undamped eq. 21 velocity with its centroid command (plus
+    circulation); J1 (k, 6, 9) (or a function giving it, called only if needed): each formation's
+    shape + orientation rows S_f. C_f = [I I I] / 3 (the
+    centroid) and the shape and orientation are translation invariant, so S_f C_f^T = 0 and
+    K_f = [S_f; C_f] has the inverse [S_f^+, 3 C_f^T]; P_S = S^+ S and P_C = 3 C^T C are
+    complementary projectors. In y = K xdot the levels read: A K^-1 y = [B_s B_c] y = b, then y_s as
+    near v_s as it allows, then y_c as near v_c. With r = b - A K^-1 v, B_c = A [I; I; I] per formation
+    (the sum of a row's gradients on its formation's vehicles), G_c = B_c B_c^T, P_c the projector
+    off range(B_c) and H = B_s B_s^T = sum_f A_f (S_f^T S_f)^+ A_f^T:
 
-        d_s = (P_c B_s)^+ P_c r,    d_c = B_c^+ (r - B_s d_s),    xdot = K^-1 (v + d),
+        lambda = (P_c H P_c)^+ P_c r,    mu = G_c^+ (r - H P_c lambda),
+        xdot = free + (S^T S)^+ A^T P_c lambda + [I; I; I] B_c^T mu,
 
     m x m algebra instead of the SVDs of (6k, 9k) and (3k, 9k) matrices. That is the exact
     (undamped) lexicographic least-squares solution, which `solve_priority_augmented` also returns
-    when it damps nothing, so the structured form is used only when no singular value falls in its
-    damping band (sigma < eps): A's (eig(A A^T) > eps^2), each S_f's (eig(S_f S_f^T) > eps^2) and
-    those of S N_1, bounded below through the congruence S N_1 (S N_1)^T = D^(1/2) (I - W~ W~^T)
-    D^(1/2), W~ = D^(-1/2) S V_1 (Ostrowski: each eigenvalue is at least min eig(D) times the matching
-    eigenvalue of I - W~ W~^T, whose non-unit ones are 1 - eig(W~^T W~), an m x m problem). C N_2 has
-    only 0 and 1/sqrt(3) as singular values (S_f C_f^T = 0, C_f C_f^T = I / 3): level 3 is never
-    damped.
+    when it damps nothing, so it is used only when no singular value falls in the damping band
+    (sigma < eps): A's (eig(A A^T) > eps^2), each S_f's (d_min > eps^2, the caller's) and those of
+    S N_1, bounded below through S N_1 (S N_1)^T = D^(1/2) (I - W~ W~^T) D^(1/2) (D = S S^T,
+    W~ = D^(-1/2) S V_1, V_1 an orthonormal basis of A's rows; Ostrowski: each eigenvalue is at least
+    min eig(D) times the matching eigenvalue of I - W~ W~^T, whose non-unit ones are
+    nu = eig(V_1^T P_C V_1) = eig of G_c / 3 relative to A A^T, an m x m problem). C N_2 has only 0
+    and 1/sqrt(3) as singular values (S_f C_f^T = 0, C_f C_f^T = I / 3): level 3 is never damped.
+
+    Usually (every nu above eps^2 / d_min, so that G_c is invertible and P_c = 0) two Cholesky tests
+    decide it: A A^T - eps^2 I > 0 and G_c / 3 - (eps^2 / d_min) A A^T > 0; then lambda = 0 and
+    mu = G_c^-1 r, and S never enters. Otherwise the eigenvalues are computed.
     """
     m, n = A.shape
     k = n // 9
-    S, Sp, C3T, D_inv, d_min, free = parts
     eps2 = eps * eps
-    w, U = np.linalg.eigh(A @ A.T)
+    AAT = A @ A.T
+    Bc = np.add.reduce(A.reshape(m, k, 3, 3), axis=2).reshape(m, 3 * k)
+    Gc = Bc @ Bc.T
+    r = b - A @ free
+    size = float(AAT.trace())  # |A|_F^2: zero is judged against A's size
+    c = eps2 / float(d_min.min())
+    if 3.0 * c * eps2 > 1e-10 * size:  # then G_c >= 3 c eps^2 I below is full rank for _psd_pinv too
+        tests = np.empty((2, m, m))
+        tests[0] = AAT
+        tests[0].flat[:: m + 1] -= eps2  # A A^T - eps^2 I
+        np.subtract(Gc, (3.0 * c) * AAT, out=tests[1])  # 3 (G_c / 3 - c A A^T)
+        if _positive_definite(tests):
+            mu = _solve_pd(Gc, r)
+            d_c = (Bc.T @ mu).reshape(k, 1, 3)
+            return free + np.broadcast_to(d_c, (k, 3, 3)).reshape(n), (np.zeros(m), mu)
+    w, U = np.linalg.eigh(AAT)
     if not w[0] > eps2:
         return None  # level 1 damped (or rank deficient): the general solver decides
-    V1 = (A.T @ (U / np.sqrt(w))).reshape(k, 9, m)  # an orthonormal basis of A's row space
-    Ak = A.reshape(m, k, 9).transpose(1, 0, 2)  # (k, m, 9): each formation's columns of A
-    Bs = (Ak @ Sp).transpose(1, 0, 2).reshape(m, 6 * k)
-    Bc = (Ak @ C3T).transpose(1, 0, 2).reshape(m, 3 * k)
-    Wt = S @ V1  # (k, 6, m) S V_1, per formation
-    M = (Wt.transpose(0, 2, 1) @ (D_inv @ Wt)).sum(axis=0)
-    nu = 1.0 - np.linalg.eigvalsh(M)
+    T = U / np.sqrt(w)
+    nu = np.linalg.eigvalsh(T.T @ Gc @ T) / 3.0
     if np.any((nu > _NU_ZERO) & (float(d_min.min()) * nu <= eps2)):
         return None  # level 2 damped in the general solver
-    r = b - A @ free
-    # Zero is judged against A's size: a row within one formation has B_c = 0 up to rounding.
-    size = float((A * A).sum())
-    Gc = Bc @ Bc.T
     Gc_pinv = _psd_pinv(Gc, size)
     Pc = np.eye(m) - Gc @ Gc_pinv
-    Ps = Pc @ Bs
-    lam = _psd_pinv(Ps @ Ps.T, size + float((Bs * Bs).sum())) @ (Pc @ r)
-    d_s = Ps.T @ lam
-    mu = Gc_pinv @ (r - Bs @ d_s)
-    d_c = Bc.T @ mu
-    xdot = free + ((Sp @ d_s.reshape(k, 6, 1)) + (C3T @ d_c.reshape(k, 3, 1))).reshape(n)
-    return xdot, (lam, mu)
+    S = J1() if callable(J1) else J1
+    DS = np.linalg.solve(S @ S.transpose(0, 2, 1), S)  # (k, 6, 9): D^-1 S = (S^+)^T
+    Bs = A.reshape(m, k, 9).transpose(1, 0, 2) @ DS.transpose(0, 2, 1)  # (k, m, 6): A_f S_f^+
+    H = (Bs @ Bs.transpose(0, 2, 1)).sum(axis=0)
+    lam = _psd_pinv(Pc @ H @ Pc, size + float(H.trace())) @ (Pc @ r)
+    z = Pc @ lam
+    mu = Gc_pinv @ (r - H @ z)
+    d_s = DS.transpose(0, 2, 1) @ (Bs.transpose(0, 2, 1) @ z)[:, :, None]  # (k, 9, 1): S^+ B_s^T P_c lambda
+    d_c = (Bc.T @ mu).reshape(k, 1, 3)
+    return free + d_s.reshape(n) + np.broadcast_to(d_c, (k, 3, 3)).reshape(n), (lam, mu)

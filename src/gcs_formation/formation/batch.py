@@ -91,3 +91,114 @@ def task_blocks(
     v1 = qdd[:, 3:9] + np.asarray(lambda1, dtype=float) * e[:, 3:9]
     v2 = qdd[:, 0:3] + np.asarray(lambda2, dtype=float) * e[:, 0:3]
     return J1, J2, v1, v2, ok
+
+
+_R1, _R2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+def _cross_last(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v over the last axis (length 3) of broadcastable arrays."""
+    return u[..., _R1] * v[..., _R2] - u[..., _R2] * v[..., _R1]
+
+
+# J1's rows as combinations of nine vectors per formation (`shape_jacobians`): row r, vehicle i is
+# sum_j _MIX[3 r + i, j] vec_j with vec = [a_hat, b_hat, g_a, g_b, bY, Ya, bX, Xa, Y / s], where
+# g_a = -(Z x a_hat) / d1, g_b = (Z x b_hat) / d2 and bY = b x Y / nu etc. (rows 3-5: the body
+# angular velocity W, SPEC §3, before E^-1).
+_MIX = np.zeros((18, 9))
+for (_r, _i, _j), _c in {
+    (0, 0, 0): -1, (0, 1, 0): 1,  # d1: [-a_hat, a_hat, 0]
+    (1, 0, 1): -1, (1, 2, 1): 1,  # d2: [-b_hat, 0, b_hat]
+    (2, 0, 2): -1, (2, 0, 3): -1, (2, 1, 2): 1, (2, 2, 3): 1,  # beta: [-(g_a + g_b), g_a, g_b]
+    (3, 0, 4): 1, (3, 0, 5): 1, (3, 1, 4): -1, (3, 2, 5): -1,  # [bY + Ya, -bY, -Ya] / nu
+    (4, 0, 6): -1, (4, 0, 7): -1, (4, 1, 6): 1, (4, 2, 7): 1,  # [-(bX + Xa), bX, Xa] / nu
+    (5, 0, 8): 2, (5, 1, 8): -1, (5, 2, 8): -1,  # [2 Y, -Y, -Y] / s
+}.items():  # fmt: skip
+    _MIX[3 * _r + _i, _j] = _c
+
+
+def shape_jacobians(x_enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J1 (k, 6, 9), ok (k,)): `task_blocks`' J1 alone (the shape + orientation rows of eq. 17 for
+    the Euler-angle error, d [d1, d2, beta, phi, theta, psi] / dx), in fewer numpy calls (the
+    avoidance controller's engaged steps need the rows only; the commands are eq. 21's own).
+    x_enu (k, 9) world ENU m; ok as in `task_blocks` (where False, J1 is not the held frame's)."""
+    h = np.asarray(x_enu, dtype=float).reshape(-1, 3, 3)
+    k = len(h)
+    ab = h[:, 1:] - h[:, :1]  # (k, 2, 3): a = h2 - h1, b = h3 - h1
+    dd = np.sqrt(np.add.reduce(ab * ab, axis=2))  # (k, 2): d1, d2
+    a, b = ab[:, 0], ab[:, 1]
+    u = (a + b) / -3.0  # h1 - Pf
+    nX = np.stack((_cross_last(a, b), u), axis=1)  # (k, 2, 3): the normal n = a x b, and u
+    nn = np.sqrt(np.add.reduce(nX * nX, axis=2))  # (k, 2): nu = |n|, |u| = s / 3
+    ZX = nX / np.where(nn > 0.0, nn, 1.0)[:, :, None]  # Z, X
+    Z, X = ZX[:, 0], ZX[:, 1]
+    Y = _cross_last(Z, X)
+    d1, d2, nu, s3 = dd[:, 0], dd[:, 1], nn[:, 0], nn[:, 1]
+    s = 3.0 * s3  # |a + b|
+    ct = np.hypot(X[:, 0], X[:, 1])
+    ok = (
+        (d1 >= MIN_SIDE_M) & (d2 >= MIN_SIDE_M) & (nu >= MIN_SIN_BETA * d1 * d2) & (s3 > 0.0)
+        & (s >= MIN_SIDE_M) & (ct >= MIN_COS_THETA)
+    )  # fmt: skip
+    dd_s = np.where(dd > 0.0, dd, 1.0)
+    hat = ab / dd_s[:, :, None]  # a_hat, b_hat
+    g = _cross_last(Z[:, None, :], hat) * (np.array([-1.0, 1.0]) / dd_s)[:, :, None]  # g_a, g_b
+    c4 = _cross_last(np.stack((b, Y, b, X), axis=1), np.stack((Y, a, X, a), axis=1))  # bY, Ya, bX, Xa
+    c4 /= np.where(nu > 0.0, nu, 1.0)[:, None, None]
+    Ys = (Y / np.where(s > 0.0, s, 1.0)[:, None])[:, None, :]
+    rows = _MIX @ np.concatenate((hat, g, c4, Ys), axis=1)  # (k, 18, 3): row, vehicle
+    phi = np.arctan2(Y[:, 2], Z[:, 2])
+    cf, sf = np.cos(phi), np.sin(phi)
+    st = -X[:, 2]
+    ct_s = np.where(ct > 0.0, ct, 1.0)
+    zero = np.zeros(k)
+    E_inv = np.stack(
+        (zero + 1.0, sf * st / ct_s, cf * st / ct_s, zero, cf, -sf, zero, sf / ct_s, cf / ct_s), axis=1
+    ).reshape(k, 3, 3)
+    J1 = rows.reshape(k, 6, 9)
+    J1[:, 3:6] = E_inv @ J1[:, 3:6]
+    return J1, ok
+
+
+def body_shape_jacobians(q: np.ndarray) -> np.ndarray:
+    """J1 (k, 6, 9) of `shape_jacobians` in each formation's own frame (every vehicle's columns
+    rotated by R^T, R = [X Y Z]), from the formation variables q (k, 9) alone (SPEC §0-2; only d1,
+    d2, beta, phi, theta enter). J1 J1^T, the Gram matrix whose smallest eigenvalue decides the
+    damping (SPEC §3 item 2), is the same in either frame.
+
+    In the frame, a = d1 (-ca, sa, 0) and b = d2 (-cg, -sg, 0) with s = |a + b|, ca = (d1 + d2 cos
+    beta) / s, sa = d2 sin beta / s, cg = (d2 + d1 cos beta) / s, sg = d1 sin beta / s (R1 on the X
+    axis, SPEC §0); Z x v = (-v_y, v_x, 0) for in-plane v, and b x Y, Y x a, b x X, X x a are
+    multiples of Z: the rows of `shape_jacobians` written out."""
+    q = np.asarray(q, dtype=float).reshape(-1, 9)
+    k = len(q)
+    d1, d2, beta, phi, theta = q[:, 3], q[:, 4], q[:, 5], q[:, 6], q[:, 7]
+    cb, sb = np.cos(beta), np.sin(beta)
+    s = np.sqrt(d1 * d1 + d2 * d2 + 2.0 * d1 * d2 * cb)
+    inv_s = 1.0 / s
+    ca, sa = (d1 + d2 * cb) * inv_s, d2 * sb * inv_s
+    cg, sg = (d2 + d1 * cb) * inv_s, d1 * sb * inv_s
+    inv_nu = 1.0 / (d1 * d2 * sb)
+    zero = np.zeros(k)
+    vec = np.stack(
+        (
+            -ca, sa, zero,  # a_hat
+            -cg, -sg, zero,  # b_hat
+            sa / d1, ca / d1, zero,  # g_a = -(Z x a_hat) / d1
+            sg / d2, -cg / d2, zero,  # g_b = (Z x b_hat) / d2
+            zero, zero, -d2 * cg * inv_nu,  # b x Y / nu
+            zero, zero, d1 * ca * inv_nu,  # Y x a / nu
+            zero, zero, d2 * sg * inv_nu,  # b x X / nu
+            zero, zero, d1 * sa * inv_nu,  # X x a / nu
+            zero, inv_s, zero,  # Y / s
+        ),
+        axis=1,
+    ).reshape(k, 9, 3)  # fmt: skip
+    J1 = (_MIX @ vec).reshape(k, 6, 9)
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    E_inv = np.stack(
+        (zero + 1.0, sf * st / ct, cf * st / ct, zero, cf, -sf, zero, sf / ct, cf / ct), axis=1
+    ).reshape(k, 3, 3)
+    J1[:, 3:6] = E_inv @ J1[:, 3:6]
+    return J1
