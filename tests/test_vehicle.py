@@ -362,8 +362,9 @@ async def test_px4_integer_params_are_packed_bitwise():
 @async_test
 async def test_unanswered_param_read_times_out_clearly():
     async with vehicle_with_peer(1) as (v, _):
-        with pytest.raises(CommandTimeout, match=r"PARAM_REQUEST_READ NO_SUCH to vehicle R1 \(system id 1"):
-            await v.get_param("NO_SUCH")
+        want = r"PARAM_REQUEST_READ NO_SUCH to vehicle R1 \(system id 1.*no PARAM_VALUE after 2 tries"
+        with pytest.raises(CommandTimeout, match=want):
+            await v.get_param("NO_SUCH", tries=2, retry_s=0.2)
 
 
 # ---- setpoints -----------------------------------------------------------------------------
