@@ -282,6 +282,7 @@ class Autopilot:
         self._stages = readiness.stages()  # (name, start s), announced in order
         self._next_stage = 0
         self._last_prearm_display = 0.0
+        self._quiet_until = -math.inf  # _announce has nothing to do before this simulated time
         self.shaper = ReferenceShaper(self._limits())
         y0 = self.model.yaw_enu_rad
         self.shaper.reset(self.model.position_enu, (0.0, 0.0, 0.0), y0)
@@ -459,7 +460,7 @@ class Autopilot:
         self._steps += 1
         self.t_s = self._steps * self.dt_s  # no accumulated round-off in the stream schedule
         self._announce()  # readiness stages begin on time (their texts precede that period's telemetry)
-        if not self.model.landed:
+        if not self.model.quad._landed:  # model.landed, without its two property calls
             self._airborne = True
         elif self._airborne:
             self._airborne = False
@@ -467,8 +468,11 @@ class Autopilot:
 
     def _announce(self) -> None:
         """Readiness stages reached since the last call: their STATUSTEXTs (and effects)."""
+        t_s = self.t_s
+        if t_s < self._quiet_until:
+            return  # before the next stage and the next pre-arm display (see the end)
         ardupilot = self.flavour.name == "ardupilot"
-        while self._next_stage < len(self._stages) and self.t_s >= self._stages[self._next_stage][1]:
+        while self._next_stage < len(self._stages) and t_s >= self._stages[self._next_stage][1]:
             stage = self._stages[self._next_stage][0]
             self._next_stage += 1
             if ardupilot:
@@ -490,11 +494,23 @@ class Autopilot:
             elif stage == "position":
                 self.statustext("Ready for takeoff!")
         # ArduCopter repeats its failing pre-arm checks every 30 s (AP_Arming::update).
-        if ardupilot and self.t_s - self._last_prearm_display > self.readiness.prearm_display_s:
-            self._last_prearm_display = self.t_s
-            if not self.armed and self.params.values.get("ARMING_CHECK", 1.0) != 0.0:
-                for reason in self.prearm_failures():
-                    self.statustext(f"PreArm: {reason}", MAV_SEVERITY_CRITICAL)
+        if ardupilot:
+            every = self.readiness.prearm_display_s
+            if t_s - self._last_prearm_display > every:
+                self._last_prearm_display = t_s
+                if not self.armed and self.params.values.get("ARMING_CHECK", 1.0) != 0.0:
+                    for reason in self.prearm_failures():
+                        self.statustext(f"PreArm: {reason}", MAV_SEVERITY_CRITICAL)
+            if not every > 0.0:
+                return  # due every period (no readiness delays): nothing to skip
+        # Nothing above can happen before the next stage's time, nor (ArduCopter) before the next
+        # pre-arm display is due: the latter less a margin far beyond the subtraction's rounding.
+        quiet = self._stages[self._next_stage][1] if self._next_stage < len(self._stages) else math.inf
+        if ardupilot:
+            d = self._last_prearm_display + every
+            d -= 1e-6 * max(1.0, abs(d))
+            quiet = d if d < quiet else quiet
+        self._quiet_until = quiet
 
     def _touched_down(self) -> None:
         """The airframe reached the ground from the air (or a take-off never lifted)."""

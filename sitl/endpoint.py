@@ -46,6 +46,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from sitl import wire
 from sitl.autopilot import Autopilot, LinkContext
 from sitl.telemetry import DATA_STREAMS, build_message, build_payload, default_intervals_s, streamable
+from sitl.telemetry_scalar import ScalarTelemetry
 
 Address = tuple[str, int]
 
@@ -253,6 +254,7 @@ class VehicleEndpoint:
         self.hold = False
         self._error_reported = False
         self._utc_set = False  # signing: the timestamp raised to UTC once the GPS has a fix
+        self._scalar = ScalarTelemetry(autopilot)  # the hot kinds, once through the readiness stages
 
     @property
     def links(self) -> tuple[Link, ...]:
@@ -393,8 +395,8 @@ class VehicleEndpoint:
         t = self.autopilot.t_s
         jobs = []
         next_due = math.inf
-        for link in self.links:
-            if not link.active:
+        for link in self._links:
+            if link.addr is None or link.transport is None:  # not link.active
                 continue
             sched = link.schedule
             due = sched.due(t)
@@ -422,6 +424,20 @@ class VehicleEndpoint:
         else:
             built = {} if payloads is None else payloads
             make, put = build_payload, Link.queue_payload
+            if payloads is None and ap.t_s >= self._scalar.up_s:
+                # The hot kinds from sitl.telemetry_scalar (the same bytes), the others as above.
+                fast = self._scalar.builders
+                for link, due in jobs:
+                    for mid in due:
+                        m = built.get(mid, built)
+                        if m is built:
+                            b = fast.get(mid)
+                            m = built[mid] = b() if b is not None else build_payload(mid, ap)
+                        if m is not None:
+                            put(link, mid, m)
+                    if not self.hold:
+                        link.flush()
+                return
         for link, due in jobs:
             for mid in due:
                 m = built.get(mid, built)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 Vec3 = tuple[float, float, float]
 
 _TWO_PI = 2.0 * math.pi
+_sin, _cos, _atan2, _sqrt, _degrees = math.sin, math.cos, math.atan2, math.sqrt, math.degrees
 
 # WGS-84 ellipsoid.
 WGS84_A_M = 6378137.0
@@ -177,10 +178,29 @@ class TangentPlane:
         """Local ENU offset (m) from the origin -> (lat deg, lon deg, alt m AMSL)."""
         e, n, u = float(enu_m[0]), float(enu_m[1]), float(enu_m[2])
         sl, cl, so, co = self._sl, self._cl, self._so, self._co
-        x = self._o[0] - so * e - sl * co * n + cl * co * u
-        y = self._o[1] + co * e - sl * so * n + cl * so * u
-        z = self._o[2] + cl * n + sl * u
-        return ecef_to_geodetic(x, y, z)
+        o = self._o
+        x = o[0] - so * e - sl * co * n + cl * co * u
+        y = o[1] + co * e - sl * so * n + cl * so * u
+        z = o[2] + cl * n + sl * u
+        # ecef_to_geodetic(x, y, z), inlined (25 times a simulated second per vehicle): the same
+        # operations in the same order (tests/test_sitl_telemetry_scalar.py).
+        sin, cos, atan2, sqrt = _sin, _cos, _atan2, _sqrt
+        lon = atan2(y, x)
+        p = math.hypot(x, y)
+        beta = atan2(z * WGS84_A_M, p * WGS84_B_M)
+        lat = atan2(z + _EP2 * WGS84_B_M * sin(beta) ** 3, p - WGS84_E2 * WGS84_A_M * cos(beta) ** 3)
+        slat = sin(lat)
+        nn = WGS84_A_M / sqrt(1.0 - WGS84_E2 * slat * slat)
+        h = p / cos(lat) - nn
+        lat = atan2(z, p * (1.0 - WGS84_E2 * nn / (nn + h)))
+        slat = sin(lat)
+        nn = WGS84_A_M / sqrt(1.0 - WGS84_E2 * slat * slat)
+        h = p / cos(lat) - nn
+        lat = atan2(z, p * (1.0 - WGS84_E2 * nn / (nn + h)))
+        slat, clat = sin(lat), cos(lat)
+        nn = WGS84_A_M / sqrt(1.0 - WGS84_E2 * slat * slat)
+        h = p / clat - nn if abs(clat) > 1e-3 else z / slat - nn * (1.0 - WGS84_E2)
+        return (_degrees(lat), _degrees(lon), h)
 
     def to_enu(self, lat_deg: float, lon_deg: float, alt_m: float) -> Vec3:
         """(lat deg, lon deg, alt m AMSL) -> local ENU offset (m) from the origin."""

@@ -40,7 +40,7 @@ from sitl.frames import attitude_enu_flu_to_ned_frd, euler_rates_to_body_frd, wr
 
 STATE_SIZE = 12
 
-_sin, _cos, _isfinite, _PI = math.sin, math.cos, math.isfinite, math.pi
+_sin, _cos, _PI = math.sin, math.cos, math.pi
 
 
 @dataclass(frozen=True)
@@ -271,96 +271,89 @@ class Quadrotor:
         raises ValueError (the caller must never pass it; the state is kept).
         """
         u, tp, tt, ts = w
-        if not (_isfinite(u) and _isfinite(tp) and _isfinite(tt) and _isfinite(ts)):
+        # x - x is 0.0 for a finite x and NaN otherwise: math.isfinite of all four, without calls.
+        if (u - u) + (tp - tp) + (tt - tt) + (ts - ts) != 0.0:
             raise ValueError(f"Quadrotor.step: input w must be finite, got {tuple(w)!r}")
         if not dt_s > 0.0:
             raise ValueError(f"Quadrotor.step: dt_s must be > 0, got {dt_s!r}")
         k = self._k
         if k[0] is not self.params:
             k = self._constants()
-        if k[1]:
+        _, lim, lo, hi, a, ay, pdt, mass, g, mg, rest_g, clear = k
+        if lim:
             # min(max(v, lo), hi), as the builtins pick, inlined (every vehicle, every To).
-            lo, hi = k[2], k[3]
             u = lo if lo > u else u
             u = hi if hi < u else u
-            a = k[4]
             tp = -a if -a > tp else tp
             tp = a if a < tp else tp
             tt = -a if -a > tt else tt
             tt = a if a < tt else tt
-            a = k[5]
-            ts = -a if -a > ts else ts
-            ts = a if a < ts else ts
+            ts = -ay if -ay > ts else ts
+            ts = ay if ay < ts else ts
         self.last_w = (u, tp, tt, ts)
-        if dt_s <= k[6]:
-            self._substep(u, tp, tt, ts, dt_s)
-            return
-        n = math.ceil(dt_s / k[6] - 1e-9)
-        h = dt_s / n
-        for _ in range(n):
-            self._substep(u, tp, tt, ts, h)
-
-    def _step_coefficients(self, h: float) -> tuple[float, float, float, float, float, float]:
-        """(h, h/2, h^2/8, h^2/2, h/6, h^2/6) as the sub-step computes them, kept for the last h."""
-        hh = 0.5 * h
-        h6 = h / 6.0
-        self._hk = c = (h, hh, 0.125 * h * h, 0.5 * h * h, h6, h * h6)
-        return c
-
-    def _substep(self, u: float, tp: float, tt: float, ts: float, h: float) -> None:
-        k = self._k
-        if k[0] is not self.params:
-            k = self._constants()
-        if self._on_ground:
-            if u <= k[9]:
-                self.last_accel_enu = (0.0, 0.0, 0.0)
-                return  # resting: the ground carries the rest of the weight
-            self._on_ground = False  # lift-off
-        x, xd, y, yd, z, zd, ph, phd, th, thd, ps, psd = self._s
-        um = u / k[7]
-        g = k[8]
-        # Exact angles under a held tau~; Simpson's rule needs the thrust direction at
-        # t0 (cached from the previous sub-step), t0 + h/2 and t0 + h.
+        if dt_s <= pdt:
+            n, h = 1, dt_s
+        else:
+            n = math.ceil(dt_s / pdt - 1e-9)
+            h = dt_s / n
         c = self._hk
         if c[0] != h:
             c = self._step_coefficients(h)
         _, hh, q, q1, h6, hq = c  # hq = h^2 / 6
-        ph_m = ph + hh * phd + q * tp
-        th_m = th + hh * thd + q * tt
-        ph_1 = ph + h * phd + q1 * tp
-        th_1 = th + h * thd + q1 * tt
-        ps_1 = ps + h * psd + q1 * ts
-        sp0, cp0, st0, ct0 = self._sp, self._cp, self._st, self._ct
-        spm, cpm, stm, ctm = _sin(ph_m), _cos(ph_m), _sin(th_m), _cos(th_m)
-        sp1, cp1, st1, ct1 = _sin(ph_1), _cos(ph_1), _sin(th_1), _cos(th_1)
-        ax0, ay0, az0 = -um * st0, um * ct0 * sp0, um * ct0 * cp0 - g
-        axm, aym, azm = -um * stm, um * ctm * spm, um * ctm * cpm - g
-        ax1, ay1, az1 = -um * st1, um * ct1 * sp1, um * ct1 * cp1 - g
-        x += h * xd + hq * (ax0 + 2.0 * axm)
-        y += h * yd + hq * (ay0 + 2.0 * aym)
-        z += h * zd + hq * (az0 + 2.0 * azm)
-        xd += h6 * (ax0 + 4.0 * axm + ax1)
-        yd += h6 * (ay0 + 4.0 * aym + ay1)
-        zd += h6 * (az0 + 4.0 * azm + az1)
-        if ps_1 > _PI or ps_1 <= -_PI:
-            ps_1 = wrap_pi(ps_1)
-        self._s = [x, xd, y, yd, z, zd, ph_1, phd + h * tp, th_1, thd + h * tt, ps_1, psd + h * ts]
-        self._sp, self._cp, self._st, self._ct = sp1, cp1, st1, ct1
-        self.last_accel_enu = (ax1, ay1, az1)
-        if z <= 0.0 and (z < 0.0 or zd <= 0.0):
-            if um * ct1 * cp1 < k[10]:
-                self._touch_down()
-                return
-            if not self._contact:
-                self.last_touchdown_speed_m_s = math.sqrt(xd * xd + yd * yd + zd * zd)
-                self._contact = True
-            s = self._s
-            s[4] = s[5] = 0.0  # skimming: the ground stops the descent only
-            self.last_accel_enu = (ax1, ay1, 0.0)
-        else:
-            self._contact = False
-            if self._landed and z >= k[11]:
-                self._landed = False
+        um = u / mass
+        for _ in range(n):
+            # One sub-step of length h.
+            if self._on_ground:
+                if u <= mg:
+                    self.last_accel_enu = (0.0, 0.0, 0.0)
+                    continue  # resting: the ground carries the rest of the weight
+                self._on_ground = False  # lift-off
+            x, xd, y, yd, z, zd, ph, phd, th, thd, ps, psd = self._s
+            # Exact angles under a held tau~; Simpson's rule needs the thrust direction at
+            # t0 (cached from the previous sub-step), t0 + h/2 and t0 + h.
+            ph_m = ph + hh * phd + q * tp
+            th_m = th + hh * thd + q * tt
+            ph_1 = ph + h * phd + q1 * tp
+            th_1 = th + h * thd + q1 * tt
+            ps_1 = ps + h * psd + q1 * ts
+            sp0, cp0, st0, ct0 = self._sp, self._cp, self._st, self._ct
+            spm, cpm, stm, ctm = _sin(ph_m), _cos(ph_m), _sin(th_m), _cos(th_m)
+            sp1, cp1, st1, ct1 = _sin(ph_1), _cos(ph_1), _sin(th_1), _cos(th_1)
+            ax0, ay0, az0 = -um * st0, um * ct0 * sp0, um * ct0 * cp0 - g
+            axm, aym, azm = -um * stm, um * ctm * spm, um * ctm * cpm - g
+            ax1, ay1, az1 = -um * st1, um * ct1 * sp1, um * ct1 * cp1 - g
+            x += h * xd + hq * (ax0 + 2.0 * axm)
+            y += h * yd + hq * (ay0 + 2.0 * aym)
+            z += h * zd + hq * (az0 + 2.0 * azm)
+            xd += h6 * (ax0 + 4.0 * axm + ax1)
+            yd += h6 * (ay0 + 4.0 * aym + ay1)
+            zd += h6 * (az0 + 4.0 * azm + az1)
+            if ps_1 > _PI or ps_1 <= -_PI:
+                ps_1 = wrap_pi(ps_1)
+            self._s = [x, xd, y, yd, z, zd, ph_1, phd + h * tp, th_1, thd + h * tt, ps_1, psd + h * ts]
+            self._sp, self._cp, self._st, self._ct = sp1, cp1, st1, ct1
+            self.last_accel_enu = (ax1, ay1, az1)
+            if z <= 0.0 and (z < 0.0 or zd <= 0.0):
+                if um * ct1 * cp1 < rest_g:
+                    self._touch_down()
+                    continue
+                if not self._contact:
+                    self.last_touchdown_speed_m_s = math.sqrt(xd * xd + yd * yd + zd * zd)
+                    self._contact = True
+                s = self._s
+                s[4] = s[5] = 0.0  # skimming: the ground stops the descent only
+                self.last_accel_enu = (ax1, ay1, 0.0)
+            else:
+                self._contact = False
+                if self._landed and z >= clear:
+                    self._landed = False
+
+    def _step_coefficients(self, h: float) -> tuple[float, float, float, float, float, float]:
+        """(h, h/2, h^2/8, h^2/2, h/6, h^2/6) as a sub-step computes them, kept for the last h."""
+        hh = 0.5 * h
+        h6 = h / 6.0
+        self._hk = c = (h, hh, 0.125 * h * h, 0.5 * h * h, h6, h * h6)
+        return c
 
     # --- read-outs ---------------------------------------------------------------------------
     @property

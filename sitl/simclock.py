@@ -87,10 +87,15 @@ class SimClock:
             if self.fleet is not None:
                 self._step_fleet(n)
             else:
+                # Autopilot.step and VehicleEndpoint.after_step, inlined (every vehicle, every To).
+                pairs = [(v, v.autopilot, v.autopilot.model) for v in vehicles]
                 for _ in range(n):
-                    for v in vehicles:
-                        v.autopilot.step()
-                        v.after_step()
+                    for v, ap, model in pairs:
+                        fresh = ap.pre_step()
+                        model.step(ap.setpoint, ap.dt_s, fresh)
+                        ap.post_step()
+                        if v.housekeeping():
+                            v.send_due(v.due_jobs(), None)
                 self.steps += n
         finally:
             if hold:

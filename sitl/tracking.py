@@ -189,13 +189,17 @@ class Setpoint:
         """True when every given value is finite and at most ``SETPOINT_BOUND`` in magnitude."""
         b = SETPOINT_BOUND
         y, r = self.yaw_rad, self.yaw_rate_rad_s
-        return (
-            _sane3(self.pos_enu)
-            and _sane3(self.vel_enu)
-            and _sane3(self.acc_enu)
-            and (y is None or abs(y) <= b)
-            and (r is None or abs(r) <= b)
-        )
+        # _sane3 of each vector, inlined (every setpoint of every vehicle, 25 Hz).
+        v = self.pos_enu
+        if v is not None and not (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b):
+            return False
+        v = self.vel_enu
+        if v is not None and not (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b):
+            return False
+        v = self.acc_enu
+        if v is not None and not (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b):
+            return False
+        return (y is None or abs(y) <= b) and (r is None or abs(r) <= b)
 
 
 def _holds(sp: Setpoint | None) -> bool:
@@ -377,7 +381,8 @@ class TrackingController:
         if k[0] is not self.params or k[1] is not self.gains:
             k = self._fast_constants()
         (_, _, to, kp, lin_xy, two_a_xy, half_lin_xy, lin_dn, two_a_dn, half_lin_dn, lin_up, two_a_up,
-         half_lin_up, vmax_xy, vlo, vhi, hv, cap, kyaw) = k  # fmt: skip
+         half_lin_up, vmax_xy, vlo, vhi, hv, cap, kyaw, kv, ka, kr, kyr, gto, m_to, umin, umax, rmax, nrmax,
+         yrmax, nyrmax, tmax, ntmax, ytmax, nytmax, b3lo, b3hi, bmax, tant, bxy, pi, npi) = k  # fmt: skip
         sp = self._setpoint
         if sp is not None:
             vel = sp.vel_enu
@@ -455,22 +460,20 @@ class TrackingController:
                 if hv < t1:
                     t1 = hv
                 psi1 = yaw + (rate * t1 if rate is not None else 0.0)
-                self._psi_d = psi1 if -_PI < psi1 <= _PI else wrap_pi(psi1)
+                self._psi_d = psi1 if npi < psi1 <= pi else wrap_pi(psi1)
             else:
                 psi1 = self._psi_d
                 ff = 0.0
             psi0 = psi1 - ff * to
             d1, d0 = psi1 - psi, psi0 - psi
-            if not -_PI < d1 <= _PI:
+            if not npi < d1 <= pi:
                 d1 = wrap_pi(d1)
-            if not -_PI < d0 <= _PI:
+            if not npi < d0 <= pi:
                 d0 = wrap_pi(d0)
             ryd = (d1 - kyaw * d0) / to
         self._age_s = cap if cap < t else t
         # _cascade(state, vx, vy, vdz, self._vdx, self._vdy, self._vdz, ryd), inlined.
         _, xd, _, yd, _, zd, ph, phd, th, thd, _, psd = state
-        (to, kv, ka, kr, kyr, gto, m_to, umin, umax, rmax, yrmax, tmax, ytmax, b3lo, b3hi, bmax, tant,
-         bxy) = self._constants()  # fmt: skip
         b1 = vx - xd - kv * (self._vdx - xd)
         b2 = vy - yd - kv * (self._vdy - yd)
         b3 = vdz - zd - kv * (self._vdz - zd) + gto
@@ -493,15 +496,15 @@ class TrackingController:
         rdp = (phr - ph - ka * (self._phr - ph)) / to
         rdt = (thr - th - ka * (self._thr - th)) / to
         u = umin if u < umin else umax if u > umax else u
-        rdp = -rmax if rdp < -rmax else rmax if rdp > rmax else rdp
-        rdt = -rmax if rdt < -rmax else rmax if rdt > rmax else rdt
-        ryd = -yrmax if ryd < -yrmax else yrmax if ryd > yrmax else ryd
+        rdp = nrmax if rdp < nrmax else rmax if rdp > rmax else rdp
+        rdt = nrmax if rdt < nrmax else rmax if rdt > rmax else rdt
+        ryd = nyrmax if ryd < nyrmax else yrmax if ryd > yrmax else ryd
         tp = (rdp - phd - kr * (self._rdp - phd)) / to
         tt = (rdt - thd - kr * (self._rdt - thd)) / to
         ts = (ryd - psd - kyr * (self._rdy - psd)) / to
-        tp = -tmax if tp < -tmax else tmax if tp > tmax else tp
-        tt = -tmax if tt < -tmax else tmax if tt > tmax else tt
-        ts = -ytmax if ts < -ytmax else ytmax if ts > ytmax else ts
+        tp = ntmax if tp < ntmax else tmax if tp > tmax else tp
+        tt = ntmax if tt < ntmax else tmax if tt > tmax else tt
+        ts = nytmax if ts < nytmax else ytmax if ts > ytmax else ts
         self._vdx, self._vdy, self._vdz = vx, vy, vdz
         self._phr, self._thr = phr, thr
         self._rdp, self._rdt, self._rdy = rdp, rdt, ryd
@@ -523,6 +526,11 @@ class TrackingController:
         cap = g.estimate_max_gap_s if g.estimate_max_gap_s > g.ff_horizon_s else g.ff_horizon_s
         cap += to
         out += [p.max_speed_xy_m_s, -p.max_descent_m_s, p.max_climb_m_s, g.ff_horizon_s, cap, g.k_yaw]
+        (_, kv, ka, kr, kyr, gto, m_to, umin, umax, rmax, yrmax, tmax, ytmax, b3lo, b3hi, bmax, tant,
+         bxy) = self._constants()  # fmt: skip
+        out += [kv, ka, kr, kyr, gto, m_to, umin, umax, rmax, -rmax, yrmax, -yrmax]
+        out += [tmax, -tmax, ytmax, -ytmax]
+        out += [b3lo, b3hi, bmax, tant, bxy, _PI, -_PI]
         self._fast = k = tuple(out)
         return k
 

@@ -26,7 +26,7 @@ try:  # what pymavlink uses when it is installed (it is a dependency of pymavlin
 except ImportError:  # pragma: no cover - pymavlink's own pure-Python CRC
     _mcrf4xx = None
 
-_HEADER = struct.Struct("<BBBBBBBHB")
+_HEADER_AFTER_MAGIC = struct.Struct("<BBBBBBHB")  # len, incompat, compat, seq, sysid, compid, msgid
 _CRC = struct.Struct("<H")
 _NUMPY_CODES = {"B": "u1", "b": "i1", "H": "u2", "h": "i2", "I": "u4", "i": "i4", "Q": "u8", "q": "i8",
                 "f": "f4", "d": "f8"}  # fmt: skip
@@ -45,6 +45,7 @@ class Kind:
     def __init__(self, cls) -> None:
         self.cls = cls
         self.msg_id = cls.id
+        self.id_low, self.id_high = cls.id & 0xFFFF, cls.id >> 16  # the header's 24-bit msgid
         self.name = cls.msgname
         self.extra = bytes((cls.crc_extra,))
         params = list(inspect.signature(cls.__init__).parameters.values())[1:]
@@ -110,10 +111,11 @@ class Kind:
 def frame(kind: Kind, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
     """An unsigned MAVLink 2 frame, byte for byte what pymavlink's ``pack`` makes."""
     p = payload.rstrip(b"\0") or payload[:1]
-    mid = kind.msg_id
-    head = _HEADER.pack(253, len(p), 0, 0, seq, sysid, compid, mid & 0xFFFF, mid >> 16)
-    body = head + p
-    return body + _CRC.pack(crc16(body[1:] + kind.extra))
+    # The header after the magic byte, which is what the CRC covers (with the payload and extra).
+    body = _HEADER_AFTER_MAGIC.pack(len(p), 0, 0, seq, sysid, compid, kind.id_low, kind.id_high) + p
+    if _mcrf4xx is not None:
+        return b"\xfd" + body + _CRC.pack(_mcrf4xx(body + kind.extra, 0xFFFF))
+    return b"\xfd" + body + _CRC.pack(crc16(body + kind.extra))  # pragma: no cover
 
 
 KINDS: dict[int, Kind] = {}

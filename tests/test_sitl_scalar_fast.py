@@ -17,11 +17,17 @@ import random
 import struct
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
 from test_sitl_vectorised import TO, _pair, _setpoint
 
-from sitl.frames import wrap_pi
+from sitl.autopilot import Autopilot
+from sitl.flavours import make_flavour
+from sitl.frames import Geodetic, wrap_pi
+from sitl.readiness import ARDUCOPTER, PX4_SIH
 from sitl.tracking import Setpoint, TrackingController
 from sitl.vehicle_model import VehicleModel
+
+HOME = Geodetic(-35.363261, 149.165230, 584.0)
 
 
 # --- the reference: Quadrotor.step / _substep and VehicleModel.step before the fast path -----------
@@ -207,3 +213,39 @@ def test_unlimited_controller_takes_the_reference_path():
         a.step(sp, TO, k % 4 == 0)
         _ref_model_step(b, sp, TO, k % 4 == 0)
         assert _snapshot(a) == _snapshot(b), k
+
+
+@pytest.mark.parametrize(
+    ("flavour", "readiness"), [("ardupilot", ARDUCOPTER), ("px4", PX4_SIH), ("ardupilot", None)]
+)
+def test_readiness_announcements_skip_only_quiet_periods(flavour, readiness):
+    """Autopilot._announce returns early until the next stage or pre-arm display is due; with the
+    skip defeated before every period the same texts and messages come out at the same periods."""
+    aps = []
+    for _ in range(2):
+        ap = Autopilot(1, make_flavour(flavour), HOME, ready_delay_s=3.0, readiness=readiness)
+        ap.params.values["ARMING_CHECK"] = 1.0
+        aps.append(ap)
+    fast, ref = aps
+    prearm = 0
+    for step in range(12000):  # 120 s: every stage, and the 30 s reminders while disarmed
+        if step == 300 and flavour == "ardupilot":
+            for ap in aps:
+                ap._set_mode(4)  # GUIDED needs the position estimate: pre-arm failures until then
+        if step == 9000:
+            for ap in aps:
+                ap._last_prearm_display += 0.004  # off the period grid
+        ref._quiet_until = -math.inf
+        fast.step()
+        ref.step()
+        assert [_bits_of(m) for m in fast.outbox] == [_bits_of(m) for m in ref.outbox], step
+        prearm += sum(b"PreArm" in _bits_of(m) for m in fast.outbox)
+        fast.outbox.clear()
+        ref.outbox.clear()
+        assert fast._last_prearm_display == ref._last_prearm_display
+    if readiness is ARDUCOPTER:
+        assert prearm >= 1  # the reminder came, at the same period
+
+
+def _bits_of(m) -> bytes:
+    return repr(m).encode() if isinstance(m, int) else bytes(m.pack(M.MAVLink(None, 1, 1)))
