@@ -182,3 +182,9 @@ class MissionClock:
         if v.last_mono_s is None:
             return math.inf
         return (mono_s - v.last_mono_s) * (self.speedup or 1.0)
+
+    def silences_s(self, mono_s: float) -> list[float]:
+        """``silence_s`` of every vehicle, the speed-up (a median over the vehicles) taken once."""
+        rate = self.speedup or 1.0
+        inf = math.inf
+        return [inf if v.last_mono_s is None else (mono_s - v.last_mono_s) * rate for v in self.vehicles]

@@ -435,6 +435,7 @@ class Station:
             r.tick_wall_us_p50 = round(float(np.percentile(w, 50)), 1)
             r.tick_wall_us_p99 = round(float(np.percentile(w, 99)), 1)
             r.tick_cpu_us_mean = round(float(np.mean(cpu)) * 1e6, 1)
+            r.tick_log_cpu_us_mean = round(float(np.mean(self.ticks.tick_log_cpu)) * 1e6, 1)
         if self.log_dir.exists():
             r.files = self.logbook.files()
             with contextlib.suppress(OSError):

@@ -93,8 +93,9 @@ class StationLive:
     def _links(self) -> list[dict]:
         ctx, now = self._ctx, time.monotonic()
         out = []
+        silences = ctx.clock.silences_s(now) if ctx.clock.vehicles else [float("inf")] * len(ctx.vehicles)
         for i, v in enumerate(ctx.vehicles):
-            silence = ctx.clock.silence_s(i, now) if ctx.clock.vehicles else float("inf")
+            silence = silences[i]
             lost = silence > ctx.config.lost_after_s
             out.append(
                 {"name": v.name or ctx.names[i], "silence_s": silence, "state": "LOST" if lost else "ok"}

@@ -31,7 +31,7 @@ from gcs_formation.formation.avoidance import (
 from gcs_formation.mission import MissionPlan, Reference
 from gcs_formation.simulate_plan import avoidance_obstacles
 from gcs_formation.station.safety import limit_speed
-from gcs_formation.station.tick import Command, FormationTick, TickOutput
+from gcs_formation.station.tick import Command, FloatCommand, FormationTick, TickOutput
 
 SEPARATION_BUFFER_M = 0.25
 """m added to the plan's minimum separation (and to each obstacle margin) for the avoidance task
@@ -133,10 +133,7 @@ class PlanTick:
         (3k, 3) world ENU m predicted to that instant."""
         x = np.asarray(x_enu, dtype=float).reshape(self.n_vehicles, 3)
         if self.avoidance is None:
-            c = self.ticks[0].command(t_s, x.reshape(9), lookahead_s)
-            a = c.accel_enu
-            acc = None if a is None else np.array((a, a, a))  # every vehicle's, (3, 3)
-            return PlanCommand(c.velocity_enu, acc, (c,), None, c.clamped)
+            return self.make_command(self.command_floats(t_s, x.reshape(9).tolist(), lookahead_s))
         refs = [tk._reference(t_s + lookahead_s) for tk in self.ticks]  # (Reference, floats...)
         out = self.avoidance.step(x, np.array([r[1] for r in refs]), np.array([r[2] for r in refs]))
         v = out.xdot_d.reshape(self.n_vehicles, 3).copy()
@@ -169,6 +166,19 @@ class PlanTick:
             for f, (ref, ctl) in enumerate(zip(refs, out.formations, strict=True))
         )
         return PlanCommand(v, acc, formations, out, clamped)
+
+    def command_floats(self, t_s: float, x: list[float], lookahead_s: float = 0.0) -> FloatCommand:
+        """One formation without obstacles (``avoidance`` None): ``command`` on plain floats, x the
+        9 floats of the predicted positions (`FormationTick.command_floats`); ``make_command``
+        makes the `PlanCommand` of it."""
+        return self.ticks[0].command_floats(t_s, x, lookahead_s)
+
+    def make_command(self, c: FloatCommand) -> PlanCommand:
+        """The `PlanCommand` of ``command_floats``'s result (one formation, no obstacles)."""
+        cmd = self.ticks[0].make_command(c)
+        a = cmd.accel_enu
+        acc = None if a is None else np.array((a, a, a))  # every vehicle's, (3, 3)
+        return PlanCommand(cmd.velocity_enu, acc, (cmd,), None, cmd.clamped)
 
     def observe(self, t_s: float, x_enu: NDArray[np.float64], command: PlanCommand) -> list[TickOutput]:
         """Each formation at mission time ``t_s`` with positions ``x_enu`` (3k, 3), for the log."""

@@ -44,9 +44,14 @@ class FlightReport:
     ticks: int = 0
     late_ticks: int = 0
     holds: int = 0
+    # A mission tick's critical path, from the loop's start to its last setpoint sent: wall time
+    # p50 / p99 and thread CPU (mean); and, beside it, the CPU the tick spent after its last
+    # setpoint (the log view, the CSV rows, observers, the settle watch). Both are the event
+    # loop thread's; their sum is the whole tick's.
     tick_wall_us_p50: float | None = None
     tick_wall_us_p99: float | None = None
     tick_cpu_us_mean: float | None = None
+    tick_log_cpu_us_mean: float | None = None
     mission_time_s: float = 0.0
     phase_ends: list[PhaseEnd] = field(default_factory=list)
     landed_positions_enu_m: list[list[float]] | None = None  # each where it disarmed

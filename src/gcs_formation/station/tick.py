@@ -141,6 +141,42 @@ class TickOutput:
     command: Command
 
 
+class _Unsaturated:
+    """The braking curve's output within the speed limit, before its `ControlOutput` is made:
+    ``full`` the unscaled eq. 21 step (its q, error, flags), ``xdot`` the 9 floats sent."""
+
+    __slots__ = ("full", "xdot")
+    speed_scale = 1.0
+
+    def __init__(self, full: ControlOutput, xdot: list[float]) -> None:
+        self.full, self.xdot = full, xdot
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FloatCommand:
+    """`Command`'s numbers on plain floats (``FormationTick.command_floats``): ``reference`` as
+    (t, phase index, q_d, qdot_d, qddot_d), ``velocity`` 9 floats (rows R1..R3, world ENU m/s),
+    ``accel`` 3 floats m/s² or None; the tick sends from these, and makes the `Command` after."""
+
+    reference: tuple[float, int, list[float], list[float], list[float]]
+    control: ControlOutput | _Unsaturated  # the latter made a ControlOutput by make_command
+    velocity: list[float]
+    accel: list[float] | None
+    clamped: bool
+    correction_scale: float
+
+
+def _make_reference(
+    mission: Mission, parts: tuple[float, int, list[float], list[float], list[float]]
+) -> Reference:
+    t, i, q_d, qdot_d, qddot_d = parts
+    return Reference(
+        t, i, mission.phases[i].name, _ro(np.array(q_d)),
+        _ro(np.array(qdot_d)) if any(qdot_d) else _ZERO_RATES,
+        _ro(np.array(qddot_d)) if any(qddot_d) else _ZERO_RATES,
+    )  # fmt: skip
+
+
 class FormationTick:
     """The pure part of a tick for ``mission`` (references floored at its min_altitude_m)."""
 
@@ -196,6 +232,12 @@ class FormationTick:
 
     def _reference(self, t_s: float) -> tuple[Reference, list[float], list[float], list[float]]:
         """``reference(t_s)`` and its q_d, qdot_d, qddot_d as lists of floats."""
+        parts = self._reference_floats(t_s)
+        return (_make_reference(self.mission, parts), *parts[2:])
+
+    def _reference_floats(self, t_s: float) -> tuple[float, int, list[float], list[float], list[float]]:
+        """The flight's reference at ``t_s`` as floats: (t, phase index, q_d, qdot_d, qddot_d);
+        ``_make_reference`` makes the `Reference` of it."""
         end = self.mission.end_s
         t = min(t_s, end)
         i, q_d, qdot_d, qddot_d = self._table.evaluate(t)
@@ -205,12 +247,7 @@ class FormationTick:
             t0, z0, rate, z_end = self._descent
             z = max(z_end, z0 - rate * (t_s - t0))
             q_d[2], qdot_d[2], qddot_d[2] = z, (-rate if z > z_end else 0.0), 0.0
-        ref = Reference(
-            float(t), i, self.mission.phases[i].name, _ro(np.array(q_d)),
-            _ro(np.array(qdot_d)) if any(qdot_d) else _ZERO_RATES,
-            _ro(np.array(qddot_d)) if any(qddot_d) else _ZERO_RATES,
-        )  # fmt: skip
-        return ref, q_d, qdot_d, qddot_d
+        return float(t), i, q_d, qdot_d, qddot_d
 
     def descend(self, t_s: float, rate_m_s: float, lowest_z_m: float) -> float:
         """From mission time ``t_s`` the centroid altitude reference falls at ``rate_m_s`` from where
@@ -226,8 +263,15 @@ class FormationTick:
     def command(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> Command:
         """Setpoints for the instant ``t_s + lookahead_s`` (mission s) from the positions ``x_enu``
         (9,) world ENU m predicted to that instant: eq. 21 saturated, + lead * a, speed clamp."""
-        ref, q_d, qdot_d, qddot_d = self._reference(t_s + lookahead_s)
         x = x_enu.tolist() if isinstance(x_enu, np.ndarray) else x_enu
+        return self.make_command(self.command_floats(t_s, x, lookahead_s))
+
+    def command_floats(self, t_s: float, x: list[float], lookahead_s: float = 0.0) -> FloatCommand:
+        """``command`` on plain floats, without its arrays: x (9 floats) -> `FloatCommand` (the
+        velocities and acceleration to send, and what ``make_command`` makes the `Command` of,
+        after the setpoints went out)."""
+        parts = self._reference_floats(t_s + lookahead_s)
+        _, _, q_d, qdot_d, qddot_d = parts
         if self.braking_accel_m_s2 is None:
             out, k = self.controller.step(x, q_d, qdot_d), 1.0
             v = out.xdot_d.tolist()
@@ -244,20 +288,33 @@ class FormationTick:
             if norm > self.max_accel_m_s2:
                 c = self.max_accel_m_s2 / norm
                 ax, ay, az = ax * c, ay * c, az * c
-            a = np.array((ax, ay, az))
+            a = [ax, ay, az]
             lead = self.lead_s
             if lead:
                 la = (lead * ax, lead * ay, lead * az)
                 v = [c + la[j % 3] for j, c in enumerate(v)]
-        vel = np.array(v).reshape(3, 3)
         # station.safety.limit_speed, which leaves rows within the limit alone: asked only when
         # its own test says it will change something.
-        clamped = not _within(v, self.max_speed_m_s) and limit_speed(vel, self.max_speed_m_s)
-        return Command(ref, out, vel, a, clamped, k)
+        clamped = False
+        if not _within(v, self.max_speed_m_s):
+            vel = np.array(v).reshape(3, 3)
+            clamped = limit_speed(vel, self.max_speed_m_s)
+            v = vel.reshape(9).tolist()
+        return FloatCommand(parts, out, v, a, clamped, k)
+
+    def make_command(self, c: FloatCommand) -> Command:
+        """The `Command` (with its arrays) of ``command_floats``'s result: the same numbers."""
+        a = None if c.accel is None else np.array(c.accel)
+        ref = _make_reference(self.mission, c.reference)
+        out = c.control
+        if type(out) is _Unsaturated:
+            f = out.full
+            out = ControlOutput(np.array(out.xdot), f.q, f.error, f.degenerate, False, f.damped, 1.0)
+        return Command(ref, out, np.array(c.velocity).reshape(3, 3), a, c.clamped, c.correction_scale)
 
     def _braked_step(
         self, x: list[float], q_d: list[float], qdot_d: list[float]
-    ) -> tuple[ControlOutput, float, list[float]]:
+    ) -> tuple[ControlOutput | _Unsaturated, float, list[float]]:
         """Eq. 21 with its error corrections scaled onto the braking curve, then saturated:
         xdot = ff + k * correction, ff = eq. 21 at zero error (the references' own rates).
         -> (output, k, xdot as 9 floats)."""
@@ -280,8 +337,8 @@ class FormationTick:
                 scale = float(np.linalg.norm(xdot) / np.linalg.norm(unscaled))
                 out = ControlOutput(xdot, full.q, full.error, full.degenerate, True, full.damped, scale)
                 return out, k, xdot.tolist()
-        out = ControlOutput(np.array(free), full.q, full.error, full.degenerate, False, full.damped, 1.0)
-        return out, k, free
+        # Not saturated: the output's arrays are made after the setpoints went out (make_command).
+        return _Unsaturated(full, free), k, free
 
     def _braking_scale(self, corr: list[float]) -> float:
         """``formation.braking.braking_scale`` of the corrections (9 floats, 3 vehicles), on floats."""

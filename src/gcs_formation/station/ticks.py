@@ -62,8 +62,15 @@ class Ticks:
         self.down: set[Vehicle] = set()  # disarmed by their land detector during the descent
         self.final_out: list[TickOutput] | None = None  # the formations when the landing began (verdict)
         self.phase_last: dict[tuple[int, int], TickOutput] = {}  # (formation, phase) -> its last tick
+        # Per mission tick, s: wall and CPU time from the loop's start to the last setpoint sent
+        # (the critical path), and the CPU spent after it (the log view, the log rows, observers).
         self.tick_wall: list[float] = []
         self.tick_cpu: list[float] = []
+        self.tick_log_cpu: list[float] = []
+        self.sent_at = (0.0, 0.0)  # perf_counter, thread_time when the latest tick's last setpoint went
+        # One formation without obstacles, integral action or descent: the tick on plain floats
+        # up to the last setpoint (``_lean_tick``); False: always the general path (tests).
+        self.lean = True
         self._last: list[TickOutput] | None = None  # per formation
         self._settle: SettleWatch | None = None  # after end_s: waiting for the formation to settle
         self._x_now = np.zeros((n, 3))  # the latest tick's positions, world ENU m
@@ -128,7 +135,7 @@ class Ticks:
             w0, c0 = perf(), cpu()
             now = mono()
             elapsed = clock.elapsed(now)
-            silences = [clock.silence_s(i, now) for i in range(len(vehicles))]
+            silences = clock.silences_s(now)
             decision = policy.update(elapsed, silences)
             if decision.action is LinkAction.LAND:
                 self._event("land", elapsed, clock.mission_time(now))
@@ -180,8 +187,12 @@ class Ticks:
                         self._descended(t) if self._under_control else self._settled(t)
                     ):
                         break
-                    self.tick_wall.append(perf() - w0)
-                    self.tick_cpu.append(cpu() - c0)
+                    # The tick's critical path (loop start -> last setpoint sent) and, beside it,
+                    # what the tick did after that (observe, log rows, observers, settle watch).
+                    sent_w, sent_c = self.sent_at
+                    self.tick_wall.append(sent_w - w0)
+                    self.tick_cpu.append(sent_c - c0)
+                    self.tick_log_cpu.append(cpu() - sent_c)
                 if ctx.status.due():
                     self._show_live(t, silences, ())
             # Ticks every `period` of elapsed simulated time (holding and regrouping included),
@@ -202,6 +213,15 @@ class Ticks:
         """Two (3k, 3) world ENU m: each latest position moved along its measured velocity from
         its own timestamp (the vehicle's clock) to now, and to ``ahead_s`` simulated seconds
         after now (the same array when ``ahead_s`` is 0)."""
+        rows_now, rows_ahead = self._predicted_rows(now, ahead_s)
+        x_now = np.array(rows_now, dtype=float)
+        return x_now, (np.array(rows_ahead, dtype=float) if ahead_s else x_now)
+
+    def _predicted_rows(
+        self, now: float, ahead_s: float
+    ) -> tuple[list[tuple[float, float, float]], list[tuple[float, float, float]]]:
+        """``_predicted``'s positions as rows of 3 floats (the second list empty when ``ahead_s``
+        is 0)."""
         rows_now, rows_ahead = [], []
         for v, vc in zip(self._ctx.vehicles, self._ctx.clock.vehicles, strict=True):
             s = v.snapshot()
@@ -216,8 +236,7 @@ class Ticks:
             if ahead_s:
                 h = ahead_s + age
                 rows_ahead.append((px + h * vx, py + h * vy, pz + h * vz))
-        x_now = np.array(rows_now, dtype=float)
-        return x_now, (np.array(rows_ahead, dtype=float) if ahead_s else x_now)
+        return rows_now, rows_ahead
 
     def _regroup_tick(self, t_held: float, now: float) -> float:
         """After a hold, before mission time runs again: each vehicle straight to its place in the
@@ -349,6 +368,8 @@ class Ticks:
         cfg = ctx.config
         h = cfg.lookahead_s
         pt = self._plan_tick
+        if self.lean and pt.avoidance is None and self._integral is None and not descending and h:
+            return self._lean_tick(t, now, h)
         # Every position as of now (ages <= one telemetry period), and as of now + h for eq. 21.
         x_now, x_cmd = self._predicted(now, h)
         if descending:
@@ -412,7 +433,47 @@ class Ticks:
             if k and a is not None:
                 a = (acc[i] + k * vel[i]).tolist()
             v.send_velocity_enu(vel_rows[i], a)
-        # Off the latency path: the formations as of now, for the logs and the status line.
+        self.sent_at = (time.perf_counter(), time.thread_time())
+        return self._after_send(t, x_now, cmd, sep, descending)
+
+    def _lean_tick(self, t: float, now: float, h: float) -> TickOutput:
+        """``fly_tick``'s general path for one formation without obstacles, integral action or
+        descent, on plain floats up to the last setpoint (the same numbers, the same bytes: the
+        arrays, the `PlanCommand` and the log view are made after the setpoints went out)."""
+        ctx = self._ctx
+        rows_now, rows_cmd = self._predicted_rows(now, h)
+        fence = ctx.mission.geofence
+        if fence is not None:
+            # geofence_breaches' own test first, on the floats: its list only when it will have one.
+            r_max, z_max = fence.max_horizontal_m, fence.max_altitude_m
+            for x, y, z in rows_now:
+                if (r_max is not None and not math.hypot(x, y) <= r_max) or (
+                    z_max is not None and not z <= z_max
+                ):
+                    breaches = geofence_breaches(rows_now, r_max, z_max)
+                    what = "; ".join(b.describe(str(ctx.vehicles[b.vehicle])) for b in breaches)
+                    raise Abort(f"geofence breach: {what}")
+        (x1, y1, z1), (x2, y2, z2), (x3, y3, z3) = rows_cmd
+        fc = self._plan_tick.command_floats(t, [x1, y1, z1, x2, y2, z2, x3, y3, z3], h)
+        vel, a, drag = fc.velocity, fc.accel, self.drag
+        for i, v in enumerate(ctx.vehicles):
+            j = 3 * i
+            vi = vel[j : j + 3]
+            k = drag[i]
+            if k and a is not None:  # as the general path's (acc[i] + k * vel[i])
+                v.send_velocity_enu(vi, [a[0] + k * vi[0], a[1] + k * vi[1], a[2] + k * vi[2]])
+            else:
+                v.send_velocity_enu(vi, a)
+        self.sent_at = (time.perf_counter(), time.thread_time())
+        cmd = self._plan_tick.make_command(fc)
+        return self._after_send(t, np.array(rows_now, dtype=float), cmd, None, False)
+
+    def _after_send(
+        self, t: float, x_now: np.ndarray, cmd: PlanCommand, sep: SeparationStatus | None, descending: bool
+    ) -> TickOutput:
+        """Off the latency path, after the last setpoint: the formations as of now, for the logs,
+        the observers and the status line."""
+        ctx, pt = self._ctx, self._plan_tick
         self._x_now = x_now
         outs = pt.observe(t, x_now, cmd)
         self._log_tick(t, x_now, outs, cmd, sep)

@@ -76,7 +76,6 @@ __all__ = [
 
 _ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED
-_ZERO3 = (0.0, 0.0, 0.0)
 _CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _FORCE_ARM_MAGIC = 21196
 _DONE = object()  # command_long: the vehicle's state showed the command done
@@ -898,13 +897,25 @@ class Vehicle:
 
         Velocities do not depend on the frame origin, so no per-vehicle offset is needed."""
         ve, vn, vu = velocity_enu_mps
-        v_ned = (float(vn), float(ve), -float(vu))  # swap_enu_ned
         self._keepalive_stream = None
+        sid = self.system_id
+        if sid is None:
+            raise VehicleError(f"{self}: cannot send setpoints before the vehicle's first HEARTBEAT")
+        # ``_send_setpoint``'s, inline (the tick's hot path): the same frame, the same link call.
+        now = time.monotonic()
+        self._last_setpoint_s = now
+        link = self.link
+        t_ms = int((now - self._t0) * 1000.0) & 0xFFFFFFFF
         if accel_enu_mps2 is None:
-            return self._send_setpoint(MASK_VELOCITY, _ZERO3, v_ned, _ZERO3, 0.0, 0.0)
-        ae, an, au = accel_enu_mps2
-        a_ned = (float(an), float(ae), -float(au))
-        return self._send_setpoint(MASK_VELOCITY_ACCEL, _ZERO3, v_ned, a_ned, 0.0, 0.0)
+            mask, an, ae, ad = MASK_VELOCITY, 0.0, 0.0, 0.0
+        else:
+            ae, an, au = accel_enu_mps2
+            mask, an, ae, ad = MASK_VELOCITY_ACCEL, float(an), float(ae), -float(au)
+        frame = link.codec.encode_set_position_target_local_ned(
+            t_ms, sid, self.component_id, _FRAME_LOCAL_NED, mask,
+            0.0, 0.0, 0.0, float(vn), float(ve), -float(vu), an, ae, ad, 0.0, 0.0,
+        )  # fmt: skip
+        return link.send_raw(frame, sid)
 
     def _keepalive_period_s(self) -> float:
         # The autopilot's timeouts run on its own clock: at speed-up S send S times as often.
