@@ -223,8 +223,13 @@ def main() -> None:
         print(summary(f"NullSpaceController.step ({n})", us))
     if base is not None:
         now, then = _median(step_us["now"]), _median(step_us["baseline"])
+        same = (
+            Path(base.__file__).with_name("controller.py").read_bytes()
+            == (ROOT / "src" / "gcs_formation" / "formation" / "controller.py").read_bytes()
+        )
         print(f"  3-vehicle step: now / baseline = {now / then:.3f} (target <= 1; median {now:.2f} us, "
-              f"target <= {TARGET_STEP_US:.0f} us on an idle machine)")  # fmt: skip
+              f"target <= {TARGET_STEP_US:.0f} us on an idle machine)"
+              + ("; controller.py is the baseline's, byte for byte" if same else ""))  # fmt: skip
 
     general = NullSpaceController(lam1, lam2, max_speed_m_s=vmax)
 
@@ -262,8 +267,11 @@ def main() -> None:
     line = f"  30 vehicles, 10 rows: now {now:.0f} us a step (target <= {TARGET_RING_US:.0f} us)"
     if base is not None:
         then = _median(res["structured (baseline)"][0])
+        pairs = zip(res["structured (now)"][0], res["structured (baseline)"][0], strict=True)
+        per_step = _median([a / b for a, b in pairs])
         r = now / then
-        line += f"; now / baseline = {r:.3f} (x the baseline's idle 1.78 ms: {r * 1.78:.2f} ms)"
+        line += (f"; now / baseline = {r:.3f} (medians), {per_step:.3f} (median of each state's "
+                 f"ratio); x the baseline's 1.78 ms: {r * 1.78:.2f} ms")  # fmt: skip
     print(line + f"; general / now = {_median(res['general recursion (now)'][0]) / now:.1f}")
 
     try:

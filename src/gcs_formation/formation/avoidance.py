@@ -297,6 +297,13 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n, 1)
 
 
+def _filled(n: int, value: float) -> np.ndarray:
+    """np.full(n, value) (float, or int for an int value) in two C calls (np.full is Python)."""
+    a = np.empty(n, dtype=type(value))
+    a.fill(value)
+    return a
+
+
 class _Candidates:
     """The candidate distance tasks of one instant as arrays, m rows: pairs (i < j, in `_pairs`
     order), then each obstacle's vehicles in order. vi, vj (m,) the vehicles (vj = -1 for an
@@ -308,7 +315,7 @@ class _Candidates:
     __slots__ = ("J", "_rows", "activation", "bound", "code", "gradients", "obstacle", "safe", "sigma", "vi",
                  "vj")  # fmt: skip
 
-    def __init__(self, n, vi, vj, obstacle, sigma, safe, activation, gradients, bound) -> None:
+    def __init__(self, n, vi, vj, obstacle, sigma, safe, activation, gradients, bound, pairs_only=False):
         self.vi, self.vj, self.obstacle = vi, vj, obstacle
         self.sigma, self.safe, self.activation = sigma, safe, activation
         self.gradients, self.bound = gradients, bound
@@ -316,10 +323,14 @@ class _Candidates:
         J = np.zeros((m, n, 3))
         r = np.arange(m)
         J[r, vi] = gradients[:, 0]
-        is_pair = vj >= 0
-        J[r[is_pair], vj[is_pair]] = gradients[is_pair, 1]
+        if pairs_only:
+            J[r, vj] = gradients[:, 1]
+            self.code = vi * n + vj
+        else:
+            is_pair = vj >= 0
+            J[r[is_pair], vj[is_pair]] = gradients[is_pair, 1]
+            self.code = np.where(is_pair, vi * n + vj, n * n + obstacle * n + vi)
         self.J = J.reshape(m, 3 * n)
-        self.code = np.where(is_pair, vi * n + vj, n * n + obstacle * n + vi)
         self._rows: dict[int, DistanceRow] = {}
 
     def __len__(self) -> int:
@@ -330,9 +341,12 @@ class _Candidates:
         if r is None:
             vj, o = int(self.vj[i]), int(self.obstacle[i])
             vehicles = (int(self.vi[i]), vj) if vj >= 0 else (int(self.vi[i]),)
-            r = DistanceRow(vehicles, None if o < 0 else o, float(self.sigma[i]), float(self.safe[i]),
-                            float(self.activation[i]), self.gradients[i, : len(vehicles)],
-                            float(self.bound[i]))  # fmt: skip
+            r = object.__new__(DistanceRow)  # the frozen dataclass's fields, without its __init__
+            r.__dict__.update(
+                vehicles=vehicles, obstacle=None if o < 0 else o, sigma_m=float(self.sigma[i]),
+                safe_m=float(self.safe[i]), activation_m=float(self.activation[i]),
+                gradients=self.gradients[i, : len(vehicles)], bound_m_s=float(self.bound[i]),
+            )  # fmt: skip
             self._rows[i] = r
         return r
 
@@ -382,9 +396,9 @@ class SeparationTask:
                 if tiny.any():
                     g[tiny, 1] = (1.0, 0.0, 0.0)
                 g[:, 0] = -g[:, 1]
-                sf, a, xi = p.safe_distance_m, p.activation_distance_m, p.approach_speed_m_s
-                parts.append((iu[sel], ju[sel], np.full(sel.size, -1), s, np.full(sel.size, sf),
-                              np.full(sel.size, a), g, xi * (sf - s) / (a - s)))  # fmt: skip
+                sf, a, xi = float(p.safe_distance_m), float(p.activation_distance_m), p.approach_speed_m_s
+                parts.append((iu[sel], ju[sel], _filled(sel.size, -1), s, _filled(sel.size, sf),
+                              _filled(sel.size, a), g, xi * (sf - s) / (a - s)))  # fmt: skip
         clr, vo = math.inf, None
         for k_obs, obs in enumerate(self.obstacles):
             d, g1 = obs.clearance(x)
@@ -397,9 +411,10 @@ class SeparationTask:
                 s = d[sel]
                 g = np.zeros((sel.size, 2, 3))
                 g[:, 0] = g1[sel]
-                sf, a, xi = obs.margin_m, obs.activation_m, p.approach_speed_m_s
-                parts.append((sel, np.full(sel.size, -1), np.full(sel.size, k_obs), s, np.full(sel.size, sf),
-                              np.full(sel.size, a), g, xi * (sf - s) / (a - s)))  # fmt: skip
+                sf, a, xi = float(obs.margin_m), float(obs.activation_m), p.approach_speed_m_s
+                parts.append((sel, _filled(sel.size, -1), _filled(sel.size, k_obs), s, _filled(sel.size, sf),
+                              _filled(sel.size, a), g, xi * (sf - s) / (a - s)))  # fmt: skip
+        pairs_only = not self.obstacles
         if len(parts) == 1:
             cols = parts[0]
         elif parts:
@@ -407,7 +422,7 @@ class SeparationTask:
         else:
             e = np.zeros(0)
             cols = (e.astype(int), e.astype(int), e.astype(int), e, e, e, np.zeros((0, 2, 3)), e)
-        return _Candidates(n, *cols), Closest(sep, pair, clr, vo, breached)
+        return _Candidates(n, *cols, pairs_only=pairs_only), Closest(sep, pair, clr, vo, breached)
 
     def rows(self, x_enu) -> list[DistanceRow]:
         """The candidate rows at x (N, 3) world ENU m."""
@@ -584,6 +599,7 @@ class AvoidanceController:
             for _ in range(n_formations)
         ]
         self._last_codes: frozenset[int] = frozenset()  # `_Candidates.code` of the last level-1 rows
+        self._d_hint: float | None = None  # a guess at the next step's min eig(S_f S_f^T) (`_StepBlocks`)
         self.structured = True  # `_solve_structured` where it is exact; False: the general solver only
         self._euler = orientation_error == "euler"
         self._lambda1 = np.broadcast_to(np.asarray(lambda1, dtype=float), (6,)).copy()
@@ -598,6 +614,7 @@ class AvoidanceController:
         for c in self.controllers:
             c.reset()
         self._last_codes = frozenset()
+        self._d_hint = None
 
     def _eq21(self, x: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> tuple[ControlOutput, ...]:
         """Each formation's `NullSpaceController.step` (the same calls it makes, on one list of x)."""
@@ -693,11 +710,11 @@ class AvoidanceController:
         n = len(cand)
         last = self._last_codes
         warm = tuple(i for i, c in enumerate(cand.code.tolist()) if c in last) if last else ()
-        breached = tuple(np.flatnonzero(cand.bound > 0.0).tolist())
         if warm:
             v = solve(warm)
             if slack(v).min() >= -_VIOLATION_TOL_M_S:
                 return warm, v
+        breached = tuple(np.flatnonzero(cand.bound > 0.0).tolist())
         zero = np.zeros(3 * self.n_vehicles)
         if not breached:
             return (), zero
@@ -738,17 +755,18 @@ class AvoidanceController:
                 v = solve(W)
                 continue
             p = solve(W)
-            d = p - v
-            rate = Jc @ d
-            sl = np.maximum(sl, 0.0)
-            block = np.flatnonzero(out & (rate < -1e-12))
-            if block.size:
-                steps = sl[block] / -rate[block]
-                k = int(np.argmin(steps))
-                if steps[k] < 1.0:
-                    v = v + steps[k] * d
-                    W = tuple(sorted((*W, int(block[k]))))
-                    continue
+            if p is not v:  # (v is solve(W) itself after a feasible start or a drop: no step to take)
+                d = p - v
+                rate = Jc @ d
+                sl = np.maximum(sl, 0.0)
+                block = np.flatnonzero(out & (rate < -1e-12))
+                if block.size:
+                    steps = sl[block] / -rate[block]
+                    k = int(np.argmin(steps))
+                    if steps[k] < 1.0:
+                        v = v + steps[k] * d
+                        W = tuple(sorted((*W, int(block[k]))))
+                        continue
             v = p
             keep = needed(W)
             for i in W:
@@ -848,6 +866,11 @@ class AvoidanceController:
             parts = blocks.structured(involved)
             if parts is not None:
                 found = _solve_structured(A, b, parts[1], free, self.eps, parts[0])
+                if found is None and not blocks.exact:  # perhaps only the hint was too low
+                    parts = blocks.structured(involved, exact=True)
+                    found = (
+                        None if parts is None else _solve_structured(A, b, parts[1], free, self.eps, parts[0])
+                    )
                 if found is not None:
                     sol, mult = found
         if sol is None:
@@ -909,13 +932,15 @@ class _StepBlocks:
         self.target, self.outs = target, outs
         self._J1: np.ndarray | None = None
         self._d_min: np.ndarray | None = None
+        self._D: np.ndarray | None = None
+        self._exact = False
         self._general: dict[int, tuple] | None = None
         self._rf: tuple[list[int], list[int]] | None = None
 
     def row_formations(self, cand: _Candidates) -> tuple[list[int], list[int]]:
         """Each candidate row's formation(s): (formation of vi, formation of vj or -1)."""
         if self._rf is None:
-            self._rf = ((cand.vi // 3).tolist(), np.where(cand.vj >= 0, cand.vj // 3, -1).tolist())
+            self._rf = ((cand.vi // 3).tolist(), (cand.vj // 3).tolist())  # -1 // 3 = -1
         return self._rf
 
     def _own(self, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -941,21 +966,41 @@ class _StepBlocks:
             self._J1 = J1
         return self._J1 if len(involved) == ctl.k else self._J1[involved]
 
-    def structured(self, involved: list[int]) -> tuple[Callable[[], np.ndarray], np.ndarray] | None:
-        """(a function giving the involved formations' J1 (ki, 6, 9), their d_min (ki,)), None if
-        eq. 21 would damp one's shape and orientation task (eig(S S^T) <= eps^2, a near-collinear
-        triangle)."""
+    def structured(
+        self, involved: list[int], exact: bool = False
+    ) -> tuple[Callable[[], np.ndarray], np.ndarray] | None:
+        """(a function giving the involved formations' J1 (ki, 6, 9), a lower bound of their d_min =
+        min eig(S_f S_f^T) (ki,)), None if eq. 21 would damp one's shape and orientation task
+        (d_min <= eps^2, a near-collinear triangle). The bound is the exact d_min, or (``exact``
+        False) the controller's ``_d_hint`` where one Cholesky factorisation shows every d_f above
+        it (the shapes change little from step to step; an eigenvalue solve costs several)."""
         ctl = self.ctl
-        if self._d_min is None:
+        eps2 = ctl.eps * ctl.eps
+        if self._D is None:
             Jb = body_shape_jacobians(np.array([o.q for o in self.outs]))
             for f, o in enumerate(self.outs):
                 if o.degenerate or not ctl._euler:  # q is not the measured frame's, or another task
                     Jb[f] = self._own(f)[0]
-            self._d_min = np.linalg.eigvalsh(Jb @ Jb.transpose(0, 2, 1))[:, 0]
+            self._D = Jb @ Jb.transpose(0, 2, 1)
+            t = ctl._d_hint
+            if t is not None and t > eps2:
+                shifted = self._D.copy()
+                shifted.reshape(-1, 36)[:, ::7] -= t  # D_f - t I
+                if _positive_definite(shifted):
+                    self._d_min = np.full(ctl.k, t)
+        if self._d_min is None or (exact and not self._exact):
+            self._d_min = np.linalg.eigvalsh(self._D)[:, 0]
+            self._exact = True
+            ctl._d_hint = 0.9 * float(self._d_min.min())
         d_min = self._d_min if len(involved) == ctl.k else self._d_min[involved]
-        if not float(d_min.min()) > ctl.eps * ctl.eps:
-            return None
+        if not float(d_min.min()) > eps2:
+            return None if self._exact else self.structured(involved, exact=True)
         return functools.partial(self.J1, involved), d_min
+
+    @property
+    def exact(self) -> bool:
+        """`structured`'s d_min are the eigenvalues themselves (not the hint)."""
+        return self._exact
 
     def general(self, f: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(S_f, C_f, v_s, v_c + circulation) for the general solver."""

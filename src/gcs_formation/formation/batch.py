@@ -180,7 +180,7 @@ def body_shape_jacobians(q: np.ndarray) -> np.ndarray:
     cg, sg = (d2 + d1 * cb) * inv_s, d1 * sb * inv_s
     inv_nu = 1.0 / (d1 * d2 * sb)
     zero = np.zeros(k)
-    vec = np.stack(
+    vec = np.array(  # (27, k): np.array builds it in one call, np.stack would expand each of the 27 first
         (
             -ca, sa, zero,  # a_hat
             -cg, -sg, zero,  # b_hat
@@ -191,14 +191,13 @@ def body_shape_jacobians(q: np.ndarray) -> np.ndarray:
             zero, zero, d2 * sg * inv_nu,  # b x X / nu
             zero, zero, d1 * sa * inv_nu,  # X x a / nu
             zero, inv_s, zero,  # Y / s
-        ),
-        axis=1,
-    ).reshape(k, 9, 3)  # fmt: skip
+        )
+    ).T.reshape(k, 9, 3)  # fmt: skip
     J1 = (_MIX @ vec).reshape(k, 6, 9)
     cf, sf = np.cos(phi), np.sin(phi)
     ct, st = np.cos(theta), np.sin(theta)
-    E_inv = np.stack(
-        (zero + 1.0, sf * st / ct, cf * st / ct, zero, cf, -sf, zero, sf / ct, cf / ct), axis=1
-    ).reshape(k, 3, 3)
+    E_inv = np.array(
+        (zero + 1.0, sf * st / ct, cf * st / ct, zero, cf, -sf, zero, sf / ct, cf / ct)
+    ).T.reshape(k, 3, 3)
     J1[:, 3:6] = E_inv @ J1[:, 3:6]
     return J1
