@@ -144,7 +144,8 @@ class ReferenceShaper:
         if n > smax > 0.0:  # _clip_norm2
             sc = smax / n
             vx, vy = vx * sc, vy * sc
-        tau = lim.tau_xy_s
+        tau = lim.accel_xy_m_s2 / lim.jerk_xy_m_s3  # lim.tau_xy_s, inlined
+        tau = 0.02 if tau < 0.02 else tau  # max(tau, 0.02), as the builtin picks
         ax = acc_xy[0] + (vx - v[0]) / tau
         ay = acc_xy[1] + (vy - v[1]) / tau
         n = math.hypot(ax, ay)
@@ -165,7 +166,8 @@ class ReferenceShaper:
             vz += sqrt_controller(pos_z - p[2], lim.kp_z_1_s, BRAKE_FRACTION * acc_z_max)
         vz = down if down > vz else vz  # min(max(vz, down), up), as the builtins pick
         vz = up if up < vz else vz
-        az = acc_z + (vz - v[2]) / lim.tau_z_s
+        tau = lim.accel_z_m_s2 / lim.jerk_z_m_s3  # lim.tau_z_s, inlined
+        az = acc_z + (vz - v[2]) / (0.02 if tau < 0.02 else tau)
         az = -acc_z_max if -acc_z_max > az else az
         az = acc_z_max if acc_z_max < az else az
         jz = lim.jerk_z_m_s3 * dt_s

@@ -190,16 +190,18 @@ class Setpoint:
         b = SETPOINT_BOUND
         y, r = self.yaw_rad, self.yaw_rate_rad_s
         # _sane3 of each vector, inlined (every setpoint of every vehicle, 25 Hz).
+        # (-b <= x <= b is abs(x) <= b for every float, False for NaN, without the calls.)
+        nb = -b
         v = self.pos_enu
-        if v is not None and not (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b):
+        if v is not None and not (nb <= v[0] <= b and nb <= v[1] <= b and nb <= v[2] <= b):
             return False
         v = self.vel_enu
-        if v is not None and not (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b):
+        if v is not None and not (nb <= v[0] <= b and nb <= v[1] <= b and nb <= v[2] <= b):
             return False
         v = self.acc_enu
-        if v is not None and not (abs(v[0]) <= b and abs(v[1]) <= b and abs(v[2]) <= b):
+        if v is not None and not (nb <= v[0] <= b and nb <= v[1] <= b and nb <= v[2] <= b):
             return False
-        return (y is None or abs(y) <= b) and (r is None or abs(r) <= b)
+        return (y is None or nb <= y <= b) and (r is None or nb <= r <= b)
 
 
 def _holds(sp: Setpoint | None) -> bool:
@@ -269,14 +271,27 @@ class TrackingController:
                     sp = None
         g = self.gains
         acc: Vec3 | None = sp.acc_enu if sp is not None else None
-        if acc is not None and self.limits:
-            acc = self._clamp_acc_ff(acc)
+        if acc is not None and self.limits:  # _clamp_acc_ff(acc), inlined
+            p = self.params
+            x, y, z = acc
+            h = math.hypot(x, y)
+            xy_max = p.max_accel_xy_m_s2
+            if h > xy_max:
+                sc = xy_max / h
+                x *= sc
+                y *= sc
+            lo, hi = -p.max_accel_down_m_s2, p.max_accel_up_m_s2
+            acc = (x, y, lo if z < lo else hi if z > hi else z)
         horizon = g.ff_horizon_s
         if acc is None and sp is not None and sp.vel_enu is not None and g.estimate_acc_ff:
             acc, horizon = self._estimate_acc(sp.vel_enu, horizon)
         else:
             self._acc_est = None
-        if not (_holds(sp) and _holds(self._setpoint)):
+        prev = self._setpoint
+        if not (
+            (sp is None or (sp.pos_enu is None and sp.vel_enu is None))
+            and (prev is None or (prev.pos_enu is None and prev.vel_enu is None))
+        ):  # not (_holds(sp) and _holds(prev))
             self._hold = None  # re-sending a hold keeps the latched hold point
         self._setpoint = sp
         self._acc = acc
