@@ -297,6 +297,13 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n, 1)
 
 
+@functools.cache
+def _pair_index(n: int) -> np.ndarray:
+    """i n + j for the pairs of `_pairs` (their places in an (n, n) array, flattened)."""
+    iu, ju = _pairs(n)
+    return iu * n + ju
+
+
 def _filled(n: int, value: float) -> np.ndarray:
     """np.full(n, value) (float, or int for an int value) in two C calls (np.full is Python)."""
     a = np.empty(n, dtype=type(value))
@@ -382,8 +389,9 @@ class SeparationTask:
         breached = False
         if n >= 2:
             iu, ju = _pairs(n)
-            diff = x[ju] - x[iu]  # x_j - x_i for every pair i < j
-            du = np.sqrt(np.add.reduce(diff * diff, axis=1))
+            flat = _pair_index(n)
+            diff = (x[None, :, :] - x[:, None, :]).reshape(-1, 3)  # x_j - x_i at i n + j: no gathers
+            du = np.sqrt(np.add.reduce(diff * diff, axis=1)).take(flat)  # every pair i < j
             k = int(du.argmin())
             sep, pair = float(du[k]), (int(iu[k]), int(ju[k]))
             breached = sep < p.safe_distance_m
@@ -392,7 +400,7 @@ class SeparationTask:
                 s = du[sel]
                 tiny = s <= _TINY_M
                 g = np.empty((sel.size, 2, 3))
-                g[:, 1] = diff[sel] / np.where(tiny, 1.0, s)[:, None]
+                g[:, 1] = diff[flat[sel]] / np.where(tiny, 1.0, s)[:, None]
                 if tiny.any():
                     g[tiny, 1] = (1.0, 0.0, 0.0)
                 g[:, 0] = -g[:, 1]
