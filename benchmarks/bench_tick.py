@@ -389,14 +389,21 @@ async def station_case30(speedup: float, plan_path: Path) -> dict:
     transport_module.UdpTransport.write = write
     holder: dict = {}
     wall0 = time.perf_counter()
+    aborted = None
     try:
         await run_demo(plan, speedup=speedup, flavour="ardupilot", out_dir=tmp, holder=holder)
+    except Exception as e:  # a flight that aborted (e.g. separation lost on a starved machine)
+        if "station" not in holder or not fly_cpu:
+            raise
+        aborted = f"aborted: {str(e)[:90]}"  # its ticks' figures still count, marked by the outcome
     finally:
         ticks_module.Ticks.fly_tick = orig
         transport_module.UdpTransport.write = orig_write
     wall = time.perf_counter() - wall0
     st = holder["station"]
     r = st.report
+    if aborted:
+        r.outcome = aborted
     period = 1.0 / st.context.config.rate_hz
     rate = r.speedup or 1.0
     gaps = [(b - a) * rate for a, b in itertools.pairwise(starts)]
