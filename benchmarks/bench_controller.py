@@ -16,9 +16,11 @@ The mission states come from a kinematic run (x += xdot_d dt) of the Section V m
 references of configs/paper.toml when the mission package is there, else those of SPEC §6 written
 out here. Each step is timed on its own (perf_counter_ns); median and p99 over all steps of all
 passes. Also timed: the general N-task solver on the same states; the avoidance controller with 30
-vehicles (10 formations on a ring, held apart by 10 active rows) with this tree's structured solve,
-the baseline's and the general damped recursion (issue 11's solver), all on the same states; and,
-if `gcs_formation.simulate` exists, the wall time of one simulated mission.
+vehicles (10 formations on a ring, held apart by 10 active rows), this tree's structured solve and
+the baseline's on the same states, steps alternated, then the general damped recursion (issue 11's
+solver) beside a fresh structured controller on a quarter as many (its 100x longer steps perturb
+whichever step comes next); and, if `gcs_formation.simulate` exists, the wall time of one simulated
+mission.
 """
 
 from __future__ import annotations
@@ -252,17 +254,24 @@ def main() -> None:
     ring = {"structured (now)": avoidance(avoidance_now)}
     if base is not None:
         ring["structured (baseline)"] = avoidance(importlib.import_module(base.__name__ + ".avoidance"))
-    ring["general recursion (now)"] = avoidance(avoidance_now, structured=False)
     if args.profile:
-        for n in [n for n in ring if n.startswith("structured")]:
+        for n in ring:
             profile_ring(n, ring[n], args.ring_steps)
         return
     ring_steps(ring, steps=5)  # warm-up
     res = ring_steps(ring, steps=args.ring_steps)
-    for n in ring:
-        us, active = res[n]
+    # The general recursion in a run of its own, beside a fresh structured controller: between the
+    # two structured ones, its 100x longer steps (SVDs of 60 x 90 matrices) perturbed whichever
+    # step came next.
+    general = {
+        "structured (now, again)": avoidance(avoidance_now),
+        "general recursion (now)": avoidance(avoidance_now, structured=False),
+    }
+    res_g = ring_steps(general, steps=max(10, args.ring_steps // 4))
+    for n in [*ring, "general recursion (now)"]:
+        us, active = (res | res_g)[n]
         print(summary(f"avoidance, 30 vehicles, {n}", us) + f"   active rows {min(active)}-{max(active)}")
-    print(f"  commands agree to {res['max_diff']:.1e} m/s")
+    print(f"  commands agree to {max(res['max_diff'], res_g['max_diff']):.1e} m/s")
     now = _median(res["structured (now)"][0])
     line = f"  30 vehicles, 10 rows: now {now:.0f} us a step (target <= {TARGET_RING_US:.0f} us)"
     if base is not None:
@@ -272,7 +281,8 @@ def main() -> None:
         r = now / then
         line += (f"; now / baseline = {r:.3f} (medians), {per_step:.3f} (median of each state's "
                  f"ratio); x the baseline's 1.78 ms: {r * 1.78:.2f} ms")  # fmt: skip
-    print(line + f"; general / now = {_median(res['general recursion (now)'][0]) / now:.1f}")
+    g = _median(res_g["general recursion (now)"][0]) / _median(res_g["structured (now, again)"][0])
+    print(line + f"; general / structured = {g:.1f}")
 
     try:
         from gcs_formation.mission import load_mission
