@@ -211,3 +211,35 @@ def test_the_output_rows_are_made_once():
     assert out.candidates is cands
     assert all(any(r is c for c in cands) for r in out.active + out.engaged)
     assert {r.key for r in out.active} <= {r.key for r in cands}
+
+
+def test_the_rotation_error_formations_take_their_own_tasks_rows():
+    # orientation_error="rotation" (SPEC §3 item 4): each formation's J1 from its own task, the same
+    # structured solution as the general recursion; off, eq. 21 bit for bit.
+    from gcs_formation.formation import NullSpaceController
+
+    rng = np.random.default_rng(31)
+    engaged, compared, worst = 0, 0, 0.0
+    for _ in range(30):
+        k = int(rng.integers(2, 5))
+        x, qd, obstacles = _scene(rng, k)
+        ctls = []
+        for structured in (True, False):
+            c = AvoidanceController(
+                LAMBDA1, LAMBDA2, k, obstacles, PARAMS, None, orientation_error="rotation"
+            )
+            c.structured = structured
+            ctls.append(c)
+        a, b = (c.step(x, qd, np.zeros_like(qd)) for c in ctls)
+        engaged += bool(a.engaged)
+        if not a.engaged:
+            for f in range(k):
+                one = NullSpaceController(LAMBDA1, LAMBDA2, orientation_error="rotation")
+                np.testing.assert_array_equal(
+                    a.xdot_d[9 * f : 9 * f + 9],
+                    one.step(x[3 * f : 3 * f + 3].reshape(9), qd[f], np.zeros(9)).xdot_d,
+                )
+        elif not any(b.damped):
+            compared += 1
+            worst = max(worst, float(np.abs(a.xdot_d - b.xdot_d).max()))
+    assert engaged > 10 and compared > 5 and worst < 1e-9, (engaged, compared, worst)
