@@ -470,19 +470,27 @@ PROFILE_ROWS = (  # (label, file suffix, function): cumulative time per call in 
     ("  Vehicle._on_message", "vehicle.py", "_on_message"),
     ("  TlogWriter.write", "tlog.py", "write"),
     ("tick: Ticks.fly_tick", "ticks.py", "fly_tick"),
+    ("  Ticks._lean_tick (one formation)", "ticks.py", "_lean_tick"),
     ("  PlanTick.command", "plan_tick.py", "command"),
-    ("    FormationTick.reference (+ _reference)", "tick.py", "reference"),
+    ("  PlanTick.command_floats", "plan_tick.py", "command_floats"),
+    ("    FormationTick.reference (+ _floats)", "tick.py", "reference"),
     ("    NullSpaceController.step", "controller.py", "step"),
     ("    AvoidanceController.step", "avoidance.py", "step"),
     ("  Vehicle.send_velocity_enu", "vehicle.py", "send_velocity_enu"),
     ("    socket sendto", "~", "<method 'sendto' of '_socket.socket' objects>"),
-    ("  PlanTick.observe", "plan_tick.py", "observe"),
-    ("    formation.direct", "geometry.py", "direct"),
-    ("  Ticks._predicted", "ticks.py", "_predicted"),
-    ("  Ticks._log_tick", "ticks.py", "_log_tick"),
-    ("    logs._format_row", "logs.py", "_format_row"),
+    ("  Ticks._predicted (+ _rows)", "ticks.py", "_predicted"),
+    ("  after the last setpoint: Ticks._after_send", "ticks.py", "_after_send"),
+    ("    PlanTick.make_command", "plan_tick.py", "make_command"),
+    ("    PlanTick.observe", "plan_tick.py", "observe"),
+    ("      formation.direct", "geometry.py", "direct"),
+    ("    Ticks._log_tick", "ticks.py", "_log_tick"),
+    ("      logs._format_row", "logs.py", "_format_row"),
     ("  PlanTick.separation", "plan_tick.py", "separation"),
 )
+ALSO = {  # a row's function -> the names that count with it (one tree has one, the other another)
+    "reference": ("_reference", "_reference_floats"),
+    "_predicted": ("_predicted_rows",),
+}
 
 
 def profile_summary(path: str) -> list[str]:
@@ -493,8 +501,8 @@ def profile_summary(path: str) -> list[str]:
     out = [f"  {'where':46s} {'calls':>7s} {'cum s':>8s} {'us/call':>9s}"]
     for label, suffix, fn in PROFILE_ROWS:
         hits = [v for (f, _, n), v in stats.items() if n == fn and f.endswith(suffix)]
-        if fn == "reference":
-            hits += [v for (f, _, n), v in stats.items() if n == "_reference" and f.endswith(suffix)]
+        for other in ALSO.get(fn, ()):
+            hits += [v for (f, _, n), v in stats.items() if n == other and f.endswith(suffix)]
         if hits:
             calls, cum = sum(h[1] for h in hits), sum(h[3] for h in hits)
             out.append(f"  {label:46s} {calls:7d} {cum:8.3f} {cum / max(1, calls) * 1e6:9.1f}")
