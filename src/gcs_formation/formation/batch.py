@@ -172,32 +172,31 @@ def body_shape_jacobians(q: np.ndarray) -> np.ndarray:
     multiples of Z: the rows of `shape_jacobians` written out."""
     q = np.asarray(q, dtype=float).reshape(-1, 9)
     k = len(q)
-    d1, d2, beta, phi, theta = q[:, 3], q[:, 4], q[:, 5], q[:, 6], q[:, 7]
-    cb, sb = np.cos(beta), np.sin(beta)
+    d1, d2 = q[:, 3], q[:, 4]
+    (cb, cf, ct), (sb, sf, st) = np.cos(q[:, 5:8]).T, np.sin(q[:, 5:8]).T  # beta, phi, theta
     s = np.sqrt(d1 * d1 + d2 * d2 + 2.0 * d1 * d2 * cb)
-    inv_s = 1.0 / s
+    inv_s, inv_d1, inv_d2 = 1.0 / s, 1.0 / d1, 1.0 / d2
     ca, sa = (d1 + d2 * cb) * inv_s, d2 * sb * inv_s
     cg, sg = (d2 + d1 * cb) * inv_s, d1 * sb * inv_s
-    inv_nu = 1.0 / (d1 * d2 * sb)
+    inv_sb = 1.0 / sb  # nu = d1 d2 sin(beta): d2 cg / nu = cg / (d1 sb), d2 sg / nu = d1 sa / nu = 1 / s
     zero = np.zeros(k)
     vec = np.array(  # (27, k): np.array builds it in one call, np.stack would expand each of the 27 first
         (
             -ca, sa, zero,  # a_hat
             -cg, -sg, zero,  # b_hat
-            sa / d1, ca / d1, zero,  # g_a = -(Z x a_hat) / d1
-            sg / d2, -cg / d2, zero,  # g_b = (Z x b_hat) / d2
-            zero, zero, -d2 * cg * inv_nu,  # b x Y / nu
-            zero, zero, d1 * ca * inv_nu,  # Y x a / nu
-            zero, zero, d2 * sg * inv_nu,  # b x X / nu
-            zero, zero, d1 * sa * inv_nu,  # X x a / nu
+            sa * inv_d1, ca * inv_d1, zero,  # g_a = -(Z x a_hat) / d1
+            sg * inv_d2, -cg * inv_d2, zero,  # g_b = (Z x b_hat) / d2
+            zero, zero, -cg * inv_d1 * inv_sb,  # b x Y / nu
+            zero, zero, ca * inv_d2 * inv_sb,  # Y x a / nu
+            zero, zero, inv_s,  # b x X / nu
+            zero, zero, inv_s,  # X x a / nu
             zero, inv_s, zero,  # Y / s
         )
     ).T.reshape(k, 9, 3)  # fmt: skip
     J1 = (_MIX @ vec).reshape(k, 6, 9)
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(theta), np.sin(theta)
-    E_inv = np.array(
-        (zero + 1.0, sf * st / ct, cf * st / ct, zero, cf, -sf, zero, sf / ct, cf / ct)
-    ).T.reshape(k, 3, 3)
+    inv_ct = 1.0 / ct
+    t = st * inv_ct
+    E_inv = np.array((zero + 1.0, sf * t, cf * t, zero, cf, -sf, zero, sf * inv_ct, cf * inv_ct))
+    E_inv = E_inv.T.reshape(k, 3, 3)
     J1[:, 3:6] = E_inv @ J1[:, 3:6]
     return J1
