@@ -185,6 +185,19 @@ def profile_ring(name: str, controller, steps: int, top: int = 14) -> None:
     rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])  # type: ignore[attr-defined]
     total = sum(v[2] for _, v in rows)
     print(f"profile, {name}: {total / steps * 1e6:.0f} us a step under the profiler; own time per function:")
+    parts = [("_eq21", "avoidance"), ("step", "controller.py"), ("_candidates", "avoidance"),
+             ("_measure", "avoidance"), ("_circulation", "avoidance"), ("_batch_blocks", "avoidance"),
+             ("task_blocks", "batch"), ("_solve", "avoidance"), ("structured", "avoidance"),
+             ("body_shape_jacobians", "batch"), ("_solve_structured", "avoidance"),
+             ("row", "avoidance")]  # fmt: skip
+    step = sum(v[3] for (f, _, n), v in rows if n == "step" and "avoidance" in f)
+    shares = []
+    for name, where in parts:
+        cum = sum(v[3] for (f, _, n), v in rows if n == name and where in f)
+        if cum:
+            label = "eq. 21 (NullSpaceController.step)" if where == "controller.py" else name
+            shares.append(f"{label} {100 * cum / step:.0f} %")
+    print("  with callees, share of AvoidanceController.step: " + ", ".join(shares))
     for (file, line, fn), (_, calls, tt, ct, _) in rows[:top]:
         where = f"{Path(file).name}:{line}({fn})" if line else fn
         us, cum = tt / steps * 1e6, ct / steps * 1e6
