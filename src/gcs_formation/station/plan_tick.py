@@ -31,7 +31,7 @@ from gcs_formation.formation.avoidance import (
 from gcs_formation.mission import MissionPlan, Reference
 from gcs_formation.simulate_plan import avoidance_obstacles
 from gcs_formation.station.safety import limit_speed
-from gcs_formation.station.tick import Command, FloatCommand, FormationTick, TickOutput
+from gcs_formation.station.tick import Command, FloatCommand, FormationTick, TickOutput, _make_reference
 
 SEPARATION_BUFFER_M = 0.25
 """m added to the plan's minimum separation (and to each obstacle margin) for the avoidance task
@@ -61,6 +61,19 @@ class PlanCommand:
     @property
     def saturated(self) -> bool:
         return any(c.control.saturated for c in self.formations)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PlanParts:
+    """`PlanCommand`'s numbers before its per-formation `Command`s (``PlanTick.command_parts``):
+    ``velocity_enu`` (3k, 3) m/s, ``accel_enu`` (3k, 3) m/s² or None, ``references`` each
+    formation's (t, phase index, q_d, qdot_d, qddot_d) floats, ``avoidance`` the solver's output."""
+
+    velocity_enu: NDArray[np.float64]
+    accel_enu: NDArray[np.float64] | None
+    references: list[tuple[float, int, list[float], list[float], list[float]]]
+    avoidance: AvoidanceOutput
+    clamped: bool
 
 
 class PlanTick:
@@ -134,14 +147,21 @@ class PlanTick:
         x = np.asarray(x_enu, dtype=float).reshape(self.n_vehicles, 3)
         if self.avoidance is None:
             return self.make_command(self.command_floats(t_s, x.reshape(9).tolist(), lookahead_s))
-        refs = [tk._reference(t_s + lookahead_s) for tk in self.ticks]  # (Reference, floats...)
-        out = self.avoidance.step(x, np.array([r[1] for r in refs]), np.array([r[2] for r in refs]))
+        return self.make_plan_command(self.command_parts(t_s, x, lookahead_s))
+
+    def command_parts(self, t_s: float, x_enu: NDArray[np.float64], lookahead_s: float = 0.0) -> PlanParts:
+        """With avoidance (``avoidance`` not None): ``command``'s velocities, accelerations and the
+        solver's output, without each formation's `Command` and `Reference` arrays (the tick sends
+        first; ``make_plan_command`` makes the `PlanCommand` of it, the same numbers)."""
+        x = np.asarray(x_enu, dtype=float).reshape(self.n_vehicles, 3)
+        refs = [tk._reference_floats(t_s + lookahead_s) for tk in self.ticks]  # (t, i, q_d, qdot_d, qddot_d)
+        out = self.avoidance.step(x, np.array([r[2] for r in refs]), np.array([r[3] for r in refs]))
         v = out.xdot_d.reshape(self.n_vehicles, 3).copy()
         acc = np.zeros((self.n_vehicles, 3)) if self.accel_feedforward else None
         deflected = {vh // 3 for row in out.active for vh in row.vehicles}
         scales = out.speed_scale.tolist()
         lead = self.lead_s
-        for f, (tk, (_, _, _, qddot)) in enumerate(zip(self.ticks, refs, strict=True)):
+        for f, (tk, (_, _, _, _, qddot)) in enumerate(zip(self.ticks, refs, strict=True)):
             if acc is None or f in deflected:
                 continue
             s = scales[f]
@@ -153,19 +173,25 @@ class PlanTick:
             acc[3 * f : 3 * f + 3] = (ax, ay, az)
             if lead:
                 v[3 * f : 3 * f + 3] += (lead * ax, lead * ay, lead * az)
-        refs = [r[0] for r in refs]
         clamped = limit_speed(v, self.max_speed_m_s)
+        return PlanParts(v, acc, refs, out, clamped)
+
+    def make_plan_command(self, p: PlanParts) -> PlanCommand:
+        """The `PlanCommand` of ``command_parts``'s result: each formation's `Command`."""
+        v, acc, clamped = p.velocity_enu, p.accel_enu, p.clamped
         formations = tuple(
             Command(
-                ref,
+                _make_reference(tk.mission, ref),
                 ctl,
                 v[3 * f : 3 * f + 3],
                 None if acc is None else acc[3 * f],
                 clamped,
             )
-            for f, (ref, ctl) in enumerate(zip(refs, out.formations, strict=True))
+            for f, (tk, ref, ctl) in enumerate(
+                zip(self.ticks, p.references, p.avoidance.formations, strict=True)
+            )
         )
-        return PlanCommand(v, acc, formations, out, clamped)
+        return PlanCommand(v, acc, formations, p.avoidance, clamped)
 
     def command_floats(self, t_s: float, x: list[float], lookahead_s: float = 0.0) -> FloatCommand:
         """One formation without obstacles (``avoidance`` None): ``command`` on plain floats, x the

@@ -11,7 +11,7 @@ import math
 
 from gcs_formation.formation.avoidance import SeparationStatus
 from gcs_formation.station.context import Abort, FlightContext
-from gcs_formation.station.plan_tick import PlanCommand
+from gcs_formation.station.plan_tick import PlanCommand, PlanParts
 
 
 class SeparationRule:
@@ -26,8 +26,9 @@ class SeparationRule:
         self.now: SeparationStatus | None = None  # the latest tick's closest pair and obstacle
         self._unsatisfied_since: float | None = None  # mission s: the avoidance level not met since
 
-    def check(self, t: float, sep: SeparationStatus, cmd: PlanCommand | None) -> None:
-        """The closest approach so far, then the hold-and-land rule (``cmd`` None: distances only)."""
+    def check(self, t: float, sep: SeparationStatus, cmd: PlanCommand | PlanParts | None) -> None:
+        """The closest approach so far, then the hold-and-land rule (``cmd`` None: distances only;
+        of ``cmd`` only its ``avoidance``, the solver's output, is read)."""
         plan, names = self._ctx.plan, self._ctx.names
         self.now = sep
         c = self.closest

@@ -391,11 +391,15 @@ class Ticks:
             if breaches:
                 what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
                 raise Abort(f"geofence breach: {what}")
-        cmd = pt.command(t, x_cmd, h)
+        if pt.avoidance is not None:  # each formation's Command is made after the setpoints went out
+            parts, cmd = pt.command_parts(t, x_cmd, h), None
+            vel, acc = parts.velocity_enu, parts.accel_enu
+        else:
+            parts, cmd = None, pt.command(t, x_cmd, h)
+            vel, acc = cmd.velocity_enu, cmd.accel_enu
         sep = pt.separation(x_now) if pt.avoiding else None
         if sep is not None:
-            self._separation.check(t, sep, cmd)
-        vel, acc = cmd.velocity_enu, cmd.accel_enu
+            self._separation.check(t, sep, cmd if cmd is not None else parts)  # it reads .avoidance
         if self._integral is not None:
             # The integral on each vehicle's own error against its reference formation now.
             x_ref = pt.reference_positions(t)
@@ -434,6 +438,8 @@ class Ticks:
                 a = (acc[i] + k * vel[i]).tolist()
             v.send_velocity_enu(vel_rows[i], a)
         self.sent_at = (time.perf_counter(), time.thread_time())
+        if cmd is None:
+            cmd = pt.make_plan_command(parts)
         return self._after_send(t, x_now, cmd, sep, descending)
 
     def _lean_tick(self, t: float, now: float, h: float) -> TickOutput:
