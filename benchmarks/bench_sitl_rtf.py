@@ -10,12 +10,14 @@ two alternate, ``--repeat`` times each, and the best of each is printed (the mac
 varies from minute to minute; best-of is the least disturbed run). Then:
 
 * a cProfile of both at 3 and at 100 vehicles, own time grouped by what it goes to;
+* with ``--opcodes``, the bytecodes each tree executes per vehicle-step at 3 vehicles, by file
+  (sys.settrace opcode events): a measure of the Python work that the machine's load does not move;
 * the same scripted flight (4 vehicles per flavour: take-off, position and velocity targets,
   the velocity timeout, RTL, land) on both trees, every vehicle's byte stream hashed: the
   MAVLink each sends must be the same frames (this tree both one vehicle at a time and
   vectorised; its datagrams are fewer: a run of periods shares them, sitl.simclock.step_all).
 
-    .venv/bin/python benchmarks/bench_sitl_rtf.py [--sim-s 30] [--repeat 3] [--counts 1,3,30,100]
+    .venv/bin/python benchmarks/bench_sitl_rtf.py [--sim-s 30] [--repeat 3] [--counts 1,3,30,100] [--opcodes]
 
 Prints figures only; no pass/fail. Targets (issue 12): 100 vehicles >= 10x, 3 vehicles >= 200x.
 """
@@ -109,8 +111,28 @@ def _command(ap, cmd: int, *params: float):
     assert ack.result == 0, (cmd, ack.result)
 
 
+def _opcode_tracer(counts: dict, calls: dict):
+    """A sys.settrace function counting bytecodes executed (and Python calls) per source file."""
+
+    def tracer(frame, event, arg):
+        name = Path(frame.f_code.co_filename).name
+        if event == "call":
+            frame.f_trace_opcodes = True
+            calls[name] = calls.get(name, 0) + 1
+        elif event == "opcode":
+            counts[name] = counts.get(name, 0) + 1
+        return tracer
+
+    return tracer
+
+
 async def _hover(
-    n: int, sink_port: int, sim_s: float, profile: cProfile.Profile | None, vectorise: str = "auto"
+    n: int,
+    sink_port: int,
+    sim_s: float,
+    profile: cProfile.Profile | None,
+    vectorise: str = "auto",
+    opcodes: dict | None = None,
 ) -> dict:
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -134,7 +156,14 @@ async def _hover(
     t0, p0 = time.perf_counter(), time.process_time()
     if profile is not None:
         profile.enable()
-    await clock.run(until_s=8.0 + sim_s)
+    if opcodes is not None:  # the bytecodes of the periods themselves (step_all), not the event loop's
+        calls: dict = {}
+        sys.settrace(_opcode_tracer(opcodes, calls))
+        clock.step_all(round(sim_s / clock.dt_s))
+        sys.settrace(None)
+        opcodes["python calls"] = sum(calls.values())
+    else:
+        await clock.run(until_s=8.0 + sim_s)
     if profile is not None:
         profile.disable()
     wall, cpu = time.perf_counter() - t0, time.process_time() - p0
@@ -253,7 +282,10 @@ def _worker(args: argparse.Namespace) -> int:
         out = _flight_hash(args.flight == "on")
     else:
         prof = cProfile.Profile() if args.profile else None
-        out = asyncio.run(_hover(args.n, args.sink, args.sim_s, prof, args.vectorise))
+        ops: dict | None = {} if args.opcodes else None
+        out = asyncio.run(_hover(args.n, args.sink, args.sim_s, prof, args.vectorise, ops))
+        if ops is not None:
+            out["opcodes"] = ops
         if prof is not None:
             out["groups"] = _grouped(prof)
             st = pstats.Stats(prof)
@@ -309,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flight", choices=("on", "off"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--vectorise", choices=("auto", "on", "off"), default="auto", help=argparse.SUPPRESS)
     ap.add_argument("--no-crossover", action="store_true", help="skip vectorised vs one at a time")
+    ap.add_argument(
+        "--opcodes",
+        action="store_true",
+        help="also count the bytecodes each tree executes per vehicle-step, 3 vehicles (load-independent)",
+    )
     args = ap.parse_args(argv)
     if args.worker:
         return _worker(args)
@@ -392,6 +429,21 @@ def main(argv: list[str] | None = None) -> int:
                         "  top functions by own time: "
                         + ", ".join(f"{f} {tt * 1e3:.0f} ms" for f, _n, tt in r["top"][:6])
                     )
+        if args.opcodes:
+            n, sim_s = 3, 2.0
+            print(f"\nbytecodes executed per vehicle-step, {n} vehicles, {sim_s:.0f} s simulated (settrace):")
+            rows = {}
+            for name, root in trees:
+                r = _run_worker(root, "--n", str(n), "--sink", str(port), "--sim-s", str(sim_s), "--opcodes")
+                rows[name] = {k: v / (sim_s / 0.01 * n) for k, v in r["opcodes"].items()}
+            for name in rows:
+                ops = rows[name]
+                total = sum(v for k, v in ops.items() if k != "python calls")
+                top = sorted(((v, k) for k, v in ops.items() if k != "python calls"), reverse=True)[:8]
+                print(
+                    f"  {name}: {total:.0f} bytecodes, {ops.get('python calls', 0):.1f} Python calls; "
+                    + ", ".join(f"{k} {v:.0f}" for v, k in top)
+                )
         if not args.no_flight:
             print(
                 "\nscripted flight (4 vehicles x 2 flavours: take-off, targets, velocity timeout, RTL, land):"

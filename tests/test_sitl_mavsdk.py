@@ -134,7 +134,9 @@ async def _fly_one(sitl: SitlThread, sysid: int, system, flavour: str) -> None:
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_mavsdk_flies_three_vehicles(flavour):
     async def main() -> None:
-        with SitlThread(3, flavour, SPEED, ready_delay_s=1.0) as sitl:
+        # 3 s of simulated boot (0.6 s of wall time): MAVSDK finds the three autopilots and tries
+        # to arm before they are ready, whatever the machine's load.
+        with SitlThread(3, flavour, SPEED, ready_delay_s=3.0) as sitl:
             cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
             async with Mavsdk(cfg) as m:
                 for port in sitl.listen_ports:
