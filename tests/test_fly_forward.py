@@ -53,6 +53,14 @@ def _tlog(state: Path) -> list:
     return out
 
 
+def _last_heartbeats_disarmed(state: Path) -> bool:
+    last = {}
+    for m in _tlog(state):
+        if m.get_type() == "HEARTBEAT" and m.get_srcSystem() in (1, 2, 3):
+            last[m.get_srcSystem()] = bool(m.base_mode & 128)
+    return len(last) == 3 and not any(last.values())
+
+
 def _station(sitl, tmp_path, port):
     eps = [parse_connection_string(sitl.udpout(i)) for i in range(3)]
     cfg = FlightConfig(origin=ORIGIN, forward=parse_forwards([f"udpout:127.0.0.1:{port}"], eps))
@@ -71,6 +79,9 @@ def test_mavproxy_downstream_sees_every_vehicle_and_the_flights_mode_changes(tmp
         fwd = report.forwards[f"udpout:127.0.0.1:{port}"]
         assert fwd["up"] > 1000 and fwd["down"] > 0 and fwd["bad"] == 0, fwd
         until(lambda: any("Detected vehicle 3" in line for line in mp.lines), 10, "MAVProxy sees vehicle 3")
+        # MAVProxy writes its tlog from a queue: wait, while it runs, for the last forwarded
+        # HEARTBEATs (the disarmed ones) to be in it rather than stop it before they are
+        until(lambda: _last_heartbeats_disarmed(state), 10, "MAVProxy's tlog shows every vehicle disarmed")
     msgs = _tlog(state)
     seen = {m.get_srcSystem() for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"}
     assert seen >= {1, 2, 3}
