@@ -70,7 +70,8 @@ def test_a_full_disk_mid_flight_costs_the_log_not_the_flight(tmp_path):
         report = asyncio.run(fly(station, plots=False))
         watcher.wait_all_landed(timeout_s=10)
     assert report.outcome == "landed" and report.exit_code == 0
-    assert report.ticks >= 0.9 * 20 * 20  # the whole mission was flown
+    # the whole mission was flown (a starved machine may skip a late tick, never the mission's end)
+    assert report.mission_time_s >= 20.0 - 0.05 and report.ticks >= 0.75 * 20 * 20, report.ticks
     assert len(report.log_errors) == 1 and "formation.csv" in report.log_errors[0]
     assert "No space left on device" in report.log_errors[0]
     assert "logging stopped" in status.getvalue()

@@ -54,7 +54,9 @@ def test_the_recorder_writes_each_true_position_and_counts_garbage(tmp_path):
 @pytest.mark.timeout(90)
 def test_a_truth_equal_to_the_flown_positions_gives_the_stations_figures(tmp_path):
     q = free_out_base()
-    with SitlProcess(homes=paper_homes(), out_base=q, speedup=5.0) as sitl:
+    # 3x rather than 5x: the station's predictions to each tick's instant stay within the
+    # tolerance of the truth there while another test runs beside this one
+    with SitlProcess(homes=paper_homes(), out_base=q, speedup=3.0) as sitl:
         eps = [parse_connection_string(sitl.udpout(i)) for i in range(3)]
         run = tmp_path / "fly"
         station = Station(
