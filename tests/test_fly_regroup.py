@@ -37,6 +37,7 @@ from test_fly_helpers import (
     wait_until,
 )
 
+from gcs_formation.errors import FlightAborted
 from gcs_formation.formation import direct, wrap_angle
 from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mavlink import parse_connection_string
@@ -174,3 +175,44 @@ def test_a_triangle_mirrored_while_cut_off_is_regrouped_and_the_flight_ends_in_f
         math.isfinite(report.verdict["final_orientation_rad"])
         and report.verdict["final_orientation_rad"] < 0.2
     )
+
+
+@pytest.mark.timeout(120)
+def test_a_vehicle_taken_over_while_cut_off_ends_the_mission_when_its_link_is_back(tmp_path):
+    # While R2 is cut off from the station, a second ground station switches it to LOITER. When
+    # the link is back the station must not put it back into GUIDED (it did: "back in its
+    # offboard mode" was meant for PX4's offboard-loss hold): a takeover, all land, exit 3.
+    q = free_out_base()
+    with (
+        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
+        Watcher(q) as watcher,
+        Relay(sitl.ports[1]) as relay,
+    ):
+        station = _station(sitl, relay, tmp_path, land_after_s=10.0, gcs_loss_timeout_s=30.0)
+        loiter = mav2.MAVLink_command_long_message(
+            2, 1, mav2.MAV_CMD_DO_SET_MODE, 0, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5, 0, 0, 0, 0, 0
+        )
+
+        async def scenario():
+            task = asyncio.ensure_future(fly(station, plots=False))
+            await wait_until(lambda: station.report.mission_time_s >= 8.0 or task.done(), 60, "t = 8 s")
+            _cut(relay, True)
+            await wait_until(lambda: station.clock.paused or task.done(), 10, "the hold")
+            deadline = time.monotonic() + 10
+            while watcher.views[2].custom_mode != 5:  # R2's own HEARTBEAT, heard directly
+                assert time.monotonic() < deadline and not task.done(), "R2 did not take LOITER"
+                watcher.send(1, loiter)
+                await asyncio.sleep(0.2)  # the second station's resend period, not a synchronisation
+            _cut(relay, False)
+            with pytest.raises(FlightAborted) as info:
+                await task
+            return info.value
+
+        err = asyncio.run(scenario())
+        watcher.wait_all_landed(timeout_s=15)
+        r2_mode = watcher.views[2].custom_mode
+    assert "left GUIDED (now LOITER, armed): a pilot or a failsafe took over" in str(err), err
+    assert str(err).startswith("vehicle R2 (system id 2, "), err
+    assert station.report.outcome == "aborted" and station.report.exit_code == 3
+    assert [e["event"] for e in station.report.events][:1] == ["hold"], station.report.events
+    assert r2_mode != 4  # never put back into GUIDED (custom mode 4)

@@ -262,13 +262,18 @@ class Ticks:
         return float(np.max(np.linalg.norm(err, axis=1)))
 
     async def _resume(self, now: float) -> None:
-        """Every lost vehicle is back: put any that left its offboard mode back into it (PX4 leaves
-        OFFBOARD after COM_OF_LOSS_T without setpoints), then the mission goes on."""
+        """Every lost vehicle is back: put any that its offboard-loss failsafe took out of its
+        offboard mode back into it (PX4 holds after COM_OF_LOSS_T without setpoints), then the
+        mission goes on. A vehicle back in any other mode was taken over (a pilot, another
+        failsafe) while its link was down: that ends the mission, as it does in flight."""
         ctx = self._ctx
+        await self._hold_for_fresh_heartbeats(now)
         back = [(v, v.flavour.offboard_mode) for v in ctx.vehicles if v.armed]
         for v, want in back:
             if v.mode == want:
                 continue
+            if v.mode not in v.flavour.offboard_loss_modes:
+                raise Abort(f"{v} left {want} (now {v.mode}, armed): a pilot or a failsafe took over")
             try:
                 await asyncio.wait_for(v.set_mode(want), ctx.clock.wall_s(3.0) + 2.0)
             except (VehicleError, TimeoutError) as e:
@@ -279,6 +284,25 @@ class Ticks:
             f"(within {rule.tolerance_m:g} m for {rule.hold_s:g} s), "
             "then the mission goes on"
         )
+
+    async def _hold_for_fresh_heartbeats(self, since: float) -> None:
+        """Go on holding (the hold setpoints, a tick period apart) until every armed vehicle's
+        latest HEARTBEAT was received after ``since`` (monotonic s), so that its mode is the one
+        it came back in, not the one before the cut: 2.5 heartbeat periods (1 Hz) at most."""
+        ctx = self._ctx
+        vehicles = ctx.vehicles
+        deadline = time.monotonic() + ctx.clock.wall_s(2.5)
+        period_s = ctx.clock.wall_s(1.0 / ctx.config.rate_hz)
+
+        def stale(v) -> bool:
+            hb = v.heartbeat.value
+            return v.armed and (hb is None or hb.received_s <= since)
+
+        while any(stale(v) for v in vehicles) and time.monotonic() < deadline:
+            v0, a0 = self._plan_tick.hold()
+            for i, v in enumerate(vehicles):
+                v.send_velocity_enu(v0[i], None if a0 is None else a0[i])
+            await asyncio.sleep(period_s)  # the hold's setpoint period while the HEARTBEATs come
 
     def _descended(self, t: float) -> bool:
         """After ``end_s``, for autopilots that land under formation control (PX4): the centroid
@@ -482,9 +506,10 @@ class Ticks:
         ctx, pt = self._ctx, self._plan_tick
         self._x_now = x_now
         outs = pt.observe(t, x_now, cmd)
-        self._log_tick(t, x_now, outs, cmd, sep)
-        for observer in self.on_tick:
-            observer(t, x_now, outs, sep)
+        if self._log_tick(t, x_now, outs, cmd, sep):
+            # the observers (the live view) see what the logs hold: one tick per mission instant
+            for observer in self.on_tick:
+                observer(t, x_now, outs, sep)
         self._last = outs
         if not descending:  # the descent's ticks are logged, not a phase's end
             for f, out in enumerate(outs):
@@ -500,11 +525,12 @@ class Ticks:
         outs: list[TickOutput],
         cmd: PlanCommand,
         sep: SeparationStatus | None,
-    ) -> None:
+    ) -> bool:
+        """Write the tick's rows; False (nothing written) when mission time did not advance."""
         if t <= self._logged_t:
             # Mission time did not advance since the last row (the vehicles' clocks stalled, e.g. a
             # starved emulator): the tick is flown, but the logs keep one row per instant.
-            return
+            return False
         self._logged_t = t
         csvs, names, obstacle_name = self._logbook.csvs, self._ctx.names, self._separation.obstacle_name
         if len(csvs) == len(outs):
@@ -517,6 +543,7 @@ class Ticks:
             ob = None if sep.closest_obstacle is None else obstacle_name(sep.closest_obstacle[1])
             engaged = cmd.avoidance is not None and bool(cmd.avoidance.engaged)
             w.write_row(t, sep.min_separation_m, pair, sep.min_clearance_m, ob, engaged)
+        return True
 
     def _show_live(self, t: float, silences: Sequence[float], lost: Sequence[int]) -> None:
         ctx = self._ctx

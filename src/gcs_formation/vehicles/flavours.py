@@ -81,6 +81,10 @@ class Flavour:
     name = "other"
     autopilot = mavlink2.MAV_AUTOPILOT_GENERIC
     offboard_mode: str | None = None  # the mode in which it follows SET_POSITION_TARGET_*
+    # The modes its own offboard-loss failsafe leaves it in when setpoints stop (a link loss): the
+    # station puts such a vehicle back into offboard_mode when its link is back. Any other mode
+    # then is a pilot's or another failsafe's, and a takeover.
+    offboard_loss_modes: tuple[str, ...] = ()
     # End of the mission: False, settle then the autopilot's LAND; True, descend to touchdown under
     # formation control (the station's setpoints) and let the autopilot's land detector disarm.
     lands_under_control = False
@@ -211,6 +215,8 @@ class PX4Flavour(Flavour):
     name = "px4"
     autopilot = mavlink2.MAV_AUTOPILOT_PX4
     offboard_mode = "OFFBOARD"
+    # COM_OF_LOSS_T after the last setpoint, COM_OBL_RC_ACT's default without RC: Hold
+    offboard_loss_modes = ("AUTO.LOITER",)
     land_mode = "AUTO.LAND"
     # AUTO.LAND holds PX4's estimated position with MPC_XY_P on a velocity estimate that is off
     # by up to 0.5 m/s (SIH): it lands bias / MPC_XY_P (0.3-0.5 m) off; the station's own loop,
