@@ -157,17 +157,7 @@ class Link:
         """Send an already packed frame as it is (a forwarded station's, mavlink/forward.py: its
         own system id, sequence and signature), to ``system_id``'s address as ``send`` does."""
         addr = self._addr_by_system.get(system_id) if system_id is not None else None
-        # ``_write``, inline (every setpoint comes this way).
-        c, t = self.counters, self._transport
-        if not t.write(frame, addr):
-            c.tx_no_peer += 1
-            return False
-        c.tx_errors = t.tx_errors
-        c.tx += 1
-        c.tx_bytes += len(frame)
-        if self.tlog is not None:
-            self.tlog.write(frame)
-        return True
+        return self._write(frame, addr)
 
     def _send_to(self, msg: MAVLinkMessage, addr: Address | None) -> bool:
         return self._write(self.codec.encode(msg), addr)

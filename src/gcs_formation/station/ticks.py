@@ -154,9 +154,7 @@ class Ticks:
                         f"mission time stopped at {t:.2f} s; all land in {cfg.land_after_s:g} s unless "
                         "it returns"
                     )
-                v0, a0 = self._plan_tick.hold()
-                for i, v in enumerate(vehicles):
-                    v.send_velocity_enu(v0[i], None if a0 is None else a0[i])
+                self._send_hold()
                 self._show_live(t, silences, decision.lost)
             else:
                 if decision.resumed:
@@ -299,10 +297,14 @@ class Ticks:
             return v.armed and (hb is None or hb.received_s <= since)
 
         while any(stale(v) for v in vehicles) and time.monotonic() < deadline:
-            v0, a0 = self._plan_tick.hold()
-            for i, v in enumerate(vehicles):
-                v.send_velocity_enu(v0[i], None if a0 is None else a0[i])
+            self._send_hold()
             await asyncio.sleep(period_s)  # the hold's setpoint period while the HEARTBEATs come
+
+    def _send_hold(self) -> None:
+        """One hold setpoint per vehicle (PlanTick.hold: zero velocity, zero acceleration)."""
+        v0, a0 = self._plan_tick.hold()
+        for i, v in enumerate(self._ctx.vehicles):
+            v.send_velocity_enu(v0[i], None if a0 is None else a0[i])
 
     def _descended(self, t: float) -> bool:
         """After ``end_s``, for autopilots that land under formation control (PX4): the centroid

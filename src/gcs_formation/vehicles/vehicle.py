@@ -898,24 +898,14 @@ class Vehicle:
         Velocities do not depend on the frame origin, so no per-vehicle offset is needed."""
         ve, vn, vu = velocity_enu_mps
         self._keepalive_stream = None
-        sid = self.system_id
-        if sid is None:
-            raise VehicleError(f"{self}: cannot send setpoints before the vehicle's first HEARTBEAT")
-        # ``_send_setpoint``'s, inline (the tick's hot path): the same frame, the same link call.
-        now = time.monotonic()
-        self._last_setpoint_s = now
-        link = self.link
-        t_ms = int((now - self._t0) * 1000.0) & 0xFFFFFFFF
         if accel_enu_mps2 is None:
-            mask, an, ae, ad = MASK_VELOCITY, 0.0, 0.0, 0.0
+            mask, accel_ned = MASK_VELOCITY, (0.0, 0.0, 0.0)
         else:
             ae, an, au = accel_enu_mps2
-            mask, an, ae, ad = MASK_VELOCITY_ACCEL, float(an), float(ae), -float(au)
-        frame = link.codec.encode_set_position_target_local_ned(
-            t_ms, sid, self.component_id, _FRAME_LOCAL_NED, mask,
-            0.0, 0.0, 0.0, float(vn), float(ve), -float(vu), an, ae, ad, 0.0, 0.0,
-        )  # fmt: skip
-        return link.send_raw(frame, sid)
+            mask, accel_ned = MASK_VELOCITY_ACCEL, (float(an), float(ae), -float(au))
+        return self._send_setpoint(
+            mask, (0.0, 0.0, 0.0), (float(vn), float(ve), -float(vu)), accel_ned, 0.0, 0.0
+        )
 
     def _keepalive_period_s(self) -> float:
         # The autopilot's timeouts run on its own clock: at speed-up S send S times as often.
