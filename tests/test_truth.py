@@ -54,9 +54,10 @@ def test_the_recorder_writes_each_true_position_and_counts_garbage(tmp_path):
 @pytest.mark.timeout(90)
 def test_a_truth_equal_to_the_flown_positions_gives_the_stations_figures(tmp_path):
     q = free_out_base()
-    # 3x rather than 5x: the station's predictions to each tick's instant stay within the
-    # tolerance of the truth there while another test runs beside this one
-    with SitlProcess(homes=paper_homes(), out_base=q, speedup=3.0) as sitl:
+    # 2x rather than 5x: the station's predictions to each tick's instant stay within the
+    # tolerance of the truth there while another test runs beside this one (3x: 1 run in 3 was
+    # 0.04 m off on B's RMS centroid on two workers)
+    with SitlProcess(homes=paper_homes(), out_base=q, speedup=2.0) as sitl:
         eps = [parse_connection_string(sitl.udpout(i)) for i in range(3)]
         run = tmp_path / "fly"
         station = Station(
