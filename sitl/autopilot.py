@@ -458,8 +458,9 @@ class Autopilot:
     def post_step(self) -> None:
         """After the airframe's step: the clock, the readiness stages, touchdowns."""
         self._steps += 1
-        self.t_s = self._steps * self.dt_s  # no accumulated round-off in the stream schedule
-        self._announce()  # readiness stages begin on time (their texts precede that period's telemetry)
+        self.t_s = t_s = self._steps * self.dt_s  # no accumulated round-off in the stream schedule
+        if t_s >= self._quiet_until:  # _announce's own early return, without the call
+            self._announce()  # readiness stages begin on time (their texts precede that period's telemetry)
         if not self.model.quad._landed:  # model.landed, without its two property calls
             self._airborne = True
         elif self._airborne:
@@ -501,15 +502,18 @@ class Autopilot:
                 if not self.armed and self.params.values.get("ARMING_CHECK", 1.0) != 0.0:
                     for reason in self.prearm_failures():
                         self.statustext(f"PreArm: {reason}", MAV_SEVERITY_CRITICAL)
-            if not every > 0.0:
-                return  # due every period (no readiness delays): nothing to skip
         # Nothing above can happen before the next stage's time, nor (ArduCopter) before the next
         # pre-arm display is due: the latter less a margin far beyond the subtraction's rounding.
         quiet = self._stages[self._next_stage][1] if self._next_stage < len(self._stages) else math.inf
         if ardupilot:
-            d = self._last_prearm_display + every
-            d -= 1e-6 * max(1.0, abs(d))
-            quiet = d if d < quiet else quiet
+            if every > 0.0:
+                d = self._last_prearm_display + every
+                d -= 1e-6 * max(1.0, abs(d))
+                quiet = d if d < quiet else quiet
+            elif not self.armed:
+                return  # due every period (no readiness delays) and shown while disarmed
+            # else due every period but armed: nothing shows until _disarm ends the quiet (the
+            # display's time then lags, which "t_s - it > 0" alone reads: true all the same)
         self._quiet_until = quiet
 
     def _touched_down(self) -> None:
@@ -760,6 +764,7 @@ class Autopilot:
 
     def _disarm(self, why: str) -> None:
         self.armed = False
+        self._quiet_until = -math.inf  # _announce: disarmed, the pre-arm display may be due again
         self.nav = NAV_GROUND
         self.target = None
         self.setpoint = None

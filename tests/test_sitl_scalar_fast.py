@@ -247,5 +247,34 @@ def test_readiness_announcements_skip_only_quiet_periods(flavour, readiness):
         assert prearm >= 1  # the reminder came, at the same period
 
 
+def test_pre_arm_display_every_period_skips_only_while_armed():
+    """With no readiness delays ArduCopter's pre-arm display is due every period: armed it shows
+    nothing and _announce skips it; disarmed again it shows at once, as with the skip defeated."""
+    aps = []
+    for _ in range(2):
+        ap = Autopilot(1, make_flavour("ardupilot"), HOME, ready_delay_s=0.0)
+        ap.params.values["ARMING_CHECK"] = 1.0
+        ap.prearm_failures = lambda: ["Test check"]  # failing checks: texts whenever disarmed
+        aps.append(ap)
+    fast, ref = aps
+    assert fast.readiness.prearm_display_s == 0.0
+    shown = []
+    for step in range(600):
+        for ap in aps:
+            if step in (100, 400):
+                ap._arm()
+            elif step in (300, 500):
+                ap._disarm("test")
+        ref._quiet_until = -math.inf
+        fast.step()
+        ref.step()
+        assert [_bits_of(m) for m in fast.outbox] == [_bits_of(m) for m in ref.outbox], step
+        shown.append(any(b"PreArm" in _bits_of(m) for m in fast.outbox))
+        fast.outbox.clear()
+        ref.outbox.clear()
+    assert shown[:100] == [True] * 100 and not any(shown[100:300]) and all(shown[300:400])
+    assert not any(shown[400:500]) and all(shown[500:])
+
+
 def _bits_of(m) -> bytes:
     return repr(m).encode() if isinstance(m, int) else bytes(m.pack(M.MAVLink(None, 1, 1)))
