@@ -53,6 +53,7 @@ Address = tuple[str, int]
 MAX_DATAGRAM_BYTES = 1200  # coalesce messages up to this size
 MAX_SEND_BUFFER_BYTES = 256 * 1024  # drop telemetry rather than queue without bound
 MIN_INTERVAL_S = 1.0 / 400.0  # fastest stream a client may ask for (ArduPilot's main loop rate)
+_NO_BUILDERS: dict = {}
 
 
 class TelemetrySchedule:
@@ -154,24 +155,24 @@ class Link(LinkContext):
         mav.seq = (mav.seq + 1) & 0xFF
         self._add(b)
 
-    def queue_message(self, msg_id: int, msg) -> None:
-        """``queue(msg)`` (``msg_id`` is its id: the signature of ``queue_payload``)."""
-        self.queue(msg)
-
-    def queue_payload(self, msg_id: int, payload: bytes) -> None:
-        """Frame message ``msg_id``'s payload (unsigned: the vehicle has no key) with this link's
-        sequence number and add it to the pending datagram; the same bytes as ``queue``."""
-        kind = wire.KINDS.get(msg_id)
-        if kind is None:
-            kind = wire.kind(msg_id)
+    def queue_payloads(self, payloads: list[tuple[int, bytes]]) -> None:
+        """Frame (message id, payload) pairs (unsigned: the vehicle has no key) with this link's
+        next sequence numbers and add them to the pending datagram; the same bytes as ``queue``."""
         mav = self.mav
-        b = wire.frame(kind, payload, mav.seq, mav.srcSystem, mav.srcComponent)
-        mav.seq = (mav.seq + 1) & 0xFF
-        n = len(b)
-        if self._pending_len + n > MAX_DATAGRAM_BYTES:
-            self.flush()
-        self._pending.append(b)
-        self._pending_len += n
+        seq = mav.seq
+        bs = wire.frames(payloads, seq, mav.srcSystem, mav.srcComponent)
+        mav.seq = (seq + len(bs)) & 0xFF
+        pending = self._pending
+        size = self._pending_len
+        for b in bs:  # _add, with the size kept in a local
+            n = len(b)
+            if size + n > MAX_DATAGRAM_BYTES:
+                self._pending_len = size
+                self.flush()
+                size = 0
+            pending.append(b)
+            size += n
+        self._pending_len = size
 
     def _add(self, b: bytes) -> None:
         if self._pending_len + len(b) > MAX_DATAGRAM_BYTES:
@@ -419,32 +420,31 @@ class VehicleEndpoint:
         vehicle this period, e.g. by sitl.telemetry_batch; the rest are built here)."""
         ap = self.autopilot
         if self.signed:  # pymavlink signs: message objects, built once for all links
-            built: dict = {}
-            make, put = build_message, Link.queue_message
-        else:
-            built = {} if payloads is None else payloads
-            make, put = build_payload, Link.queue_payload
-            if payloads is None and ap.t_s >= self._scalar.up_s:
-                # The hot kinds from sitl.telemetry_scalar (the same bytes), the others as above.
-                fast = self._scalar.builders
-                for link, due in jobs:
-                    for mid in due:
-                        m = built.get(mid, built)
-                        if m is built:
-                            b = fast.get(mid)
-                            m = built[mid] = b() if b is not None else build_payload(mid, ap)
-                        if m is not None:
-                            put(link, mid, m)
-                    if not self.hold:
-                        link.flush()
-                return
+            msgs: dict = {}
+            for link, due in jobs:
+                for mid in due:
+                    m = msgs.get(mid, msgs)
+                    if m is msgs:
+                        m = msgs[mid] = build_message(mid, ap)
+                    if m is not None:
+                        link.queue(m)
+                if not self.hold:
+                    link.flush()
+            return
+        built = {} if payloads is None else payloads
+        # The hot kinds from sitl.telemetry_scalar (the same bytes) once through the readiness
+        # stages, the others (and those not given in ``payloads``) from the reference builders.
+        fast = self._scalar.builders if payloads is None and ap.t_s >= self._scalar.up_s else _NO_BUILDERS
         for link, due in jobs:
+            out = []
             for mid in due:
                 m = built.get(mid, built)
                 if m is built:
-                    m = built[mid] = make(mid, ap)
+                    b = fast.get(mid)
+                    m = built[mid] = b() if b is not None else build_payload(mid, ap)
                 if m is not None:
-                    put(link, mid, m)
+                    out.append((mid, m))
+            link.queue_payloads(out)
             if not self.hold:
                 link.flush()
 

@@ -79,6 +79,9 @@ class TelemetryBatch:
         aps = [ep.autopilot for ep in self.endpoints]
         # Simulated time from which a vehicle is through every readiness stage.
         self._up_s = {id(ap): max(t for _, t in ap.readiness.stages()) for ap in aps}
+        self._all_up_s = max(self._up_s.values(), default=0.0)  # every vehicle through them
+        # The whole fleet, slot i = endpoint i (how SimClock builds them): its arrays as they are.
+        self._n = len(aps) if all(ap.model._slot == i for i, ap in enumerate(aps)) else -1
         planes = [ap.plane for ap in aps]
         o = np.array([pl._o for pl in planes], dtype=float).T
         sl = np.array([p._sl for p in planes], dtype=float)
@@ -138,7 +141,12 @@ class TelemetryBatch:
     # --- the batch builders: payloads for a group, the reference for vehicles not yet up ----------------
     def _split(self, group: list[VehicleEndpoint], mid: int):
         """(indices in group of vehicles through their readiness, their fleet slots, their t_s);
-        the others' payloads filled in from the reference builder."""
+        the others' payloads filled in from the reference builder. When the group is the whole
+        fleet and all are through (what a hovering fleet sends), the slots are ``slice(None)``:
+        the builders read the fleet's arrays as they are, no gather."""
+        ts_all = [ep.autopilot.t_s for ep in group]
+        if len(group) == self._n and min(ts_all) >= self._all_up_s:
+            return [None] * len(group), range(len(group)), slice(None), np.array(ts_all, dtype=float)
         out: list[bytes | None] = [None] * len(group)
         idx, slots, ts = [], [], []
         up_s = self._up_s
@@ -153,7 +161,9 @@ class TelemetryBatch:
         return out, idx, np.array(slots, dtype=np.intp), np.array(ts, dtype=float)
 
     @staticmethod
-    def _fill(out: list, idx: list[int], payloads: list[bytes]) -> list:
+    def _fill(out: list, idx: Sequence[int], payloads: list[bytes]) -> list:
+        if len(payloads) == len(out):
+            return payloads  # every vehicle of the group (idx is all of them, in order)
         for j, p in zip(idx, payloads, strict=True):
             out[j] = p
         return out

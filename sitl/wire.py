@@ -108,14 +108,31 @@ class Kind:
         return self.cls(*args)
 
 
+_pack_header, _pack_crc = _HEADER_AFTER_MAGIC.pack, _CRC.pack
+_crc = _mcrf4xx if _mcrf4xx is not None else (lambda data, _init: crc16(data))
+
+
+def frames(payloads: list[tuple[int, bytes]], seq: int, sysid: int, compid: int) -> list[bytes]:
+    """Unsigned MAVLink 2 frames of (message id, payload) pairs with the sequence numbers seq,
+    seq + 1, ... (mod 256): byte for byte what pymavlink's ``pack`` makes of each message.
+    (One call frames a link's whole period: this runs for every message the emulator streams.)"""
+    out = []
+    kinds = KINDS
+    for msg_id, payload in payloads:
+        k = kinds.get(msg_id)
+        if k is None:
+            k = kind(msg_id)
+        p = payload.rstrip(b"\0") or payload[:1]
+        # The header after the magic byte, which is what the CRC covers (with the payload and extra).
+        body = _pack_header(len(p), 0, 0, seq, sysid, compid, k.id_low, k.id_high) + p
+        out.append(b"\xfd" + body + _pack_crc(_crc(body + k.extra, 0xFFFF)))
+        seq = (seq + 1) & 0xFF
+    return out
+
+
 def frame(kind: Kind, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
     """An unsigned MAVLink 2 frame, byte for byte what pymavlink's ``pack`` makes."""
-    p = payload.rstrip(b"\0") or payload[:1]
-    # The header after the magic byte, which is what the CRC covers (with the payload and extra).
-    body = _HEADER_AFTER_MAGIC.pack(len(p), 0, 0, seq, sysid, compid, kind.id_low, kind.id_high) + p
-    if _mcrf4xx is not None:
-        return b"\xfd" + body + _CRC.pack(_mcrf4xx(body + kind.extra, 0xFFFF))
-    return b"\xfd" + body + _CRC.pack(crc16(body + kind.extra))  # pragma: no cover
+    return frames([(kind.msg_id, payload)], seq, sysid, compid)[0]
 
 
 KINDS: dict[int, Kind] = {}
