@@ -23,7 +23,10 @@ alternating base, now, now, base, ... (the machine's speed varies by the minute:
         round trip   the vehicles' view: third telemetry datagram sent -> third setpoint received
                      (the vehicles read their sockets every 1 ms, as ArduCopter SITL's timer
                      does: a setpoint wakes nobody; --peer-poll 0: they sleep in select())
-      and the floor under the process CPU: a bare asyncio process receiving the same datagrams.
+      and the floor under the process CPU: a bare asyncio process receiving the same datagrams;
+      then the least a Python station can do (``minimal_case3``: the positions unpacked by hand,
+      a proportional velocity, three setpoints framed and sent, nothing else) beside each target's
+      budget (its fraction of the base's figure), so what is left for the station's own work shows.
   30  ``python -m sitl --count 30`` (the bundled emulator) flying configs/fleet-30.toml (10
       formations) with ``fly``'s code path (``demo``), 20 Hz ticks of mission time:
         tick CPU     ``fly_tick``'s thread CPU from its start to the return of its last
@@ -60,6 +63,7 @@ import os
 import select
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -353,6 +357,109 @@ async def floor_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
     return {"datagrams_per_s": (Count.n - n0) / wall, "process_cpu_pct": 100 * cpu / wall}
 
 
+async def minimal_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
+    """The floor under case 3's tick: the least a Python station can do per tick and per datagram,
+    and nothing else (no station code, no tlog, no checks, no formation math). One reader per socket
+    (``add_reader``, one ``recvfrom`` per wake-up and socket); each datagram's GLOBAL_POSITION_INT
+    found by its header and unpacked with ``struct`` (no CRC check); when the datagram completing a
+    tick round arrives, a proportional velocity towards a fixed point from a flat-earth ENU (six
+    multiplications a vehicle), three SET_POSITION_TARGET_LOCAL_NED framed (``wire.frame``'s CRC
+    in C) and sent. Tick CPU and wall are measured as case 3's: from the tick's start (CPU) or the
+    round's last receipt (wall) to the third ``sendto``'s return."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from gcs_formation.mavlink import wire
+
+    loop = asyncio.get_running_loop()
+    socks = []
+    for _ in range(3):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        socks.append(s)
+    ports = [s.getsockname()[1] for s in socks]
+    gpi = struct.Struct("<Iiiii")  # time_boot_ms, lat, lon, alt, relative_alt: the first fields
+    mavs = [mavlink2.MAVLink(None, srcSystem=255, srcComponent=190) for _ in socks]
+    sp_id = mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+    sp_extra = mavlink2.MAVLink_set_position_target_local_ned_message.crc_extra
+    sp = struct.Struct("<I11fHBBB")
+    k_lat, k_lon = (
+        1e-7 * 6378137.0 * math.pi / 180,
+        1e-7 * 6378137.0 * math.pi / 180 * math.cos(math.radians(LAT)),
+    )
+    lat0, lon0 = round(LAT * 1e7), round(LON * 1e7)
+    last: list = [None, None, None]  # (time_boot_ms, lat, lon, alt) per vehicle
+    addrs: list = [None, None, None]
+    rx_at = [0.0, 0.0, 0.0]
+    state = {"tick": -1, "on": False}
+    cpu_s: list[float] = []
+    wall_s: list[float] = []
+    perf, thread_cpu = time.perf_counter, time.thread_time
+
+    def tick() -> None:
+        c0 = thread_cpu()
+        for i, s in enumerate(socks):
+            _, lat, lon, alt = last[i]
+            e, n, u = (lon - lon0) * k_lon, (lat - lat0) * k_lat, alt * 1e-3 - ALT
+            vx, vy, vz = 0.5 * (1.0 - n), 0.5 * (1.0 - e), -0.5 * (2.0 - u)  # NED velocity
+            m = mavs[i]
+            payload = sp.pack(0, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0, 0xDC7, i + 1, 1, 1)
+            s.sendto(wire.frame(m, sp_id, sp_extra, payload), addrs[i])
+            m.seq = (m.seq + 1) & 0xFF
+        t1, c1 = perf(), thread_cpu()
+        if state["on"]:
+            cpu_s.append(c1 - c0)
+            wall_s.append(t1 - max(rx_at))
+
+    def reader(i: int) -> None:
+        try:
+            data, addr = socks[i].recvfrom(4096)
+        except BlockingIOError:
+            return
+        rx_at[i] = perf()
+        addrs[i] = addr
+        at = 0
+        while at + 12 <= len(data) and data[at] == 0xFD:  # walk the frames by their headers
+            plen = data[at + 1]
+            if data[at + 7] == 33 and data[at + 8] == 0 and data[at + 9] == 0:  # GLOBAL_POSITION_INT
+                body = data[at + 10 : at + 10 + plen] + bytes(28 - plen)
+                last[i] = gpi.unpack_from(body)[:4]
+            at += 12 + plen
+        t_ms = [None if x is None else x[0] for x in last]
+        if None in t_ms or t_ms[0] != t_ms[1] or t_ms[0] != t_ms[2]:
+            return
+        k = math.floor(t_ms[0] * 1e-3 / TICK_S + 1e-9)
+        if k != state["tick"]:
+            state["tick"] = k
+            tick()
+
+    for i, s in enumerate(socks):
+        loop.add_reader(s.fileno(), reader, i)
+    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
+    proc = subprocess.Popen(
+        [*cmd, "--warmup", str(warmup_s), "--peer-poll", str(poll_s)], stdout=subprocess.PIPE, text=True
+    )
+    await asyncio.sleep(warmup_s)
+    state["on"] = True
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    out, _ = await loop.run_in_executor(None, proc.communicate)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    for s in socks:
+        loop.remove_reader(s.fileno())
+        s.close()
+    peer_res = json.loads(out.strip().splitlines()[-1])
+    us = 1e6
+    return {
+        "ticks": len(cpu_s),
+        "setpoints_missing": peer_res["missing"],
+        "tick_cpu_us_mean": statistics.fmean(cpu_s) * us,
+        "tick_cpu_us_p99": _pct(cpu_s, 99) * us,
+        "tick_wall_us_p50": _pct(wall_s, 50) * us,
+        "tick_wall_us_p99": _pct(wall_s, 99) * us,
+        "process_cpu_pct": 100 * cpu / wall,
+    }
+
+
 # ---- the station, case 30 ---------------------------------------------------------------------
 async def station_case30(speedup: float, plan_path: Path) -> dict:
     import resource
@@ -558,6 +665,21 @@ def report(case: str, runs: dict[str, list[dict]]) -> None:
         )
 
 
+def minimal_floor(runs: dict[str, list[dict]], mini: dict) -> None:
+    """The least a Python station can do (``minimal_case3``) beside each case-3 target's budget."""
+    print(
+        "  minimal: the least a Python station can do per datagram and per tick (minimal_case3: no "
+        "station code, no tlog, no checks, no formation math)"
+    )
+    for k, (bound, what) in TARGETS.items():
+        base = statistics.fmean(r[k] for r in runs["base"])
+        budget, floor = bound * base, mini[k]
+        print(
+            f"    {k:18s} target {what}: {budget:8.2f}; the minimal process: {floor:8.2f} "
+            f"({100 * floor / budget:.0f} % of it); left for the station's own work: {budget - floor:8.2f}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", choices=("3", "30", "all"), default="all")
@@ -579,7 +701,7 @@ def main() -> None:
         help="case 3: the vehicles read their sockets every this many s (default 0.001, as ArduCopter "
         "SITL); 0: they sleep in select() on them, and every setpoint wakes them",
     )  # fmt: skip
-    ap.add_argument("--side", choices=("3", "30", "floor"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--side", choices=("3", "30", "floor", "minimal"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--peer", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.peer:
@@ -590,6 +712,8 @@ def main() -> None:
             coro = station_case3(a.seconds, a.warmup, a.peer_poll)
         elif a.side == "floor":
             coro = floor_case3(a.seconds, a.warmup, a.peer_poll)
+        elif a.side == "minimal":
+            coro = minimal_case3(a.seconds, a.warmup, a.peer_poll)
         else:
             coro = station_case30(a.speedup, FLEET_PLAN)
         if a.profile:
@@ -631,6 +755,8 @@ def main() -> None:
                 f"  floor: a bare asyncio process receiving the same {fl['datagrams_per_s']:.0f} datagrams/s "
                 f"(no station): {fl['process_cpu_pct']:.2f} % of one core"
             )
+            if "base" in runs:
+                minimal_floor(runs, measure(trees["now"], "minimal", a))
 
 
 if __name__ == "__main__":
