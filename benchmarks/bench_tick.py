@@ -39,6 +39,7 @@ alternating base, now, now, base, ... (the machine's speed varies by the minute:
         lateness     the largest gap between two ticks' starts in vehicle time, in periods (a
                      tick more than one period late leaves a gap over 2 periods), and how many
         rate         the vehicles' clock rate the station measured (the emulator's real-time factor)
+        station CPU  the whole station process from the first tick to the last, % of one core
 
     .venv/bin/python benchmarks/bench_tick.py                      # both cases, against BASELINE_REV
     .venv/bin/python benchmarks/bench_tick.py --case 3 --repeat 3 --baseline HEAD~2
@@ -483,8 +484,11 @@ async def station_case30(speedup: float, plan_path: Path) -> dict:
         tx_cpu[0] = time.thread_time()
         return ok
 
+    proc_cpu: list[float] = []  # the station process's CPU clock at each tick's start, s
+
     def fly_tick(self, t, now):
         starts.append(now)
+        proc_cpu.append(time.process_time())
         c0 = tx_cpu[0] = time.thread_time()
         try:
             return orig(self, t, now)
@@ -532,6 +536,7 @@ async def station_case30(speedup: float, plan_path: Path) -> dict:
         "rate": r.speedup,
         "mission_wall_s": starts[-1] - starts[0],
         "wall_s": wall,
+        "station_cpu_pct": 100 * (proc_cpu[-1] - proc_cpu[0]) / (starts[-1] - starts[0]),
         "emulator_cpu_pct": 100 * (children.ru_utime + children.ru_stime) / wall,
     }
 
