@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import re
 import socket
 import struct
@@ -20,6 +21,7 @@ from gcs_formation.vehicles.vehicle import (
     MASK_VELOCITY_ACCEL,
     Vehicle,
     close_vehicles,
+    keepalive_wake_delay_s,
     open_vehicles,
     positions_enu,
 )
@@ -399,6 +401,19 @@ async def test_keepalive_sends_zero_velocity_while_the_station_is_silent():
         v.stop_setpoint_keepalive()
         assert sp[0].vx == 1.0
         assert all((m.vx, m.vy, m.vz, m.type_mask) == (0.0, 0.0, 0.0, 3527) for m in sp[1:])
+
+
+def test_keepalives_of_vehicles_with_different_clock_rates_wake_at_the_same_instants():
+    # 10 Hz of vehicle time on clocks measured at 0.999x-1.001x (and 10x): one grid per fleet.
+    for now in (0.0, 12.3456789, 1e5 + 0.0623):
+        for periods in ((0.1 / 0.999, 0.1, 0.1 / 1.001), (0.01 / 0.999, 0.01 / 1.001)):
+            wakes = {now + keepalive_wake_delay_s(now, p) for p in periods}
+            assert len(wakes) == 1, (now, periods, wakes)
+            for p in periods:
+                d = keepalive_wake_delay_s(now, p)
+                step = 2.0 ** math.floor(math.log2(p))
+                assert step <= p < 2 * step and 0 < d <= step  # never later than one step: gap < 2 periods
+                assert (now + d) / step == pytest.approx(round((now + d) / step), abs=1e-6)
 
 
 @async_test

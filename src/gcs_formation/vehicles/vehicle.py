@@ -956,9 +956,10 @@ class Vehicle:
         )
 
     async def _keepalive(self) -> None:
+        loop = asyncio.get_running_loop()
         while True:
             period = self._keepalive_period_s()
-            await asyncio.sleep(period)
+            await asyncio.sleep(keepalive_wake_delay_s(loop.time(), period))
             if time.monotonic() - self._last_setpoint_s >= period:
                 self._send_keepalive()
 
@@ -971,6 +972,20 @@ class Vehicle:
 
 def _noop() -> None:
     pass
+
+
+def keepalive_wake_delay_s(now_s: float, period_s: float) -> float:
+    """Seconds from ``now_s`` (the event loop's clock) to a keep-alive's next check: the next
+    multiple of the largest power-of-two fraction of a second not above ``period_s``.
+
+    Every vehicle's keep-alive wakes on that one grid, whatever its own period (each follows its
+    own measured clock rate, so 10 Hz of vehicle time is 99.9 ms for one and 100.1 ms for
+    another): one wake-up of the event loop per grid step for the whole fleet instead of one per
+    vehicle (30 vehicles at 10 Hz: 16 a second, not 300). A check finds the last setpoint at least
+    ``period_s`` old at most one grid step late, so setpoints are never more than two periods
+    apart, as with a plain sleep of one period."""
+    step = 2.0 ** math.floor(math.log2(period_s))
+    return (math.floor(now_s / step) + 1) * step - now_s
 
 
 def _is_autopilot(m: MAVLinkMessage) -> bool:
