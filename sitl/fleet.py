@@ -113,7 +113,9 @@ class VectorFleet:
             self._read_setpoint(i)
         self._pack_setpoints()
         self._load_params()
-        self.rows: list[list[float]] = self.S.T.tolist()
+        self.rows: list[list[float]] = self.S.T.tolist()  # each Quadrotor's _s, as last published
+        self._stale = False  # S moved on since rows were published
+        self._landed_published = self.landed.tolist()
         for i, m in enumerate(self.models):
             m._fleet, m._slot = self, i
 
@@ -253,7 +255,7 @@ class VectorFleet:
             fr = fresh[i]
             reset = not m._engaged
             if reset:
-                self._reset_memories(i, self.rows[i])  # clears the hold point: read again below
+                self._reset_memories(i, self._row(i))  # clears the hold point: read again below
                 m._engaged = True
                 self.engaged[i] = True
                 fr = True
@@ -279,9 +281,16 @@ class VectorFleet:
 
     # --- one step -------------------------------------------------------------------------------------
     def step(
-        self, setpoints: Sequence[Setpoint | None] | None, fresh: Sequence[bool] | None, dt_s: float
+        self,
+        setpoints: Sequence[Setpoint | None] | None,
+        fresh: Sequence[bool] | None,
+        dt_s: float,
+        publish: bool = True,
     ) -> None:
-        """Advance every vehicle by ``dt_s`` (one control period); see the class docstring."""
+        """Advance every vehicle by ``dt_s`` (one control period); see the class docstring.
+
+        ``publish=False``: the vehicles' ``landed`` flags are set, their states only by the next
+        ``publish()`` (the caller's promise that nothing reads them before)."""
         if setpoints is not None:
             self._accept(setpoints, fresh if fresh is not None else [True] * self.n)
         eng = self.engaged
@@ -290,7 +299,10 @@ class VectorFleet:
         if not all_on:
             w[:, ~eng] = 0.0
         self._physics(w, dt_s)
-        self._publish()
+        self._stale = True
+        self._publish_landed()
+        if publish:
+            self.publish()
 
     # --- the tracking controller (TrackingController.update for every engaged vehicle) ------------------
     def _control(self, eng: np.ndarray, all_on: bool) -> np.ndarray:
@@ -299,15 +311,13 @@ class VectorFleet:
             saved = (self.VM.copy(), self.AR.copy(), self.RM.copy(), self.psi_d.copy(), self.age.copy(),
                      self.prev.copy(), self.has_prev.copy(), self.fresh.copy())  # fmt: skip
         if self._uninit:
-            rows = self.rows
             for i in np.flatnonzero(~self.init & eng):
-                self._initialise(int(i), rows[i])
+                self._initialise(int(i), self._row(int(i)))
             self._uninit = not self.init.all()
         if self._need_hold:
-            rows = self.rows
             for i in sorted(self._need_hold):
                 if eng[i]:
-                    hold = self.ctrls[i]._hold_point(rows[i])
+                    hold = self.ctrls[i]._hold_point(self._row(i))
                     self.P[:, i] = hold
                     self._need_hold.discard(i)
                     self._sp_rows[i] = (*hold, *self._sp_rows[i][3:])
@@ -578,20 +588,35 @@ class VectorFleet:
             self.last_accel[2, i] = 0.0
 
     # --- read-outs --------------------------------------------------------------------------------------
-    def _publish(self) -> None:
-        """Each vehicle's Quadrotor gets its state row and contact flags (what the autopilot reads)."""
-        rows = self.S.T.tolist()
-        self.rows = rows
+    def _row(self, i: int) -> list[float]:
+        """Vehicle i's state now (its row of ``rows``, published or not)."""
+        return self.S[:, i].tolist()
+
+    def _publish_landed(self) -> None:
+        """Each vehicle's Quadrotor gets its ``landed`` flag (read every period, by the autopilot)."""
         landed = self.landed.tolist()
-        for qq, r, ld in zip(self.quads, rows, landed, strict=True):
-            qq._s = r
-            qq._landed = ld
+        if landed != self._landed_published:
+            for qq, ld in zip(self.quads, landed, strict=True):
+                qq._landed = ld
+            self._landed_published = landed
+
+    def publish(self) -> None:
+        """Each vehicle's Quadrotor gets its state row: what the autopilot's navigation layer, the
+        reference telemetry builders and the message handlers read. ``step`` does it, unless told
+        not to: sitl.simclock then calls this before any of those runs (converting the (12, N)
+        state to lists is ~50 us a period for 100 vehicles, and most periods nobody reads it)."""
+        if self._stale:
+            rows = self.S.T.tolist()
+            self.rows = rows
+            for qq, r in zip(self.quads, rows, strict=True):
+                qq._s = r
+            self._stale = False
 
     def sync_back(self) -> None:
         """Write everything back into the per-vehicle objects (they can then step on their own)."""
         trig = self.trig.T.tolist()
         for i, (qq, cc) in enumerate(zip(self.quads, self.ctrls, strict=True)):
-            qq._s = list(self.rows[i])
+            qq._s = self._row(i)
             qq._sp, qq._cp, qq._st, qq._ct = trig[i]
             qq._on_ground = bool(self.on_ground[i])
             qq._contact = bool(self.contact[i])

@@ -24,6 +24,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
+from sitl.autopilot import NAV_DIVIDER
 from sitl.endpoint import VehicleEndpoint
 from sitl.fleet import VECTOR_MIN_VEHICLES, VectorFleet
 from sitl.telemetry_batch import TelemetryBatch
@@ -108,18 +109,25 @@ class SimClock:
         fleet = self.fleet
         send = self.telemetry.send
         dt = self.dt_s
-        for _ in range(n):
-            fresh = [ap.pre_step() for ap in aps]
-            sps = [ap.setpoint for ap in aps]
-            # Setpoints change on navigation ticks, and to None when a command disarms.
-            if sps != self._setpoints or True in fresh:
-                fleet.step(sps, fresh, dt)
-                self._setpoints = sps
-            else:
-                fleet.step(None, None, dt)
-            for ap in aps:
-                ap.post_step()
-            send()
+        try:
+            for _ in range(n):
+                fresh = [ap.pre_step() for ap in aps]
+                sps = [ap.setpoint for ap in aps]
+                # Setpoints change on navigation ticks, and to None when a command disarms.
+                if sps != self._setpoints or True in fresh:
+                    fleet.step(sps, fresh, dt, publish=False)
+                    self._setpoints = sps
+                else:
+                    fleet.step(None, None, dt, publish=False)
+                for ap in aps:
+                    ap.post_step()
+                send()  # publishes the states itself before a builder that reads them
+                # The airframes' states reach the vehicles' objects only for what reads them: the
+                # navigation layer (the next period's, on its ticks: the vehicles step in lockstep).
+                if aps[0]._steps % NAV_DIVIDER == 0:
+                    fleet.publish()
+        finally:
+            fleet.publish()  # for the message handlers, between runs of periods
         self.steps += n
 
     async def run(self, stop: asyncio.Event | None = None, until_s: float | None = None) -> None:

@@ -73,7 +73,7 @@ def _ned_frd_array(ph: np.ndarray, th: np.ndarray, ps: np.ndarray):
 class TelemetryBatch:
     """Sends every vehicle's due telemetry, building each hot message kind once for all of them."""
 
-    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet: VectorFleet | None) -> None:
+    def __init__(self, endpoints: Sequence[VehicleEndpoint], fleet: VectorFleet) -> None:
         self.endpoints = list(endpoints)
         self.fleet = fleet
         aps = [ep.autopilot for ep in self.endpoints]
@@ -106,13 +106,17 @@ class TelemetryBatch:
         """After a period of every vehicle: what is due goes out (VehicleEndpoint.after_step)."""
         jobs = []
         need: dict[int, list[VehicleEndpoint]] = {}
+        fleet = self.fleet
         for ep in self.endpoints:
+            if ep.autopilot.outbox:
+                fleet.publish()  # housekeeping builds the queued message ids from the state
             if not ep.housekeeping():
                 continue
             js = ep.due_jobs()
             if not js:
                 continue
-            if ep.signed or self.fleet is None:
+            if ep.signed:
+                fleet.publish()  # every message from the reference builders
                 ep.send_due(js, None)
                 continue
             jobs.append((ep, js))
@@ -128,11 +132,11 @@ class TelemetryBatch:
         payloads: dict[int, dict[int, bytes | None]] = {id(ep): {} for ep, _ in jobs}
         for mid, group in need.items():
             b = self._builders.get(mid)
-            pls = (
-                b(group)
-                if b is not None and len(group) > 1
-                else [build_payload(mid, ep.autopilot) for ep in group]
-            )
+            if b is not None and len(group) > 1:
+                pls = b(group)
+            else:
+                fleet.publish()  # the reference builders read each vehicle's state
+                pls = [build_payload(mid, ep.autopilot) for ep in group]
             for ep, p in zip(group, pls, strict=True):
                 payloads[id(ep)][mid] = p
         for ep, js in jobs:
@@ -157,6 +161,7 @@ class TelemetryBatch:
                 slots.append(ap.model._slot)
                 ts.append(ap.t_s)
             else:
+                self.fleet.publish()
                 out[j] = build_payload(mid, ap)
         return out, idx, np.array(slots, dtype=np.intp), np.array(ts, dtype=float)
 
