@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from itertools import chain
 
 import numpy as np
 
@@ -203,7 +204,9 @@ class VectorFleet:
         )  # fmt: skip
 
     def _pack_setpoints(self) -> None:
-        rows = np.array(self._sp_rows, dtype=float).T  # (16, N), one conversion for all fields
+        # (16, N), one conversion for all fields (fromiter over the flattened rows: ~half the time
+        # np.array takes to inspect a list of tuples; the same doubles)
+        rows = np.fromiter(chain.from_iterable(self._sp_rows), float, 16 * self.n).reshape(self.n, 16).T
         self.P = rows[0:3].copy()
         self.V = rows[3:6].copy()
         self.A = rows[6:9].copy()
