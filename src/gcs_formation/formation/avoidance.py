@@ -63,6 +63,12 @@ STATUS_TOL_M_S = 1e-3
 ~1e-10 m/s (measured with up to 18 rows); damped rows (nearly dependent, sigma < eps) miss by more; a
 conflict misses by the speeds it cannot reconcile (0.0625 m/s in the tests' squeeze). 1 mm/s is far
 below what an autopilot tracks."""
+MAX_SOLVES: int | None = 24
+"""`AvoidanceController`'s default bound on the working sets its active set solves in one step (its
+real-time bound): the structured solve takes 1 (the ring) to 8 (random piles) and ~0.1 ms each; the
+general recursion (something damped) ~1 ms each on 10 formations, and its damped working sets may
+wander for hundreds (docs/notes-avoidance.md, Speed). At the bound the step returns the active set's
+last iterate, which meets every (A1) after a feasible start (`AvoidanceOutput.complete`)."""
 
 
 @dataclass(frozen=True)
@@ -533,6 +539,13 @@ class AvoidanceOutput:
     """Indices of `active` in `candidates`."""
     engaged_index: tuple[int, ...] = ()
     """Indices of `engaged` in `candidates`."""
+    complete: bool = True
+    """The active set ran to its end. False: it stopped at the controller's `max_solves` working
+    sets; xdot_d is then its last iterate, which meets every (A1) wherever a feasible start existed
+    (every iterate does: `status.satisfied` says whether it was), with `active`'s rows met with
+    equality, but levels 2 and 3 are not the optimum (the next step starts from `active`)."""
+    solves: int = 0
+    """Working sets solved in this step (the active set's trials; 0 when not engaged)."""
 
     @functools.cached_property
     def active(self) -> tuple[DistanceRow, ...]:
@@ -591,9 +604,12 @@ class AvoidanceController:
         eps: float = DLS_EPS,
         lambda_max: float = DLS_LAMBDA_MAX,
         orientation_error: str = "euler",
+        max_solves: int | None = MAX_SOLVES,
     ) -> None:
         if not (isinstance(n_formations, int) and n_formations >= 1):
             raise ValueError(f"n_formations must be an integer >= 1, got {n_formations!r}")
+        if max_solves is not None and not (isinstance(max_solves, int) and max_solves >= 2):
+            raise ValueError(f"max_solves must be an integer >= 2 or None, got {max_solves!r}")
         if max_speed_m_s is not None and not (max_speed_m_s > 0 and math.isfinite(max_speed_m_s)):
             raise ValueError(f"max_speed_m_s must be a positive number of m/s, got {max_speed_m_s!r}")
         self.k = n_formations
@@ -609,6 +625,7 @@ class AvoidanceController:
         self._last_codes: frozenset[int] = frozenset()  # `_Candidates.code` of the last level-1 rows
         self._d_hint: float | None = None  # a guess at the next step's min eig(S_f S_f^T) (`_StepBlocks`)
         self.structured = True  # `_solve_structured` where it is exact; False: the general solver only
+        self.max_solves = max_solves
         self._euler = orientation_error == "euler"
         self._lambda1 = np.broadcast_to(np.asarray(lambda1, dtype=float), (6,)).copy()
         self._lambda2 = np.broadcast_to(np.asarray(lambda2, dtype=float), (3,)).copy()
@@ -659,6 +676,7 @@ class AvoidanceController:
         damped = (False, any(o.damped for o in outs), False)
         W: tuple[int, ...] = ()
         xdot = free
+        complete, n_solves, resume = True, 0, W
         if engaged.size:
             circulation = self._circulation(x, cand, engaged, -slack_free[engaged])
             target = free + np.repeat(circulation, 3, axis=0).reshape(-1)  # eq. 21, centroid + circulation
@@ -670,26 +688,40 @@ class AvoidanceController:
                     solved[W] = self._solve(cand, W, blocks)
                 return solved[W][0]
 
+            budget = self.max_solves
+
+            def spent(W: tuple[int, ...]) -> bool:  # solving W would exceed max_solves (() is free)
+                return budget is not None and W not in solved and len(solved) > budget
+
             def needed(W: tuple[int, ...]) -> set[int]:
                 # The rows of W whose multipliers say the lower levels press against them (the
-                # structured solution's; none known from the general solver): no re-solve needed.
+                # structured solution's; none known from the general solver, NaN in a group it
+                # solved): no re-solve needed.
                 mult = solved[W][2]
                 if mult is None:
                     return set()
                 lam, mu = mult
-                tol_l = 1e-9 * (1.0 + float(np.abs(lam).max()))
-                tol_m = 1e-9 * (1.0 + float(np.abs(mu).max()))
+                top_l, top_m = float(np.abs(lam).max()), float(np.abs(mu).max())
+                if math.isnan(top_l):
+                    top_l, top_m = float(np.nanmax(np.abs(lam))), float(np.nanmax(np.abs(mu)))
+                tol_l, tol_m = 1e-9 * (1.0 + top_l), 1e-9 * (1.0 + top_m)
                 return {
                     i
                     for i, li, mi in zip(W, lam.tolist(), mu.tolist(), strict=True)
                     if li > tol_l or (abs(li) <= tol_l and mi > tol_m)
                 }
 
-            W, xdot = self._active_set(self._start(cand, solve, slack), solve, slack, Jc, needed)
-            solve(W)
-            damped = solved[W][1]
+            W, xdot, complete, resume = self._active_set(
+                self._start(cand, solve, slack), solve, slack, Jc, needed, spent
+            )
+            n_solves = len(solved) - 1
+            if complete:
+                damped = solved[W][1]
+            else:  # xdot is not solve(W) itself (perhaps on a step towards it): every solve's flags
+                flags = [d for _, d, _ in solved.values()]
+                damped = (any(d[0] for d in flags), any(d[1] for d in flags), any(d[2] for d in flags))
         codes = cand.code.tolist()
-        self._last_codes = frozenset(codes[i] for i in W)
+        self._last_codes = frozenset(codes[i] for i in resume)
         status = _status(closest, float(slack(xdot).min()) if m else math.inf, STATUS_TOL_M_S)
         xdot_sat, scale = self._saturate(xdot.reshape(-1, 3), cand)
         return AvoidanceOutput(
@@ -703,6 +735,8 @@ class AvoidanceController:
             rows_=cand,
             active_index=W,
             engaged_index=tuple(engaged.tolist()),
+            complete=complete,
+            solves=n_solves,
         )
 
     def _start(
@@ -713,9 +747,12 @@ class AvoidanceController:
     ) -> tuple[tuple[int, ...], np.ndarray]:
         """A feasible start (W, xdot) for `_active_set`, W's rows met with equality: the last step's set,
         else standing still (feasible unless some distance is below its safe one), else the breached
-        rows, else every candidate. If none is feasible, the breached rows (a conflict: level 1 cannot
-        be met, `SeparationStatus.satisfied` will say so)."""
-        n = len(cand)
+        rows. If none is feasible, the breached rows all the same: `_active_set` then adds the most
+        violated candidates one by one (a conflict if that ends infeasible: level 1 cannot be met,
+        `SeparationStatus.satisfied` will say so). (Every candidate as the start, tried before the
+        breached rows' infeasible start until issue 12's worst-step work, was feasible where the
+        breached rows were not, but left the drop checks of up to 37 rows: ~300 solves of the general
+        recursion in one step.)"""
         last = self._last_codes
         warm = tuple(i for i, c in enumerate(cand.code.tolist()) if c in last) if last else ()
         if warm:
@@ -726,10 +763,6 @@ class AvoidanceController:
         zero = np.zeros(3 * self.n_vehicles)
         if not breached:
             return (), zero
-        for W in (breached, tuple(range(n))):
-            v = solve(W)
-            if slack(v).min() >= -_VIOLATION_TOL_M_S:
-                return W, v
         return breached, solve(breached)
 
     @staticmethod
@@ -739,29 +772,50 @@ class AvoidanceController:
         slack: Callable[[np.ndarray], np.ndarray],
         Jc: np.ndarray,
         needed: Callable[[tuple[int, ...]], set[int]] = lambda W: set(),
-    ) -> tuple[tuple[int, ...], np.ndarray]:
-        """(W, xdot): a primal active-set iteration on the inequalities (A1) (Nocedal & Wright, Alg. 16.3),
-        with the three levels as the objective: solve(W) is their lexicographic optimum with W's rows
-        as equalities.
+        spent: Callable[[tuple[int, ...]], bool] = lambda W: False,
+    ) -> tuple[tuple[int, ...], np.ndarray, bool, tuple[int, ...]]:
+        """(W, xdot, complete, resume): a primal active-set iteration on the inequalities (A1) (Nocedal &
+        Wright, Alg. 16.3), with the three levels as the objective: solve(W) is their lexicographic
+        optimum with W's rows as equalities.
 
         From a feasible xdot, step towards p = solve(W) as far as every candidate stays met; a
         candidate that blocks the step joins W. At p, drop a row of W that solve(W without it) meets
         anyway (its multiplier has the wrong sign: the lower levels pull away from the bound); if
         there is none, stop (``needed(W)``: rows whose Lagrange multipliers already say they must stay,
         so that only the others are re-solved without them). Every iterate is feasible, so the result
-        is, whenever the start was. From
-        an infeasible start (a conflict) the most violated candidate joins W until none outside W is.
+        is, whenever the start was. From an infeasible start (a conflict) the most violated candidate
+        joins W until none outside W is.
+
+        The drop checks try first the rows no re-solve of this step has found needed (one found
+        needed usually stays so when another row goes), in W's order, and never a drop back to a
+        working set whose solution was an iterate before (exact solves never come back to one: the
+        objective decreases; the damped ones of the general recursion cycled, up to the iteration
+        limit). Coming back to one all the same (through the blocking rows), the iteration limit, or
+        ``spent(W)`` (solving W would exceed the step's budget) end it with (W, the iterate, False):
+        after a feasible start that iterate meets every candidate and W's rows with equality, and it
+        is the best one found (the objective never increases), not the optimum. ``resume``: the
+        working set the next step should start from: W when complete, else the last one whose
+        solution was an iterate (feasible here, so most likely at the next step's positions too:
+        W's own solution, not reached, may not be), else W.
         """
         W, v = tuple(sorted(start[0])), start[1]
         m = Jc.shape[0]
+        found_needed: set[int] = set()
+        stood: set[tuple[int, ...]] = set()  # the working sets whose solution was an iterate
+        last_stood: tuple[int, ...] | None = None
         for _ in range(8 * m + 8):
             out = np.ones(m, dtype=bool)
             out[list(W)] = False
             sl = slack(v)
             if (sl[out] < -_VIOLATION_TOL_M_S).any():  # infeasible start (a conflict): add the worst
-                W = tuple(sorted((*W, int(np.argmin(np.where(out, sl, np.inf))))))
+                W2 = tuple(sorted((*W, int(np.argmin(np.where(out, sl, np.inf))))))
+                if spent(W2):
+                    return W, v, False, last_stood or W
+                W = W2
                 v = solve(W)
                 continue
+            if spent(W):
+                return W, v, False, last_stood or W
             p = solve(W)
             if p is not v:  # (v is solve(W) itself after a feasible start or a drop: no step to take)
                 d = p - v
@@ -776,17 +830,25 @@ class AvoidanceController:
                         W = tuple(sorted((*W, int(block[k]))))
                         continue
             v = p
+            if W in stood:  # back at a solution it left: a cycle (damped solves; exact ones never)
+                return W, v, False, W
+            stood.add(W)
+            last_stood = W
             keep = needed(W)
-            for i in W:
-                if i in keep:
-                    continue
+            trial = [i for i in W if i not in keep and i not in found_needed]
+            for i in trial + [i for i in W if i not in keep and i in found_needed]:
                 W2 = tuple(j for j in W if j != i)
+                if W2 in stood:
+                    continue  # been there: back to it is a cycle (damped solves; exact ones never)
+                if spent(W2):
+                    return W, v, False, last_stood or W
                 if slack(solve(W2))[i] > _VIOLATION_TOL_M_S:
                     W = W2  # not needed: drop it
                     break
+                found_needed.add(i)
             else:
-                return W, v
-        return W, v
+                return W, v, True, W
+        return W, v, False, last_stood or W
 
     def _circulation(
         self, x: np.ndarray, cand: _Candidates, engaged: np.ndarray, blocked_m_s: np.ndarray
@@ -857,7 +919,75 @@ class AvoidanceController:
         """(xdot (3N,), damped per level, level 1's multipliers at levels 2 and 3 or None): the three
         levels with the rows W of ``cand`` as level 1, on the formations the rows touch (centroid
         commands plus the circulation); the others keep the step's target. The structured solution
-        where it is exact (no damping), else `solve_priority_augmented` on the stacked levels."""
+        where it is exact (no damping), else `solve_priority_augmented` on the stacked levels.
+
+        Where the structured solution of the whole of W is not exact and W's rows link the formations
+        in more than one group (`_components`), each group is solved on its own, structured where
+        that is exact, and kept for the step (`_StepBlocks.parts`): the levels are block-diagonal
+        over the groups (every row, S_f and C_f touch one group's columns), so the recursion's
+        SVDs, damped per singular value, are the groups' (the same solution, up to rounding), and a
+        working set that differs from another in one row re-solves one group. The multipliers of a
+        group solved the general way are NaN (unknown)."""
+        if not self.structured or len(W) < 2:
+            return self._assemble(blocks, W, [(W, self._part(cand, W, blocks))])
+        groups = None
+        if blocks.general_groups:  # some group of this step needed the general way
+            groups = _components(W, *blocks.row_formations(cand))
+        if groups is None or not any(g in blocks.general_groups for g in groups):
+            whole = self._part(cand, W, blocks, general=False)
+            if whole is not None:
+                return self._assemble(blocks, W, [(W, whole)])
+            if groups is None:
+                groups = _components(W, *blocks.row_formations(cand))
+        parts = []
+        for g in groups:
+            part = blocks.parts.get(g)
+            if part is None:
+                # (one group: the whole of W, which the structured solve has just refused)
+                part = blocks.parts[g] = self._part(cand, g, blocks, structured=len(groups) > 1)
+                if part[3] is None:
+                    blocks.general_groups.add(g)
+            parts.append((g, part))
+        return self._assemble(blocks, W, parts)
+
+    @staticmethod
+    def _assemble(
+        blocks: _StepBlocks, W: tuple[int, ...], parts: list[tuple[tuple[int, ...], tuple]]
+    ) -> tuple[np.ndarray, tuple[bool, bool, bool], tuple[np.ndarray, np.ndarray] | None]:
+        """`_solve`'s answer from the parts (rows, (cols, sol, damped, mult)) of W."""
+        if len(parts) == 1:
+            cols, sol, damped, mult = parts[0][1]
+            if isinstance(cols, slice):
+                return sol, damped, mult
+            xdot = blocks.target.copy()
+            xdot[cols] = sol
+            return xdot, damped, mult
+        xdot = blocks.target.copy()
+        flags = [False, False, False]
+        lam, mu = np.full(len(W), np.nan), np.full(len(W), np.nan)
+        place = {r: i for i, r in enumerate(W)}
+        known = False
+        for rows, (cols, sol, damped, mult) in parts:
+            xdot[cols] = sol
+            flags = [a or b for a, b in zip(flags, damped, strict=True)]
+            if mult is not None:
+                at = [place[r] for r in rows]
+                lam[at], mu[at] = mult
+                known = True
+        return xdot, (flags[0], flags[1], flags[2]), ((lam, mu) if known else None)
+
+    def _part(
+        self,
+        cand: _Candidates,
+        W: tuple[int, ...],
+        blocks: _StepBlocks,
+        general: bool = True,
+        structured: bool = True,
+    ) -> tuple[slice | np.ndarray, np.ndarray, tuple[bool, bool, bool], tuple | None] | None:
+        """(cols, xdot on cols, damped per level, multipliers or None) of the rows W alone, on the
+        formations they touch (cols: those formations' columns, a slice for all of them): the
+        structured solution where it is exact (tried if ``structured`` and the controller's
+        ``structured``), else (``general``) `solve_priority_augmented`'s, else None."""
         fi, fj = blocks.row_formations(cand)
         involved = sorted({fi[i] for i in W} | {fj[i] for i in W if fj[i] >= 0})
         target = blocks.target
@@ -868,9 +998,7 @@ class AvoidanceController:
             cols = (9 * np.array(involved)[:, None] + np.arange(9)).reshape(-1)
             A, free = cand.J[np.array(W)[:, None], cols], target[cols]
         b = cand.bound[list(W)]
-        sol, mult = None, None
-        damped: tuple[bool, ...] = (False, False, False)
-        if self.structured:
+        if self.structured and structured:
             parts = blocks.structured(involved)
             if parts is not None:
                 found = _solve_structured(A, b, parts[1], free, self.eps, parts[0])
@@ -880,24 +1008,21 @@ class AvoidanceController:
                         None if parts is None else _solve_structured(A, b, parts[1], free, self.eps, parts[0])
                     )
                 if found is not None:
-                    sol, mult = found
-        if sol is None:
-            ki = len(involved)
-            n = 9 * ki
-            S, C = np.zeros((6 * ki, n)), np.zeros((3 * ki, n))
-            vs, vc = np.zeros(6 * ki), np.zeros(3 * ki)
-            for m, f in enumerate(involved):
-                Sf, Cf, vsf, vcf = blocks.general(f)
-                S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = Sf
-                C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = Cf
-                vs[6 * m : 6 * m + 6] = vsf
-                vc[3 * m : 3 * m + 3] = vcf
-            sol, damped, _ = solve_priority_augmented([A, S, C], [b, vs, vc], self.eps, self.lambda_max)
-        if isinstance(cols, slice):
-            return sol, (damped[0], damped[1], damped[2]), mult
-        xdot = target.copy()
-        xdot[cols] = sol
-        return xdot, (damped[0], damped[1], damped[2]), mult
+                    return cols, found[0], (False, False, False), found[1]
+        if not general:
+            return None
+        ki = len(involved)
+        n = 9 * ki
+        S, C = np.zeros((6 * ki, n)), np.zeros((3 * ki, n))
+        vs, vc = np.zeros(6 * ki), np.zeros(3 * ki)
+        for m, f in enumerate(involved):
+            Sf, Cf, vsf, vcf = blocks.general(f)
+            S[6 * m : 6 * m + 6, 9 * m : 9 * m + 9] = Sf
+            C[3 * m : 3 * m + 3, 9 * m : 9 * m + 9] = Cf
+            vs[6 * m : 6 * m + 6] = vsf
+            vc[3 * m : 3 * m + 3] = vcf
+        sol, damped, _ = solve_priority_augmented([A, S, C], [b, vs, vc], self.eps, self.lambda_max)
+        return cols, sol, (damped[0], damped[1], damped[2]), None
 
     def _saturate(self, xdot: np.ndarray, cand: _Candidates) -> tuple[np.ndarray, np.ndarray]:
         """One factor per group of formations linked by candidate pairs (as `priority.saturate`)."""
@@ -927,6 +1052,27 @@ class AvoidanceController:
         return out, scale
 
 
+def _components(W: tuple[int, ...], fi: list[int], fj: list[int]) -> list[tuple[int, ...]]:
+    """The rows W (sorted) in groups that share no formation: rows i and j are in one group when a
+    chain of rows, each touching a formation of the next (fi, fj: each row's formations, -1 none),
+    links them. Each group's rows in W's order, the groups by their first row."""
+    parent: dict[int, int] = {}
+
+    def find(a: int) -> int:
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i in W:
+        if fj[i] >= 0:
+            parent[find(fi[i])] = find(fj[i])
+    groups: dict[int, list[int]] = {}
+    for i in W:
+        groups.setdefault(find(fi[i]), []).append(i)
+    return [tuple(g) for g in groups.values()]
+
+
 class _StepBlocks:
     """One engaged step's per-formation blocks, each made on first use: for the structured solve
     min eig(S_f S_f^T) of every formation (from its eq. 21 output's q, `batch.body_shape_jacobians`,
@@ -944,6 +1090,8 @@ class _StepBlocks:
         self._exact = False
         self._general: dict[int, tuple] | None = None
         self._rf: tuple[list[int], list[int]] | None = None
+        self.parts: dict[tuple[int, ...], tuple] = {}  # `AvoidanceController._part` of a group of rows
+        self.general_groups: set[tuple[int, ...]] = set()  # the groups of `parts` solved the general way
 
     def row_formations(self, cand: _Candidates) -> tuple[list[int], list[int]]:
         """Each candidate row's formation(s): (formation of vi, formation of vj or -1)."""
