@@ -7,11 +7,20 @@ matplotlib and `simulate` does not pay for pymavlink.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from gcs_formation.errors import FlightAborted, UserError
+
+# numpy's OpenBLAS starts a thread per core for the avoidance solver's larger products and SVDs
+# (up to 90 x 90); on a busy 2-core machine those threads wait for cores other processes hold, and
+# a damped avoidance step took 5-20 times longer (docs/notes-avoidance.md, "The worst steps"). The
+# station's and the simulations' matrices are small, and a sweep runs one process per core: one
+# thread each. Set before anything imports numpy (every subcommand imports its module lazily);
+# a setting of the user's own wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
