@@ -63,12 +63,13 @@ STATUS_TOL_M_S = 1e-3
 ~1e-10 m/s (measured with up to 18 rows); damped rows (nearly dependent, sigma < eps) miss by more; a
 conflict misses by the speeds it cannot reconcile (0.0625 m/s in the tests' squeeze). 1 mm/s is far
 below what an autopilot tracks."""
-MAX_SOLVES: int | None = 24
+MAX_SOLVES: int | None = 16
 """`AvoidanceController`'s default bound on the working sets its active set solves in one step (its
-real-time bound): the structured solve takes 1 (the ring) to 8 (random piles) and ~0.1 ms each; the
-general recursion (something damped) ~1 ms each on 10 formations, and its damped working sets may
-wander for hundreds (docs/notes-avoidance.md, Speed). At the bound the step returns the active set's
-last iterate, which meets every (A1) after a feasible start (`AvoidanceOutput.complete`)."""
+real-time bound): the structured solve takes 1 (the ring, warm; 11 cold) to 8 (random piles) at
+~0.1 ms each; the general recursion (something damped) 1-2 ms each on 10 formations, and its damped
+working sets wandered for hundreds (docs/notes-avoidance.md, The worst steps): 16 of those stay
+near 50 ms. At the bound the step returns the active set's last iterate, which meets every (A1)
+after a feasible start (`AvoidanceOutput.complete`)."""
 
 
 @dataclass(frozen=True)
