@@ -26,6 +26,7 @@ from gcs_formation.mission import load_flight_plan
 from gcs_formation.simulate_plan import avoidance_obstacles
 from gcs_formation.station import demo
 from gcs_formation.station.flight import FlightConfig, Station, _Abort
+from gcs_formation.station.report import summary_lines
 from gcs_formation.station.status import error_norms
 
 SHOWCASE = ROOT / "configs" / "showcase.toml"
@@ -122,6 +123,28 @@ def test_a_flight_that_cannot_keep_the_minimum_holds_and_lands_all_with_exit_3(t
     assert summary["separation"]["pair"] == r.separation["pair"] and summary["exit_code"] == 3
 
 
+def test_avoidance_steps_stopped_at_the_solvers_bound_are_counted_in_the_report(tmp_path):
+    plan = load_flight_plan(SHOWCASE)
+    endpoints = [parse_connection_string("udpin:127.0.0.1:0") for _ in range(9)]
+    station = Station(plan, endpoints, tmp_path, FlightConfig())
+    x = plan.reference_positions_enu(5.0)
+    ok = station.plan_tick.separation(x)
+
+    def step(complete: bool) -> types.SimpleNamespace:
+        status = types.SimpleNamespace(satisfied=True)
+        return types.SimpleNamespace(avoidance=types.SimpleNamespace(status=status, complete=complete))
+
+    for t, complete in ((5.0, True), (5.05, False), (5.1, True), (5.15, False), (5.2, False)):
+        station._check_separation(t, ok, step(complete))
+    summary = station.separation.summary()
+    assert summary["avoidance_steps_cut"] == 3
+    station.report.separation = summary
+    lines = "\n".join(summary_lines(station.report))
+    assert "3 avoidance steps stopped at the solver's bound" in lines, lines
+    station._check_separation(5.25, ok, step(True))
+    assert station.separation.summary()["avoidance_steps_cut"] == 3  # only the cut ones count
+
+
 def test_an_avoidance_level_left_unmet_for_the_grace_period_holds_and_lands(tmp_path):
     plan = load_flight_plan(SHOWCASE)
     endpoints = [parse_connection_string("udpin:127.0.0.1:0") for _ in range(9)]
@@ -131,10 +154,13 @@ def test_an_avoidance_level_left_unmet_for_the_grace_period_holds_and_lands(tmp_
     assert not ok.breached
     unmet = types.SimpleNamespace(
         avoidance=types.SimpleNamespace(
-            status=types.SimpleNamespace(satisfied=False, worst_margin_m_s=-0.3, min_separation_m=1.6)
+            status=types.SimpleNamespace(satisfied=False, worst_margin_m_s=-0.3, min_separation_m=1.6),
+            complete=True,
         )
     )
-    met = types.SimpleNamespace(avoidance=types.SimpleNamespace(status=types.SimpleNamespace(satisfied=True)))
+    met = types.SimpleNamespace(
+        avoidance=types.SimpleNamespace(status=types.SimpleNamespace(satisfied=True), complete=True)
+    )
     station._check_separation(5.0, ok, unmet)
     station._check_separation(5.2, ok, unmet)  # within the grace period
     station._check_separation(5.3, ok, met)  # met again: the period starts over

@@ -126,6 +126,12 @@ def summary_lines(report: FlightReport) -> list[str]:
             f"closest approach: {sep['min_separation_m']:.3f} m ({' and '.join(sep['pair'] or ['-'])} at "
             f"t = {sep['t_s']:.2f} s; minimum {sep['required_m']:g} m), obstacle clearance "
             f"{sep['min_clearance_m']:.3f} m"
+            + (
+                f"; {sep['avoidance_steps_cut']} avoidance steps stopped at the solver's bound (the "
+                "separation kept, the formations' own tasks short of their optimum for those ticks)"
+                if sep.get("avoidance_steps_cut")
+                else ""
+            )
         )
     names = [v.get("name") or f"R{i + 1}" for i, v in enumerate(report.vehicles)]
     for name, row in zip(names, report.landed_positions_enu_m or [], strict=False):

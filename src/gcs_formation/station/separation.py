@@ -25,6 +25,10 @@ class SeparationRule:
         self.closest: dict | None = None  # the closest approach so far (report.separation)
         self.now: SeparationStatus | None = None  # the latest tick's closest pair and obstacle
         self._unsatisfied_since: float | None = None  # mission s: the avoidance level not met since
+        # Steps whose active set stopped at the solver's bound (`AvoidanceController.max_solves`):
+        # a safe command (the avoidance level met), the formations' own tasks short of their
+        # optimum for that tick. Counted for the report: many mean a crowded or degenerate plan.
+        self.steps_cut = 0
 
     def check(self, t: float, sep: SeparationStatus, cmd: PlanCommand | PlanParts | None) -> None:
         """The closest approach so far, then the hold-and-land rule (``cmd`` None: distances only;
@@ -49,6 +53,8 @@ class SeparationRule:
             raise Abort(f"separation lost at t = {t:.2f} s: {self.describe(sep)}")
         if cmd is None or cmd.avoidance is None:
             return
+        if not cmd.avoidance.complete:
+            self.steps_cut += 1
         if cmd.avoidance.status.satisfied:
             self._unsatisfied_since = None
             return
@@ -90,4 +96,5 @@ class SeparationRule:
         c = self.closest
         if c is None:
             return None
+        c = {**c, "avoidance_steps_cut": self.steps_cut}
         return {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in c.items()}
