@@ -3,8 +3,9 @@
 The fake is a Python script written into tmp_path: it records its argv, cwd and pid in
 fake-argv.json in its working directory, prints a line on stdout and one on stderr, and sleeps
 until SIGTERM (then leaves a got-sigterm file and exits 0). Environment variables make instance
-N misbehave: FAKE_MODE_N=exitC exits with code C (after FAKE_EXIT_AFTER s), =stubborn ignores
-SIGTERM.
+N misbehave: FAKE_MODE_N=exitC exits with code C (after FAKE_EXIT_AFTER s, counted once every
+other instance's workdir has its "ready" file: its SIGTERM handling in place, so that a stop as
+early as that finds it), =stubborn ignores SIGTERM.
 """
 
 from __future__ import annotations
@@ -34,23 +35,33 @@ from gcs_formation.mission import load_mission
 PAPER_START_ENU = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 3.0, 0.0]])  # paper.toml
 FAKE = """#!{python}
 import json, os, signal, sys, time
+# SIGTERM's handling first: the launcher may stop this instance as soon as another exits.
+def on_term(*_):
+    open("got-sigterm", "w").close()
+    sys.exit(0)
 inst = [a[2:] for a in sys.argv if a.startswith("-I")][0]
+mode = os.environ.get("FAKE_MODE_" + inst, "")
+if mode == "stubborn":
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+elif not mode.startswith("exit"):
+    signal.signal(signal.SIGTERM, on_term)
 with open("fake-argv.json", "w") as f:
     json.dump({{"argv": sys.argv, "cwd": os.getcwd(), "pid": os.getpid()}}, f)
 print(f"fake arducopter instance {{inst}} starting", flush=True)
 print("fake stderr line", file=sys.stderr, flush=True)
-mode = os.environ.get("FAKE_MODE_" + inst, "")
 if mode.startswith("exit"):
+    # The others first: each ready to be stopped (its "ready" file), at most 10 s.
+    here = os.path.basename(os.getcwd())
+    others = [d for d in os.listdir("..") if d != here and os.path.isdir(os.path.join("..", d))]
+    t_end = time.monotonic() + 10
+    def all_ready():
+        return all(os.path.exists(os.path.join("..", d, "ready")) for d in others)
+    while time.monotonic() < t_end and not all_ready():
+        time.sleep(0.01)
     time.sleep(float(os.environ.get("FAKE_EXIT_AFTER", "0")))
     print("PANIC: fake failure of instance " + inst, flush=True)
     sys.exit(int(mode[4:]))
-if mode == "stubborn":
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-else:
-    def on_term(*_):
-        open("got-sigterm", "w").close()
-        sys.exit(0)
-    signal.signal(signal.SIGTERM, on_term)
+open("ready", "w").close()  # its SIGTERM handling is in place (the misbehaving one waits for it)
 while True:
     time.sleep(0.05)
 """

@@ -6,7 +6,8 @@ its PX4_* environment and whether it found a parameters.bson in fake-record.json
 working directory, writes a parameters.bson and a dataman there (as PX4 does), prints a line on
 stdout and one on stderr, and sleeps until SIGTERM (then leaves a got-sigterm file and exits
 0). FAKE_MODE_N (N: its -i) makes instance N misbehave: exitC exits with code C (after
-FAKE_EXIT_AFTER s), stubborn ignores SIGTERM.
+FAKE_EXIT_AFTER s, counted once every other instance's workdir has its "ready" file: its SIGTERM
+handling in place), stubborn ignores SIGTERM.
 """
 
 from __future__ import annotations
@@ -44,7 +45,16 @@ from gcs_formation.mission import load_mission
 PAPER_START_ENU = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 3.0, 0.0]])  # paper.toml
 FAKE = """#!{python}
 import json, os, signal, sys, time
+# SIGTERM's handling first: the launcher may stop this instance as soon as another exits.
+def on_term(*_):
+    open("got-sigterm", "w").close()
+    sys.exit(0)
 inst = sys.argv[sys.argv.index("-i") + 1]
+mode = os.environ.get("FAKE_MODE_" + inst, "")
+if mode == "stubborn":
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+elif not mode.startswith("exit"):
+    signal.signal(signal.SIGTERM, on_term)
 rec = {{
     "argv": sys.argv, "cwd": os.getcwd(), "pid": os.getpid(),
     "env": {{k: v for k, v in os.environ.items() if k.startswith("PX4_")}},
@@ -57,18 +67,19 @@ for name in ("parameters.bson", "dataman"):
         f.write("written by the fake px4 instance " + inst)
 print(f"fake px4 instance {{inst}} starting", flush=True)
 print("fake stderr line", file=sys.stderr, flush=True)
-mode = os.environ.get("FAKE_MODE_" + inst, "")
 if mode.startswith("exit"):
+    # The others first: each ready to be stopped (its "ready" file), at most 10 s.
+    here = os.path.basename(os.getcwd())
+    others = [d for d in os.listdir("..") if d != here and os.path.isdir(os.path.join("..", d))]
+    t_end = time.monotonic() + 10
+    def all_ready():
+        return all(os.path.exists(os.path.join("..", d, "ready")) for d in others)
+    while time.monotonic() < t_end and not all_ready():
+        time.sleep(0.01)
     time.sleep(float(os.environ.get("FAKE_EXIT_AFTER", "0")))
     print("ERROR [px4] fake failure of instance " + inst, flush=True)
     sys.exit(int(mode[4:]))
-if mode == "stubborn":
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-else:
-    def on_term(*_):
-        open("got-sigterm", "w").close()
-        sys.exit(0)
-    signal.signal(signal.SIGTERM, on_term)
+open("ready", "w").close()  # its SIGTERM handling is in place (the misbehaving one waits for it)
 while True:
     time.sleep(0.05)
 """
