@@ -15,6 +15,47 @@ from test_fly_helpers import PAPER, ROOT
 from gcs_formation.autopilots.common import log_tail
 
 
+def fake_autopilot(inst_from_argv: str, record: str, failure: str) -> str:
+    """The script of a fake autopilot binary (the launchers' tests, no real build): ``inst_from_argv``
+    is an expression for its instance number from ``sys.argv``; ``record`` the lines that write
+    what the test reads in its working directory; ``failure`` what a failing one prints. It prints
+    "fake ... starting" on stdout and a line on stderr, and sleeps until SIGTERM (then leaves a
+    got-sigterm file and exits 0). FAKE_MODE_<instance> makes one misbehave: ``exitC`` exits with
+    code C (after FAKE_EXIT_AFTER s, counted once every other instance's workdir has its "ready"
+    file: its SIGTERM handling in place, so that a stop as early as that finds it), ``stubborn``
+    ignores SIGTERM. SIGTERM's handling is set before anything else: the launcher may stop an
+    instance as soon as another exits."""
+    return f"""#!{sys.executable}
+import json, os, signal, sys, time
+def on_term(*_):
+    open("got-sigterm", "w").close()
+    sys.exit(0)
+inst = {inst_from_argv}
+mode = os.environ.get("FAKE_MODE_" + inst, "")
+if mode == "stubborn":
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+elif not mode.startswith("exit"):
+    signal.signal(signal.SIGTERM, on_term)
+{record}
+print(f"fake {{os.path.basename(sys.argv[0])}} instance {{inst}} starting", flush=True)
+print("fake stderr line", file=sys.stderr, flush=True)
+if mode.startswith("exit"):
+    here = os.path.basename(os.getcwd())
+    others = [d for d in os.listdir("..") if d != here and os.path.isdir(os.path.join("..", d))]
+    t_end = time.monotonic() + 10
+    def all_ready():
+        return all(os.path.exists(os.path.join("..", d, "ready")) for d in others)
+    while time.monotonic() < t_end and not all_ready():
+        time.sleep(0.01)
+    time.sleep(float(os.environ.get("FAKE_EXIT_AFTER", "0")))
+    print({failure!r} + inst, flush=True)
+    sys.exit(int(mode[4:]))
+open("ready", "w").close()
+while True:
+    time.sleep(0.05)
+"""
+
+
 class LauncherCli:
     """`python -m gcs_formation.cli SUBCOMMAND ...`; stdout read line by line (``next_line``)."""
 

@@ -1,11 +1,8 @@
 """`gcs-formation arducopter-sitl` and `ArduCopterSitl` against a fake `arducopter` (no real binary).
 
-The fake is a Python script written into tmp_path: it records its argv, cwd and pid in
-fake-argv.json in its working directory, prints a line on stdout and one on stderr, and sleeps
-until SIGTERM (then leaves a got-sigterm file and exits 0). Environment variables make instance
-N misbehave: FAKE_MODE_N=exitC exits with code C (after FAKE_EXIT_AFTER s, counted once every
-other instance's workdir has its "ready" file: its SIGTERM handling in place, so that a stop as
-early as that finds it), =stubborn ignores SIGTERM.
+The fake (`launcher_helpers.fake_autopilot`, written into tmp_path) records its argv, cwd and pid
+in fake-argv.json in its working directory and sleeps until SIGTERM; FAKE_MODE_N=exitC or
+=stubborn makes instance N misbehave.
 """
 
 from __future__ import annotations
@@ -22,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from launcher_helpers import LauncherCli
+from launcher_helpers import LauncherCli, fake_autopilot
 from test_fly_helpers import PAPER, free_out_base, until
 
 from gcs_formation.autopilots import ArduCopterSitl, SitlExitedEarly
@@ -33,38 +30,12 @@ from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mission import load_mission
 
 PAPER_START_ENU = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 3.0, 0.0]])  # paper.toml
-FAKE = """#!{python}
-import json, os, signal, sys, time
-# SIGTERM's handling first: the launcher may stop this instance as soon as another exits.
-def on_term(*_):
-    open("got-sigterm", "w").close()
-    sys.exit(0)
-inst = [a[2:] for a in sys.argv if a.startswith("-I")][0]
-mode = os.environ.get("FAKE_MODE_" + inst, "")
-if mode == "stubborn":
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-elif not mode.startswith("exit"):
-    signal.signal(signal.SIGTERM, on_term)
-with open("fake-argv.json", "w") as f:
-    json.dump({{"argv": sys.argv, "cwd": os.getcwd(), "pid": os.getpid()}}, f)
-print(f"fake arducopter instance {{inst}} starting", flush=True)
-print("fake stderr line", file=sys.stderr, flush=True)
-if mode.startswith("exit"):
-    # The others first: each ready to be stopped (its "ready" file), at most 10 s.
-    here = os.path.basename(os.getcwd())
-    others = [d for d in os.listdir("..") if d != here and os.path.isdir(os.path.join("..", d))]
-    t_end = time.monotonic() + 10
-    def all_ready():
-        return all(os.path.exists(os.path.join("..", d, "ready")) for d in others)
-    while time.monotonic() < t_end and not all_ready():
-        time.sleep(0.01)
-    time.sleep(float(os.environ.get("FAKE_EXIT_AFTER", "0")))
-    print("PANIC: fake failure of instance " + inst, flush=True)
-    sys.exit(int(mode[4:]))
-open("ready", "w").close()  # its SIGTERM handling is in place (the misbehaving one waits for it)
-while True:
-    time.sleep(0.05)
-"""
+FAKE = fake_autopilot(
+    '[a[2:] for a in sys.argv if a.startswith("-I")][0]',
+    """with open("fake-argv.json", "w") as f:
+    json.dump({"argv": sys.argv, "cwd": os.getcwd(), "pid": os.getpid()}, f)""",
+    "PANIC: fake failure of instance ",
+)
 LINE = re.compile(
     r"^ArduCopter SITL vehicle sysid=(?P<sysid>\d+) instance=(?P<instance>\d+) pid=(?P<pid>\d+) "
     r"home=(?P<home>\S+) out=(?P<out>\S+) workdir=(?P<workdir>\S+) log=(?P<log>\S+)$"
@@ -77,7 +48,7 @@ def tree(tmp_path) -> Path:
     root = tmp_path / "ardupilot"
     binary = root / "build" / "sitl" / "bin" / "arducopter"
     binary.parent.mkdir(parents=True)
-    binary.write_text(FAKE.format(python=sys.executable))
+    binary.write_text(FAKE)
     binary.chmod(0o755)
     parm = root / "Tools" / "autotest" / "default_params" / "copter.parm"
     parm.parent.mkdir(parents=True)

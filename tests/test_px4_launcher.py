@@ -1,13 +1,11 @@
 """`gcs-formation px4-sitl` and `Px4Sitl` against a fake PX4 build (no real PX4).
 
 The fake build (tmp_path) has what the launcher checks for: bin/px4, etc/init.d-posix/rcS and
-the SIH quadrotor's airframe. Its bin/px4 is a Python script: it records its argv, cwd, pid,
-its PX4_* environment and whether it found a parameters.bson in fake-record.json in its
-working directory, writes a parameters.bson and a dataman there (as PX4 does), prints a line on
-stdout and one on stderr, and sleeps until SIGTERM (then leaves a got-sigterm file and exits
-0). FAKE_MODE_N (N: its -i) makes instance N misbehave: exitC exits with code C (after
-FAKE_EXIT_AFTER s, counted once every other instance's workdir has its "ready" file: its SIGTERM
-handling in place), stubborn ignores SIGTERM.
+the SIH quadrotor's airframe. Its bin/px4 is a fake (`launcher_helpers.fake_autopilot`): it
+records its argv, cwd, pid, its PX4_* environment and whether it found a parameters.bson in
+fake-record.json in its working directory, writes a parameters.bson and a dataman there (as PX4
+does), and sleeps until SIGTERM; FAKE_MODE_N (N: its -i) =exitC or =stubborn makes instance N
+misbehave.
 """
 
 from __future__ import annotations
@@ -24,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from launcher_helpers import LauncherCli
+from launcher_helpers import LauncherCli, fake_autopilot
 from test_fly_helpers import PAPER, until
 
 from gcs_formation.autopilots import Px4Sitl, SitlExitedEarly
@@ -43,46 +41,20 @@ from gcs_formation.frames import LocalTangentPlane
 from gcs_formation.mission import load_mission
 
 PAPER_START_ENU = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 3.0, 0.0]])  # paper.toml
-FAKE = """#!{python}
-import json, os, signal, sys, time
-# SIGTERM's handling first: the launcher may stop this instance as soon as another exits.
-def on_term(*_):
-    open("got-sigterm", "w").close()
-    sys.exit(0)
-inst = sys.argv[sys.argv.index("-i") + 1]
-mode = os.environ.get("FAKE_MODE_" + inst, "")
-if mode == "stubborn":
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-elif not mode.startswith("exit"):
-    signal.signal(signal.SIGTERM, on_term)
-rec = {{
+FAKE = fake_autopilot(
+    'sys.argv[sys.argv.index("-i") + 1]',
+    """rec = {
     "argv": sys.argv, "cwd": os.getcwd(), "pid": os.getpid(),
-    "env": {{k: v for k, v in os.environ.items() if k.startswith("PX4_")}},
+    "env": {k: v for k, v in os.environ.items() if k.startswith("PX4_")},
     "found": sorted(f for f in ("parameters.bson", "parameters_backup.bson", "dataman") if os.path.exists(f)),
-}}
+}
 with open("fake-record.json", "w") as f:
     json.dump(rec, f)
 for name in ("parameters.bson", "dataman"):
     with open(name, "w") as f:
-        f.write("written by the fake px4 instance " + inst)
-print(f"fake px4 instance {{inst}} starting", flush=True)
-print("fake stderr line", file=sys.stderr, flush=True)
-if mode.startswith("exit"):
-    # The others first: each ready to be stopped (its "ready" file), at most 10 s.
-    here = os.path.basename(os.getcwd())
-    others = [d for d in os.listdir("..") if d != here and os.path.isdir(os.path.join("..", d))]
-    t_end = time.monotonic() + 10
-    def all_ready():
-        return all(os.path.exists(os.path.join("..", d, "ready")) for d in others)
-    while time.monotonic() < t_end and not all_ready():
-        time.sleep(0.01)
-    time.sleep(float(os.environ.get("FAKE_EXIT_AFTER", "0")))
-    print("ERROR [px4] fake failure of instance " + inst, flush=True)
-    sys.exit(int(mode[4:]))
-open("ready", "w").close()  # its SIGTERM handling is in place (the misbehaving one waits for it)
-while True:
-    time.sleep(0.05)
-"""
+        f.write("written by the fake px4 instance " + inst)""",
+    "ERROR [px4] fake failure of instance ",
+)
 OWN_PX4_VARS = {
     "PX4_SYS_AUTOSTART", "PX4_SIMULATOR", "PX4_SIM_MODEL", "PX4_HOME_LAT", "PX4_HOME_LON", "PX4_HOME_ALT",
     "PX4_PARAM_MAV_SYS_ID",
@@ -94,7 +66,7 @@ def build(tmp_path) -> Path:
     """A PX4-like build directory: PX4-Autopilot/build/px4_sitl_default with the fake bin/px4."""
     b = tmp_path / "PX4-Autopilot" / "build" / "px4_sitl_default"
     (b / "bin").mkdir(parents=True)
-    (b / "bin" / "px4").write_text(FAKE.format(python=sys.executable))
+    (b / "bin" / "px4").write_text(FAKE)
     (b / "bin" / "px4").chmod(0o755)
     airframes = b / "etc" / "init.d-posix" / "airframes"
     airframes.mkdir(parents=True)
