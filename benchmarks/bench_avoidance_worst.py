@@ -34,13 +34,14 @@ if "--blas-threads" in sys.argv:  # before numpy's import: OpenBLAS reads it onc
 
 import numpy as np
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+from avoidance_scenes import random_obstacles
+
 import gcs_formation.formation.avoidance as av
 from gcs_formation.formation import inverse
 from gcs_formation.formation.avoidance import (
     AvoidanceController,
     AvoidanceParams,
-    Sphere,
-    VerticalCylinder,
 )
 
 LAMBDA1, LAMBDA2 = np.full(6, 2.0), np.full(3, 1.0)  # 1/s, as the tests'
@@ -59,8 +60,8 @@ def pile(rng: np.random.Generator, k: int, apart: bool = False):
     if not apart:
         qs = [_formation(rng, spread) for _ in range(k)]
         x = np.concatenate([np.asarray(inverse(q)).reshape(3, 3) for q in qs])
-        return x, _references(rng, qs), _obstacles(rng, spread)
-    obstacles = _obstacles(rng, spread)
+        return x, _references(rng, qs), random_obstacles(rng, spread, 4)
+    obstacles = random_obstacles(rng, spread, 4)
     qs, xs = [], np.zeros((0, 3))
     for tries in range(100000):
         q = _formation(rng, spread * (1.0 + tries // 500 * 0.1))  # the box grows if it is full
@@ -90,17 +91,6 @@ def _references(rng: np.random.Generator, qs: list[np.ndarray]) -> np.ndarray:
     qd = np.array(qs) + np.array(off)
     qd[:, 5] = np.clip(qd[:, 5], 0.6, 2.4)  # references well-shaped: the piles start degenerate
     return qd
-
-
-def _obstacles(rng: np.random.Generator, spread: float) -> list:
-    obstacles = []
-    for _ in range(int(rng.integers(0, 4))):
-        p = rng.uniform(-spread, spread, 3)
-        if rng.random() < 0.5:
-            obstacles.append(Sphere((p[0], p[1], 3.0), rng.uniform(0.3, 1.0)))
-        else:
-            obstacles.append(VerticalCylinder(p[0], p[1], rng.uniform(0.3, 1.0)))
-    return obstacles
 
 
 class Counting:

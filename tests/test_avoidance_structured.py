@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from avoidance_scenes import random_obstacles
 
 import gcs_formation.formation.avoidance as av
 from gcs_formation.formation import ShapeOrientationTask, formation_state, inverse
@@ -16,7 +17,6 @@ from gcs_formation.formation.avoidance import (
     AvoidanceParams,
     SeparationTask,
     Sphere,
-    VerticalCylinder,
     damper_bound,
     obstacle_distance,
     pair_distance,
@@ -44,13 +44,7 @@ def _scene(rng: np.random.Generator, k: int):
         for _ in qs
     ]
     qd = np.array(qs) + np.array(off)
-    obstacles = []
-    for _ in range(int(rng.integers(0, 3))):
-        p = rng.uniform(-spread, spread, 3)
-        if rng.random() < 0.5:
-            obstacles.append(Sphere((p[0], p[1], 3.0), rng.uniform(0.3, 1.0)))
-        else:
-            obstacles.append(VerticalCylinder(p[0], p[1], rng.uniform(0.3, 1.0)))
+    obstacles = random_obstacles(rng, spread, 3)
     return x, qd, obstacles
 
 

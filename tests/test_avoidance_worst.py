@@ -9,10 +9,11 @@ import math
 
 import numpy as np
 import pytest
+from avoidance_scenes import random_obstacles
 
 import gcs_formation.formation.avoidance as av
 from gcs_formation.formation import inverse
-from gcs_formation.formation.avoidance import AvoidanceController, AvoidanceParams, Sphere, VerticalCylinder
+from gcs_formation.formation.avoidance import AvoidanceController, AvoidanceParams
 
 LAMBDA1, LAMBDA2 = np.full(6, 2.0), np.full(3, 1.0)  # 1/s
 PARAMS = AvoidanceParams()  # d_safe 1.0 m, d_act 2.5 m
@@ -22,13 +23,7 @@ def _pile(rng: np.random.Generator, k: int, apart: bool):
     """k formations close together (a third nearly collinear), references off them, 0-3 obstacles
     (as benchmarks/bench_avoidance_worst.py draws them). ``apart``: nothing breached at the start."""
     spread = 1.1 * math.sqrt(k) + 1.0
-    obstacles = []
-    for _ in range(int(rng.integers(0, 4))):
-        p = rng.uniform(-spread, spread, 3)
-        if rng.random() < 0.5:
-            obstacles.append(Sphere((p[0], p[1], 3.0), rng.uniform(0.3, 1.0)))
-        else:
-            obstacles.append(VerticalCylinder(p[0], p[1], rng.uniform(0.3, 1.0)))
+    obstacles = random_obstacles(rng, spread, 4)
     qs, xs = [], np.zeros((0, 3))
     for tries in range(100000):
         c = rng.uniform(-spread, spread, 3) * (1.0 + tries // 500 * 0.1)
