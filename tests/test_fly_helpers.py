@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import fcntl
+import io
 import math
 import queue
 import random
@@ -24,6 +25,10 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_formation.figures import SPEC6_FINAL_XY  # noqa: F401 - SPEC §6's final x-y, for the tests
+from gcs_formation.mavlink import parse_connection_string
+from gcs_formation.mission import load_mission
+from gcs_formation.station.flight import FlightConfig, Station
+from gcs_formation.station.status import StatusLine
 from gcs_formation.station.status import error_norms as norms  # noqa: F401 - likewise
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -519,3 +524,33 @@ class FlyProcess:
         if p is not None and p.poll() is None:
             p.kill()  # the process this helper started, by its PID
             p.communicate()
+
+
+@contextlib.contextmanager
+def r2_behind_a_relay(speedup: float):
+    """The paper's three bundled SITL vehicles at ``speedup``, a ``Watcher`` on their own telemetry
+    and R2's link through a ``Relay`` (cut it with ``relay.drop_up = relay.drop_down = True``):
+    (sitl, watcher, relay). The link-loss and regroup flights' rig."""
+    q = free_out_base()
+    with (
+        SitlProcess(homes=paper_homes(), out_base=q, speedup=speedup) as sitl,
+        Watcher(q) as watcher,
+        Relay(sitl.ports[1]) as relay,
+    ):
+        yield sitl, watcher, relay
+
+
+def r2_relayed_station(sitl: SitlProcess, relay: Relay, log_dir: Path, status=None, **config):
+    """A ``Station`` flying paper.toml in ``ORIGIN``'s frame over udpout links, R2's through
+    ``relay``; ``config``: ``FlightConfig`` fields; ``status``: the status line's stream."""
+    eps = [
+        parse_connection_string(s) for s in (sitl.udpout(0), f"udpout:127.0.0.1:{relay.port}", sitl.udpout(2))
+    ]
+    cfg = FlightConfig(origin=ORIGIN, **config)
+    return Station(
+        load_mission(PAPER),
+        eps,
+        log_dir,
+        cfg,
+        StatusLine(io.StringIO() if status is None else status, tty=False),
+    )

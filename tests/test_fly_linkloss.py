@@ -15,24 +15,16 @@ import time
 import numpy as np
 import pytest
 from test_fly_helpers import (
-    ORIGIN,
-    PAPER,
     SPEC6_FINAL_XY,
-    Relay,
-    SitlProcess,
-    Watcher,
     enu_of,
-    free_out_base,
-    paper_homes,
+    r2_behind_a_relay,
+    r2_relayed_station,
     speed_xy,
     wait_until,
 )
 
 from gcs_formation.errors import FlightAborted
-from gcs_formation.mavlink import parse_connection_string
-from gcs_formation.mission import load_mission
-from gcs_formation.station.flight import EXIT_ABORTED, FlightConfig, Station, fly
-from gcs_formation.station.status import StatusLine
+from gcs_formation.station.flight import EXIT_ABORTED, fly
 
 CUT_AT_S = 6.0  # mission time at which R2's telemetry stops reaching the station
 # 5x: R2's traffic goes through the Relay, a thread of this test process, which waits for the
@@ -42,24 +34,11 @@ CUT_AT_S = 6.0  # mission time at which R2's telemetry stops reaching the statio
 SPEEDUP = 5.0
 
 
-def _flight(sitl: SitlProcess, relay: Relay, tmp_path, status: io.StringIO) -> Station:
-    mission = load_mission(PAPER)
-    eps = [
-        parse_connection_string(s) for s in (sitl.udpout(0), f"udpout:127.0.0.1:{relay.port}", sitl.udpout(2))
-    ]
-    return Station(mission, eps, tmp_path, FlightConfig(origin=ORIGIN), StatusLine(status, tty=False))
-
-
 @pytest.mark.timeout(90)
 def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
-    q = free_out_base()
     status = io.StringIO()
-    with (
-        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
-        Watcher(q) as watcher,
-        Relay(sitl.ports[1]) as relay,
-    ):
-        station = _flight(sitl, relay, tmp_path, status)
+    with r2_behind_a_relay(SPEEDUP) as (sitl, watcher, relay):
+        station = r2_relayed_station(sitl, relay, tmp_path, status)
         marks: dict[str, float] = {}
 
         def sim_now() -> float:  # R1's clock, from the independent listener
@@ -109,13 +88,8 @@ def test_a_vehicle_lost_for_good_makes_the_others_hold_then_all_land(tmp_path):
 
 @pytest.mark.timeout(90)
 def test_a_vehicle_back_within_the_window_resumes_the_mission(tmp_path):
-    q = free_out_base()
-    with (
-        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
-        Watcher(q) as watcher,
-        Relay(sitl.ports[1]) as relay,
-    ):
-        station = _flight(sitl, relay, tmp_path, io.StringIO())
+    with r2_behind_a_relay(SPEEDUP) as (sitl, watcher, relay):
+        station = r2_relayed_station(sitl, relay, tmp_path)
 
         async def scenario():
             task = asyncio.ensure_future(fly(station, plots=False))

@@ -16,7 +16,6 @@ regroup ran, not that eq. 21 could not have done it.
 from __future__ import annotations
 
 import asyncio
-import io
 import math
 import time
 
@@ -28,11 +27,9 @@ from test_fly_helpers import (
     PAPER,
     SPEC6_FINAL_XY,
     Relay,
-    SitlProcess,
-    Watcher,
     enu_of,
-    free_out_base,
-    paper_homes,
+    r2_behind_a_relay,
+    r2_relayed_station,
     speed_xy,
     wait_until,
 )
@@ -40,20 +37,10 @@ from test_fly_helpers import (
 from gcs_formation.errors import FlightAborted
 from gcs_formation.formation import direct, wrap_angle
 from gcs_formation.frames import LocalTangentPlane
-from gcs_formation.mavlink import parse_connection_string
 from gcs_formation.mission import load_mission
-from gcs_formation.station.flight import FlightConfig, Station, fly
-from gcs_formation.station.status import StatusLine
+from gcs_formation.station.flight import fly
 
 SPEEDUP = 5.0  # as test_fly_linkloss: the thread Relay shares the GIL with the station
-
-
-def _station(sitl: SitlProcess, relay: Relay, tmp_path, **config) -> Station:
-    eps = [
-        parse_connection_string(s) for s in (sitl.udpout(0), f"udpout:127.0.0.1:{relay.port}", sitl.udpout(2))
-    ]
-    cfg = FlightConfig(origin=ORIGIN, **config)
-    return Station(load_mission(PAPER), eps, tmp_path, cfg, StatusLine(io.StringIO(), tty=False))
 
 
 def _cut(relay: Relay, on: bool) -> None:
@@ -75,13 +62,8 @@ def _assert_landed_in_formation(report, final) -> None:
 
 @pytest.mark.timeout(120)
 def test_a_2_5_s_cut_late_in_phase_b_brakes_r2_and_ends_landed_in_formation(tmp_path):
-    q = free_out_base()
-    with (
-        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
-        Watcher(q) as watcher,
-        Relay(sitl.ports[1]) as relay,
-    ):
-        station = _station(sitl, relay, tmp_path)
+    with r2_behind_a_relay(SPEEDUP) as (sitl, watcher, relay):
+        station = r2_relayed_station(sitl, relay, tmp_path)
         marks: dict[str, float] = {}
 
         async def scenario():
@@ -126,15 +108,10 @@ def _mirror_xy(p, a, b):
 def test_a_triangle_mirrored_while_cut_off_is_regrouped_and_the_flight_ends_in_formation(tmp_path):
     mission = load_mission(PAPER)
     plane = LocalTangentPlane(*ORIGIN)
-    q = free_out_base()
-    with (
-        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
-        Watcher(q) as watcher,
-        Relay(sitl.ports[1]) as relay,
-    ):
+    with r2_behind_a_relay(SPEEDUP) as (sitl, watcher, relay):
         # Long enough for the second ground station to fly R2 across before anyone gives up: the
         # station's land-after and R2's own GCS failsafe (which would land it) are pushed out.
-        station = _station(sitl, relay, tmp_path, land_after_s=10.0, gcs_loss_timeout_s=30.0)
+        station = r2_relayed_station(sitl, relay, tmp_path, land_after_s=10.0, gcs_loss_timeout_s=30.0)
         seen: dict[str, object] = {}
 
         def here(i: int) -> np.ndarray:
@@ -182,13 +159,8 @@ def test_a_vehicle_taken_over_while_cut_off_ends_the_mission_when_its_link_is_ba
     # While R2 is cut off from the station, a second ground station switches it to LOITER. When
     # the link is back the station must not put it back into GUIDED (it did: "back in its
     # offboard mode" was meant for PX4's offboard-loss hold): a takeover, all land, exit 3.
-    q = free_out_base()
-    with (
-        SitlProcess(homes=paper_homes(), out_base=q, speedup=SPEEDUP) as sitl,
-        Watcher(q) as watcher,
-        Relay(sitl.ports[1]) as relay,
-    ):
-        station = _station(sitl, relay, tmp_path, land_after_s=10.0, gcs_loss_timeout_s=30.0)
+    with r2_behind_a_relay(SPEEDUP) as (sitl, watcher, relay):
+        station = r2_relayed_station(sitl, relay, tmp_path, land_after_s=10.0, gcs_loss_timeout_s=30.0)
         loiter = mav2.MAVLink_command_long_message(
             2, 1, mav2.MAV_CMD_DO_SET_MODE, 0, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5, 0, 0, 0, 0, 0
         )
