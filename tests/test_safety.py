@@ -33,6 +33,10 @@ def test_geofence_flags_horizontal_distance_and_ceiling_per_vehicle():
     assert [(x.vehicle, x.what) for x in b] == [(1, "horizontal"), (2, "altitude")]
     assert "15.06 m from the world origin (geofence 15 m)" in b[0].describe("R2")
     assert "10.50 m altitude (geofence ceiling 10 m)" in b[1].describe("R3")
+    # The same breaches from rows of floats (the lean tick's), an array, and its flat (3N,) form.
+    rows = [tuple(r) for r in p]
+    for same in (rows, np.array(p), np.array(p).reshape(9)):
+        assert geofence_breaches(same, 15.0, 10.0) == b
 
 
 def test_geofence_without_limits_or_for_skipped_vehicles_is_quiet_but_nan_is_a_breach():

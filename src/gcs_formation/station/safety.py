@@ -67,9 +67,12 @@ def geofence_breaches(
     Rows in ``skip`` (vehicles whose position is stale) are not judged; a non-finite row is a
     breach (a position that cannot be placed cannot be shown to be inside).
     """
-    p = np.asarray(positions_enu, dtype=float).reshape(-1, 3)
+    if isinstance(positions_enu, list) and all(type(r) is tuple and len(r) == 3 for r in positions_enu):
+        rows = positions_enu  # rows of floats already (the lean tick's): no round trip through numpy
+    else:
+        rows = np.asarray(positions_enu, dtype=float).reshape(-1, 3).tolist()
     out: list[Breach] = []
-    for i, (x, y, z) in enumerate(p.tolist()):
+    for i, (x, y, z) in enumerate(rows):
         if i in skip:
             continue
         h = math.hypot(x, y)

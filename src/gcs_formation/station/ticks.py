@@ -411,12 +411,7 @@ class Ticks:
             for f, ref in enumerate(pt.references(t + h)):
                 rows = slice(3 * f, 3 * f + 3)
                 x_cmd[rows, 2] += ref.q_d[2] - x_cmd[rows, 2].mean()
-        fence = ctx.mission.geofence
-        if fence is not None:
-            breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
-            if breaches:
-                what = "; ".join(b.describe(str(vehicles[b.vehicle])) for b in breaches)
-                raise Abort(f"geofence breach: {what}")
+        self._check_geofence(x_now)
         if pt.avoidance is not None:  # each formation's Command is made after the setpoints went out
             parts, cmd = pt.command_parts(t, x_cmd, h), None
             vel, acc = parts.velocity_enu, parts.accel_enu
@@ -468,23 +463,24 @@ class Ticks:
             cmd = pt.make_plan_command(parts)
         return self._after_send(t, x_now, cmd, sep, descending)
 
+    def _check_geofence(self, x_now: np.ndarray | list[tuple[float, float, float]]) -> None:
+        """Every vehicle's position now (rows, world ENU m) inside the mission's geofence, else
+        ``Abort`` naming who is outside and by how much."""
+        ctx = self._ctx
+        fence = ctx.mission.geofence
+        if fence is not None:
+            breaches = geofence_breaches(x_now, fence.max_horizontal_m, fence.max_altitude_m)
+            if breaches:
+                what = "; ".join(b.describe(str(ctx.vehicles[b.vehicle])) for b in breaches)
+                raise Abort(f"geofence breach: {what}")
+
     def _lean_tick(self, t: float, now: float, h: float) -> TickOutput:
         """``fly_tick``'s general path for one formation without obstacles, integral action or
         descent, on plain floats up to the last setpoint (the same numbers, the same bytes: the
         arrays, the `PlanCommand` and the log view are made after the setpoints went out)."""
         ctx = self._ctx
         rows_now, rows_cmd = self._predicted_rows(now, h)
-        fence = ctx.mission.geofence
-        if fence is not None:
-            # geofence_breaches' own test first, on the floats: its list only when it will have one.
-            r_max, z_max = fence.max_horizontal_m, fence.max_altitude_m
-            for x, y, z in rows_now:
-                if (r_max is not None and not math.hypot(x, y) <= r_max) or (
-                    z_max is not None and not z <= z_max
-                ):
-                    breaches = geofence_breaches(rows_now, r_max, z_max)
-                    what = "; ".join(b.describe(str(ctx.vehicles[b.vehicle])) for b in breaches)
-                    raise Abort(f"geofence breach: {what}")
+        self._check_geofence(rows_now)
         (x1, y1, z1), (x2, y2, z2), (x3, y3, z3) = rows_cmd
         fc = self._plan_tick.command_floats(t, [x1, y1, z1, x2, y2, z2, x3, y3, z3], h)
         vel, a, drag = fc.velocity, fc.accel, self.drag
