@@ -31,7 +31,14 @@ from gcs_formation.formation.avoidance import (
 from gcs_formation.mission import MissionPlan, Reference
 from gcs_formation.simulate_plan import avoidance_obstacles
 from gcs_formation.station.safety import limit_speed
-from gcs_formation.station.tick import Command, FloatCommand, FormationTick, TickOutput, _make_reference
+from gcs_formation.station.tick import (
+    Command,
+    FloatCommand,
+    FormationTick,
+    ReferenceFloats,
+    TickOutput,
+    make_reference,
+)
 
 SEPARATION_BUFFER_M = 0.25
 """m added to the plan's minimum separation (and to each obstacle margin) for the avoidance task
@@ -71,7 +78,7 @@ class PlanParts:
 
     velocity_enu: NDArray[np.float64]
     accel_enu: NDArray[np.float64] | None
-    references: list[tuple[float, int, list[float], list[float], list[float]]]
+    references: list[ReferenceFloats]
     avoidance: AvoidanceOutput
     clamped: bool
 
@@ -181,7 +188,7 @@ class PlanTick:
         v, acc, clamped = p.velocity_enu, p.accel_enu, p.clamped
         formations = tuple(
             Command(
-                _make_reference(tk.mission, ref),
+                make_reference(tk.mission, ref),
                 ctl,
                 v[3 * f : 3 * f + 3],
                 None if acc is None else acc[3 * f],

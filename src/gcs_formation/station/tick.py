@@ -141,6 +141,11 @@ class TickOutput:
     command: Command
 
 
+ReferenceFloats = tuple[float, int, list[float], list[float], list[float]]
+"""A flight reference on plain floats: (t mission s, phase index, q_d, qdot_d, qddot_d) in q order
+(SPEC §1: m, rad and their rates); `make_reference` makes the `Reference` of it."""
+
+
 class _Unsaturated:
     """The braking curve's output within the speed limit, before its `ControlOutput` is made:
     ``full`` the unscaled eq. 21 step (its q, error, flags), ``xdot`` the 9 floats sent."""
@@ -158,7 +163,7 @@ class FloatCommand:
     (t, phase index, q_d, qdot_d, qddot_d), ``velocity`` 9 floats (rows R1..R3, world ENU m/s),
     ``accel`` 3 floats m/s² or None; the tick sends from these, and makes the `Command` after."""
 
-    reference: tuple[float, int, list[float], list[float], list[float]]
+    reference: ReferenceFloats
     control: ControlOutput | _Unsaturated  # the latter made a ControlOutput by make_command
     velocity: list[float]
     accel: list[float] | None
@@ -166,9 +171,8 @@ class FloatCommand:
     correction_scale: float
 
 
-def _make_reference(
-    mission: Mission, parts: tuple[float, int, list[float], list[float], list[float]]
-) -> Reference:
+def make_reference(mission: Mission, parts: ReferenceFloats) -> Reference:
+    """The `Reference` (read-only arrays, the phase's name) of ``parts``."""
     t, i, q_d, qdot_d, qddot_d = parts
     return Reference(
         t, i, mission.phases[i].name, _ro(np.array(q_d)),
@@ -233,11 +237,11 @@ class FormationTick:
     def _reference(self, t_s: float) -> tuple[Reference, list[float], list[float], list[float]]:
         """``reference(t_s)`` and its q_d, qdot_d, qddot_d as lists of floats."""
         parts = self._reference_floats(t_s)
-        return (_make_reference(self.mission, parts), *parts[2:])
+        return (make_reference(self.mission, parts), *parts[2:])
 
-    def _reference_floats(self, t_s: float) -> tuple[float, int, list[float], list[float], list[float]]:
+    def _reference_floats(self, t_s: float) -> ReferenceFloats:
         """The flight's reference at ``t_s`` as floats: (t, phase index, q_d, qdot_d, qddot_d);
-        ``_make_reference`` makes the `Reference` of it."""
+        ``make_reference`` makes the `Reference` of it."""
         end = self.mission.end_s
         t = min(t_s, end)
         i, q_d, qdot_d, qddot_d = self._table.evaluate(t)
@@ -305,7 +309,7 @@ class FormationTick:
     def make_command(self, c: FloatCommand) -> Command:
         """The `Command` (with its arrays) of ``command_floats``'s result: the same numbers."""
         a = None if c.accel is None else np.array(c.accel)
-        ref = _make_reference(self.mission, c.reference)
+        ref = make_reference(self.mission, c.reference)
         out = c.control
         if type(out) is _Unsaturated:
             f = out.full
