@@ -12,8 +12,6 @@ byte for byte pymavlink's frame, signed when signing is on).
 
 from __future__ import annotations
 
-import binascii
-
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from gcs_formation.mavlink import wire
@@ -23,9 +21,6 @@ MAVLinkMessage = mavlink2.MAVLink_message
 _SETPOINT = mavlink2.MAVLink_set_position_target_local_ned_message
 _SETPOINT_PACK = _SETPOINT.unpacker.pack
 _SETPOINT_ID, _SETPOINT_CRC_EXTRA = _SETPOINT.id, _SETPOINT.crc_extra
-_REV8 = wire._REV8
-_SETPOINT_REV_EXTRA = _REV8[_SETPOINT_CRC_EXTRA : _SETPOINT_CRC_EXTRA + 1]
-_crc_hqx = binascii.crc_hqx
 
 
 class Codec:
@@ -53,9 +48,6 @@ class Codec:
         # Robust parsing turns bad CRC / bad prefix into MAVLink_bad_data objects instead of raising.
         self._rx.robust_parsing = True
         self._reader = wire.FrameReader(self._rx)
-        # A setpoint's header after its sequence number: system, component, message id (3 bytes).
-        mav = self.mav
-        self._setpoint_tail = bytes((mav.srcSystem, mav.srcComponent)) + _SETPOINT_ID.to_bytes(3, "little")
         self.bad = 0
         self.unknown = 0
 
@@ -97,16 +89,7 @@ class Codec:
             time_boot_ms, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate,
             type_mask, target_system, target_component, coordinate_frame,
         )  # fmt: skip
-        mav = self.mav
-        if self.signing is not None or mav.signing.sign_outgoing:
-            return self.encode_payload(_SETPOINT_ID, _SETPOINT_CRC_EXTRA, payload)
-        # wire.frame unsigned, inline (the tick's hot path): trailing zeros stripped, header, CRC.
-        payload = payload.rstrip(b"\0") or payload[:1]
-        seq = mav.seq
-        body = bytes((wire.MAGIC_V2, len(payload), 0, 0, seq)) + self._setpoint_tail + payload
-        r = _crc_hqx(body[1:].translate(_REV8) + _SETPOINT_REV_EXTRA, 0xFFFF)
-        mav.seq = (seq + 1) & 0xFF
-        return body + bytes(((_REV8[r >> 8]), _REV8[r & 0xFF]))
+        return self.encode_payload(_SETPOINT_ID, _SETPOINT_CRC_EXTRA, payload)
 
     def decode(self, data: bytes, *, stream: bool = False) -> list[MAVLinkMessage]:
         """Bytes -> the good messages in them, in order; bad input is counted in ``bad``.

@@ -66,8 +66,7 @@ def frame(mav: mavlink2.MAVLink, msg_id: int, crc_extra: int, payload: bytes) ->
     )  # fmt: skip
     body = head + payload[:plen]
     rev = _REV8
-    r = binascii.crc_hqx(body[1:].translate(rev), 0xFFFF)
-    r = binascii.crc_hqx(rev[crc_extra : crc_extra + 1], r)
+    r = binascii.crc_hqx(body[1:].translate(rev) + rev[crc_extra : crc_extra + 1], 0xFFFF)  # one call
     buf = body + _CRC.pack((rev[r & 0xFF] << 8) | rev[r >> 8])
     if signed:
         buf += _SIGN_STAMP.pack(signing.link_id, signing.timestamp)[:7]
