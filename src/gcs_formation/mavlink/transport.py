@@ -10,7 +10,6 @@ or the connection is down.
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import logging
 import socket
@@ -49,92 +48,17 @@ class Transport:
         raise NotImplementedError
 
 
-RECV_BYTES = 65536  # larger than any UDP datagram (65507 bytes of payload)
-DRAIN_MAX = 4
-"""Datagrams read per wake-up of a socket at most; the rest waits for the next turn of the event
-loop, so that a backlog (the process was descheduled, a flood) is read interleaved with the timers
-(the ticks, the heartbeat, the keep-alive) as asyncio's one datagram per turn is, not before them."""
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: UdpTransport) -> None:
+        self.owner = owner
 
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        self.owner._received(data, addr)
 
-class _DatagramSocket:
-    """A non-blocking UDP socket on the event loop, read by one reader callback that drains every
-    pending datagram (up to ``DRAIN_MAX``) per wake-up, instead of asyncio's DatagramProtocol
-    (one callback per datagram, each through the transport's and the protocol's layers). Sends go
-    straight to ``sendto``; one that would block is queued and sent when the socket can write, as
-    asyncio's datagram transport does. OS errors (ICMP port unreachable reported on the socket)
-    are counted in the owner's ``tx_errors``, as asyncio's ``error_received`` counted them.
-    ``get_extra_info`` answers "socket" and "sockname" like an asyncio transport."""
-
-    def __init__(self, loop: asyncio.AbstractEventLoop, sock: socket.socket, owner: UdpTransport) -> None:
-        self._loop = loop
-        self._sock = sock
-        self._owner = owner
-        self._fd = sock.fileno()
-        self._closing = False
-        self._queue: collections.deque[tuple[bytes, Address]] = collections.deque()
-        loop.add_reader(self._fd, self._read_ready)
-
-    def _read_ready(self) -> None:
-        recvfrom, owner = self._sock.recvfrom, self._owner
-        for _ in range(DRAIN_MAX):
-            try:
-                data, addr = recvfrom(RECV_BYTES)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as e:  # an ICMP error reported on the socket: the peer is not there (yet)
-                owner.tx_errors += 1
-                log.debug("%s: %s", owner.endpoint, e)
-                continue
-            owner._received(data, addr)  # looked up each time: a benchmark may wrap it
-            if self._closing:
-                return
-
-    def sendto(self, data: bytes, addr: Address) -> None:
-        if self._queue:
-            self._queue.append((data, addr))
-            return
-        try:
-            self._sock.sendto(data, addr)
-        except (BlockingIOError, InterruptedError):
-            self._queue.append((data, addr))
-            self._loop.add_writer(self._fd, self._write_ready)
-        except OSError as e:
-            self._owner.tx_errors += 1
-            log.debug("%s: %s", self._owner.endpoint, e)
-
-    def _write_ready(self) -> None:
-        q = self._queue
-        while q:
-            data, addr = q[0]
-            try:
-                self._sock.sendto(data, addr)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as e:
-                self._owner.tx_errors += 1
-                log.debug("%s: %s", self._owner.endpoint, e)
-            q.popleft()
-        self._loop.remove_writer(self._fd)
-
-    def is_closing(self) -> bool:
-        return self._closing
-
-    def get_extra_info(self, name: str, default=None):
-        if name == "socket":
-            return self._sock
-        if name == "sockname":
-            return self._sock.getsockname()
-        return default
-
-    def close(self) -> None:
-        if self._closing:
-            return
-        self._closing = True
-        self._loop.remove_reader(self._fd)
-        if self._queue:
-            self._queue.clear()
-            self._loop.remove_writer(self._fd)
-        self._sock.close()
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable and the like: the peer is not there (yet); keep going.
+        self.owner.tx_errors += 1
+        log.debug("%s: %s", self.owner.endpoint, exc)
 
 
 class UdpTransport(Transport):
@@ -143,7 +67,7 @@ class UdpTransport(Transport):
     def __init__(self, endpoint: Endpoint, on_bytes: OnBytes) -> None:
         self.endpoint = endpoint
         self._on_bytes = on_bytes
-        self._transport: _DatagramSocket | None = None
+        self._transport: asyncio.DatagramTransport | None = None
         self._peer: Address | None = None
         self.tx_errors = 0
 
@@ -157,14 +81,9 @@ class UdpTransport(Transport):
                 self._peer = await _resolve(ep)
                 # A vehicle on this machine: listen on loopback only, not on every interface.
                 local = ("127.0.0.1" if self._peer[0].startswith("127.") else "0.0.0.0", 0)
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                sock.setblocking(False)
-                sock.bind(local)
-            except BaseException:
-                sock.close()
-                raise
-            self._transport = _DatagramSocket(loop, sock, self)
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _DatagramProtocol(self), local_addr=local, family=socket.AF_INET
+            )
         except OSError as e:
             raise LinkError(
                 f"connection string {ep.text!r}: cannot open UDP socket: {e.strerror or e}"
@@ -178,7 +97,7 @@ class UdpTransport(Transport):
     def write(self, buf: bytes, addr: Address | None = None) -> bool:
         t = self._transport
         peer = addr if addr is not None else self._peer
-        if t is None or peer is None or t._closing:
+        if t is None or peer is None or t.is_closing():
             return False
         t.sendto(buf, peer)
         return True

@@ -1,7 +1,7 @@
-"""The UDP transport's socket reader (mavlink/transport.py ``_DatagramSocket``): a backlog of
-datagrams is read whole and in order, a few per turn of the event loop; malformed datagrams in it
-are counted and dropped exactly as one by one; a send that would block is queued and goes out in
-order when the socket can write. Real UDP sockets on 127.0.0.1."""
+"""The UDP transport (mavlink/transport.py, asyncio's datagram endpoint) under a backlog: the
+datagrams are read whole and in order, one per turn of the event loop (interleaved with the timers:
+the ticks, the heartbeat, the keep-alive); malformed datagrams in it are counted and dropped exactly
+as one by one. Real UDP sockets on 127.0.0.1."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from test_link_peer import async_test
 
 from gcs_formation.mavlink import Link, TlogWriter
-from gcs_formation.mavlink import transport as transport_module
 from gcs_formation.mavlink.codec import Codec
 
 
@@ -68,37 +67,6 @@ async def test_a_backlog_is_read_whole_in_order_and_malformed_datagrams_are_coun
         assert (link.counters.rx, link.counters.bad) == (len(want), ref.bad)
         assert link.counters.rx_bytes == sum(len(d) for d in datagrams)
         steps = [b - a for a, b in itertools.pairwise(turns) if b > a]
-        assert max(steps) <= transport_module.DRAIN_MAX  # a few per turn, not the whole backlog at once
+        assert max(steps) == 1  # one per turn of the loop, not the whole backlog at once
     tlog.close()
     assert tlog.records == 200
-
-
-@async_test
-async def test_a_send_that_would_block_is_queued_and_sent_in_order():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
-        peer.bind(("127.0.0.1", 0))
-        peer.settimeout(5.0)
-        async with Link(f"udpout:127.0.0.1:{peer.getsockname()[1]}", heartbeat_hz=0) as link:
-            dsock = link._transport._transport
-            real = dsock._sock
-            blocked = [2]
-
-            class Blocking:  # the real socket, whose next two sends would block
-                def __getattr__(self, name):
-                    return getattr(real, name)
-
-                def sendto(self, data, addr):
-                    if blocked[0]:
-                        blocked[0] -= 1
-                        raise BlockingIOError
-                    return real.sendto(data, addr)
-
-            dsock._sock = Blocking()
-            frames = _frames(5)
-            for f in frames:
-                assert link.send_raw(f)
-            assert len(dsock._queue) == 5  # the first would block: it and every later one queued
-            got = [await asyncio.to_thread(peer.recv, 4096) for _ in frames]
-            assert got == frames
-            assert not dsock._queue
-            dsock._sock = real
