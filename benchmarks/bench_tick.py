@@ -217,6 +217,14 @@ def peer(ports: list[int], seconds: float, warmup_s: float, poll_s: float) -> No
     print(json.dumps({"rtt_s": rtts, "missing": missing}), flush=True)
 
 
+def start_peer(ports: list[int], seconds: float, warmup_s: float, poll_s: float) -> subprocess.Popen:
+    """The three vehicles (``peer``) in a process of their own, streaming to ``ports``; their
+    figures come on its stdout (text) when it ends."""
+    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
+    cmd += ["--warmup", str(warmup_s), "--peer-poll", str(poll_s)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+
+
 # ---- the station, case 3 ----------------------------------------------------------------------
 async def station_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
     from gcs_formation.frames import LocalTangentPlane
@@ -234,9 +242,7 @@ async def station_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
     while len(st.links) < 3 or any(link.local_address is None for link in st.links):
         await asyncio.sleep(0.01)
     ports = [link.local_address[1] for link in st.links]
-    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
-    cmd += ["--warmup", str(warmup_s), "--peer-poll", str(poll_s)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    proc = start_peer(ports, seconds, warmup_s, poll_s)
     try:
         await asyncio.wait_for(connecting, 10)
         plane = LocalTangentPlane(LAT, LON, ALT)
@@ -345,10 +351,7 @@ async def floor_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
         (await loop.create_datagram_endpoint(Count, local_addr=("127.0.0.1", 0)))[0] for _ in range(3)
     ]
     ports = [t.get_extra_info("sockname")[1] for t in transports]
-    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
-    proc = subprocess.Popen(
-        [*cmd, "--warmup", str(warmup_s), "--peer-poll", str(poll_s)], stdout=subprocess.PIPE
-    )
+    proc = start_peer(ports, seconds, warmup_s, poll_s)
     await asyncio.sleep(warmup_s)
     cpu0, wall0, n0 = time.process_time(), time.perf_counter(), Count.n
     await loop.run_in_executor(None, proc.communicate)
@@ -436,10 +439,7 @@ async def minimal_case3(seconds: float, warmup_s: float, poll_s: float) -> dict:
 
     for i, s in enumerate(socks):
         loop.add_reader(s.fileno(), reader, i)
-    cmd = [sys.executable, __file__, "--peer", ",".join(map(str, ports)), "--seconds", str(seconds)]
-    proc = subprocess.Popen(
-        [*cmd, "--warmup", str(warmup_s), "--peer-poll", str(poll_s)], stdout=subprocess.PIPE, text=True
-    )
+    proc = start_peer(ports, seconds, warmup_s, poll_s)
     await asyncio.sleep(warmup_s)
     state["on"] = True
     cpu0, wall0 = time.process_time(), time.perf_counter()
